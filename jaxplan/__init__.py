@@ -1,0 +1,7 @@
+"""jaxplan: differentiable human-like motion planning for a dual arm-hand robot (ARoS), in JAX."""
+
+from . import _config  # noqa: F401  (float64, the one global switch)
+from .robot import DataFileError as DataFileError, Robot as Robot, load_robot as load_robot
+from .scene import Scene as Scene, load_scene as load_scene
+
+__version__ = "0.1.0"

@@ -1,0 +1,24 @@
+"""Frozen dataclasses registered as JAX pytrees; fields marked `static` fix shapes or branches."""
+
+import dataclasses
+
+import jax
+
+
+def pytree_dataclass(cls):
+    """Make `cls` a frozen dataclass and a pytree; `static()` fields become pytree metadata."""
+    cls = dataclasses.dataclass(frozen=True)(cls)
+    fields = dataclasses.fields(cls)
+    data = [f.name for f in fields if not f.metadata.get("static", False)]
+    meta = [f.name for f in fields if f.metadata.get("static", False)]
+    return jax.tree_util.register_dataclass(cls, data_fields=data, meta_fields=meta)
+
+
+def static(**kwargs):
+    """A dataclass field that is part of the compiled structure (shape, count, name, flag)."""
+    return dataclasses.field(metadata={"static": True}, **kwargs)
+
+
+def replace(obj, **changes):
+    """A copy of a frozen pytree dataclass with some fields changed."""
+    return dataclasses.replace(obj, **changes)

@@ -1,0 +1,80 @@
+"""The `jaxplan` command line: forward kinematics, scene export (and, later, planning)."""
+
+import argparse
+import json
+import sys
+
+import numpy as onp
+
+
+def _fk(args) -> int:
+    import jaxplan
+    from jaxplan.kinematics import posture_points
+    from jaxplan.robot import SIDES, check_posture
+
+    robot = jaxplan.load_robot(args.robot)
+    if args.q:
+        if len(args.q) != 22:
+            print(f"jaxplan fk: expected 22 joint angles in rad (got {len(args.q)})", file=sys.stderr)
+            return 2
+        q = check_posture(args.q, name="posture")
+    else:
+        q = onp.asarray(robot.q_home)
+    out = {}
+    for side, pts in zip(SIDES, posture_points(robot, q)):
+        R = onp.asarray(pts.R_hand)
+        out[side] = {
+            **{k: onp.asarray(getattr(pts, k)).tolist() for k in ("shoulder", "elbow", "wrist", "hand")},
+            "axes": {a: R[:, i].tolist() for i, a in enumerate("xyz")},
+        }
+    if args.json:
+        print(json.dumps(out, indent=2))
+        return 0
+    what = "home posture" if not args.q else "given posture"
+    print(f"Forward kinematics of {robot.name} at the {what} (positions mm, world frame)")
+    for side, d in out.items():
+        print(f"  {side} arm")
+        for k in ("shoulder", "elbow", "wrist", "hand"):
+            print(f"    {k:<9}" + "".join(f"{v:10.1f}" for v in d[k]))
+        for a, v in d["axes"].items():
+            print(f"    {a}_H      " + "".join(f"{c:10.3f}" for c in v))
+    return 0
+
+
+def _scene(args) -> int:
+    import jaxplan
+    from jaxplan.kinematics import posture_spheres
+    from jaxplan.meshes import export_glb, scene_to_trimesh
+
+    robot = jaxplan.load_robot(args.robot)
+    scene = jaxplan.load_scene(args.scene)
+    spheres = onp.asarray(posture_spheres(robot, robot.q_home))
+    path = export_glb(scene_to_trimesh(scene, spheres), args.out)
+    print(f"wrote {path} ({scene.name}: {len(scene.objects)} objects, robot at home, "
+          f"{spheres.shape[0] * spheres.shape[1]} spheres)")
+    return 0
+
+
+def main(argv=None) -> int:
+    parser = argparse.ArgumentParser(prog="jaxplan", description=__doc__)
+    sub = parser.add_subparsers(dest="command", required=True)
+    p = sub.add_parser("fk", help="forward kinematics at home or at a given posture")
+    p.add_argument("q", nargs="*", type=float, help="22 joint angles (rad), DECISIONS.md order")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.add_argument("--robot", default="aros")
+    p.set_defaults(func=_fk)
+    p = sub.add_parser("scene", help="export a scene with the robot at home as GLB")
+    p.add_argument("scene", help="task1, task2 or a scene file")
+    p.add_argument("--out", required=True, help="output .glb file")
+    p.add_argument("--robot", default="aros")
+    p.set_defaults(func=_scene)
+    args = parser.parse_args(argv)
+    try:
+        return args.func(args)
+    except (ValueError, KeyError) as err:
+        print(f"jaxplan {args.command}: {err}", file=sys.stderr)
+        return 2
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,242 @@
+"""Forward kinematics of the arms and Barrett hands, the sphere model, and the grasp closure.
+
+Pure JAX, float64, jit-able; written for one posture, batch with `jax.vmap` (or `points_batched`).
+Units: mm, rad. Frames: reference §1.2–§1.4; finger chain and grasp closure §1.7; spheres §2.1, §2.6.
+"""
+
+import jax
+import jax.numpy as jnp
+import numpy as onp
+
+from ._pytree import pytree_dataclass
+from .robot import ARM_DOF, BarrettHand, Robot, SphereRadii, arm_slice, hand_slice
+
+NUM_ARM_SPHERES = 15
+
+
+def rot_x(a):
+    c, s = jnp.cos(a), jnp.sin(a)
+    return jnp.array([[1.0, 0.0, 0.0], [0.0, c, -s], [0.0, s, c]])
+
+
+def rot_z(a):
+    c, s = jnp.cos(a), jnp.sin(a)
+    return jnp.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
+
+
+def homogeneous(R, p):
+    """4x4 transform from a rotation (3, 3) and a translation (3,)."""
+    return jnp.concatenate(
+        [jnp.concatenate([R, p[:, None]], axis=1), jnp.array([[0.0, 0.0, 0.0, 1.0]])], axis=0
+    )
+
+
+def dh_link(alpha, a, d, theta):
+    """Modified (Craig) DH link T_{i-1,i} = RotX(alpha) TransX(a) RotZ(theta) TransZ(d), (4, 4)."""
+    ca, sa, ct, st = jnp.cos(alpha), jnp.sin(alpha), jnp.cos(theta), jnp.sin(theta)
+    return jnp.array(
+        [
+            [ct, -st, 0.0, a],
+            [st * ca, ct * ca, -sa, -sa * d],
+            [st * sa, ct * sa, ca, ca * d],
+            [0.0, 0.0, 0.0, 1.0],
+        ]
+    )
+
+
+def arm_frames(robot: Robot, side: int, q_arm):
+    """World poses of DH frames 0..7 of arm `side` (0 = right, 1 = left), (8, 4, 4); q_arm (7,) rad."""
+    dh = robot.dh[side]
+    frames = [robot.T_world_base[side]]
+    for i in range(ARM_DOF):
+        frames.append(frames[-1] @ dh_link(dh[i, 0], dh[i, 1], dh[i, 2], q_arm[i]))
+    return jnp.stack(frames)
+
+
+@pytree_dataclass
+class ArmPoints:
+    """Points (mm) and hand axes of one arm. Batched results add leading axes to every leaf."""
+
+    shoulder: jnp.ndarray
+    elbow: jnp.ndarray
+    wrist: jnp.ndarray
+    hand: jnp.ndarray
+    """Palm point = origin of the hand frame H (reference §1.4), (3,)."""
+    R_hand: jnp.ndarray
+    """Hand axes as columns (x_H, y_H, z_H), (3, 3); z_H is the approach direction."""
+
+
+def arm_points(robot: Robot, side: int, q_arm) -> ArmPoints:
+    """Shoulder, elbow, wrist and hand points and hand axes of arm `side` at q_arm (7,) rad."""
+    frames = arm_frames(robot, side, q_arm)
+    s, e, w, h = robot.point_frames
+    return ArmPoints(
+        shoulder=frames[s, :3, 3],
+        elbow=frames[e, :3, 3],
+        wrist=frames[w, :3, 3],
+        hand=frames[h, :3, 3],
+        R_hand=frames[h, :3, :3],
+    )
+
+
+def hand_transform(points: ArmPoints):
+    """World pose of the hand frame H, (4, 4)."""
+    return homogeneous(points.R_hand, points.hand)
+
+
+def finger_points(hand: BarrettHand, T_world_hand, q_hand):
+    """Barrett finger chains (reference §1.7) in world coordinates, (3, 4, 3) mm.
+
+    Axis 0: finger k = 1, 2, 3 (F3 = thumb); axis 1: base F_k0, knuckle F_k1, distal joint F_k2, tip.
+    q_hand = (spread, F1, F2, F3) rad; the distal joint is coupled at `distal_ratio` of the flexion.
+    """
+    fingers = []
+    for k in range(3):
+        r, j, q_k = hand.r_k[k], hand.j_k[k], q_hand[1 + k]
+        base = homogeneous(rot_z(r * q_hand[0] - 0.5 * jnp.pi * j), jnp.stack([r * hand.Aw, 0.0, 0.0]))
+        T1 = T_world_hand @ base
+        T2 = T1 @ dh_link(0.5 * jnp.pi, hand.A1, 0.0, q_k + hand.phi2)
+        T3 = T2 @ dh_link(0.0, hand.A2, 0.0, hand.distal_ratio * q_k + hand.phi3)
+        T4 = T3 @ dh_link(-0.5 * jnp.pi, hand.A3, hand.D3, 0.0)
+        fingers.append(jnp.stack([T[:3, 3] for T in (T1, T2, T3, T4)]))
+    return jnp.stack(fingers)
+
+
+def arm_spheres(robot: Robot, side: int, q_arm, q_hand, radii: SphereRadii):
+    """The 15 spheres of one arm-hand (reference §2.1), (15, 4): centre (mm) and radius (mm).
+
+    1 (S+E)/2, 2 E, 3 (E+W)/2, 4 W, 5 W+0.45(H-W), 6 W+0.75(H-W), 7-9 knuckles, 10-12 distal joints,
+    13-15 fingertips of fingers 1..3. Midpoint radii are the same interpolation of the end radii.
+    radii: one arm's SphereRadii (arm (4,), fingers (4, 3)).
+    """
+    pts = arm_points(robot, side, q_arm)
+    fing = finger_points(robot.hand, hand_transform(pts), q_hand)
+    r_sh, r_el, r_wr, r_ha = radii.arm[0], radii.arm[1], radii.arm[2], radii.arm[3]
+    s4 = lambda p, r: jnp.concatenate([p, jnp.reshape(r, (1,))])  # noqa: E731
+    lerp = lambda a, b, t: a + t * (b - a)  # noqa: E731
+    arm = [
+        s4(lerp(pts.shoulder, pts.elbow, 0.5), lerp(r_sh, r_el, 0.5)),
+        s4(pts.elbow, r_el),
+        s4(lerp(pts.elbow, pts.wrist, 0.5), lerp(r_el, r_wr, 0.5)),
+        s4(pts.wrist, r_wr),
+        s4(lerp(pts.wrist, pts.hand, 0.45), lerp(r_wr, r_ha, 0.45)),
+        s4(lerp(pts.wrist, pts.hand, 0.75), lerp(r_wr, r_ha, 0.75)),
+    ]
+    finger = [s4(fing[k, row], radii.fingers[row, k]) for row in (1, 2, 3) for k in range(3)]
+    return jnp.stack(arm + finger)
+
+
+def side_radii(radii: SphereRadii, side: int) -> SphereRadii:
+    """One arm's radii from a SphereRadii whose leaves have a leading axis of 2."""
+    return SphereRadii(arm=radii.arm[side], fingers=radii.fingers[side])
+
+
+def posture_spheres(robot: Robot, q, radii: SphereRadii | None = None):
+    """Spheres of both arms at the full posture q (22,), (2, 15, 4); radii default to the robot's."""
+    radii = robot.radii if radii is None else radii
+    return jnp.stack(
+        [
+            arm_spheres(robot, side, q[arm_slice(side)], q[hand_slice(side)], side_radii(radii, side))
+            for side in (0, 1)
+        ]
+    )
+
+
+def posture_points(robot: Robot, q):
+    """ArmPoints of (right, left) at the full posture q (22,) rad."""
+    return tuple(arm_points(robot, side, q[arm_slice(side)]) for side in (0, 1))
+
+
+def points_batched(robot: Robot, q):
+    """ArmPoints of (right, left) for postures of any batch shape (..., 22)."""
+    q = jnp.asarray(q)
+    if q.shape[-1:] != (22,):
+        raise ValueError(f"q: expected postures of shape (..., 22) in rad, got {q.shape}")
+    flat = q.reshape(-1, 22)
+    out = jax.vmap(lambda x: posture_points(robot, x))(flat)
+    return jax.tree_util.tree_map(lambda a: a.reshape(q.shape[:-1] + a.shape[1:]), out)
+
+
+# --------------------------------------------------------------------------- grasp closure
+
+
+def grasp_closure(hand: BarrettHand, r_obj, grip: str, k=None, tol_grip=0.0, iterations=50):
+    """Finger flexion closing the hand on an object, and the hand-to-target distance dHO (§1.7).
+
+    Solves d_FF(θ) = 2·A3·cos(kθ+φ2+φ3) − 2·D3·sin(kθ+φ2+φ3) + 2·A2·cos(θ+φ2) + 2·A1 = d_obj by Newton
+    from 60°, with d_obj = 2·r_obj + tol (precision) or min(max_aperture, 2.4·r_obj + tol) (full).
+    k defaults to 1 + distal_ratio (= 4/3, the model's own finger chain; HUMP ran k = 1, QUIRK 2).
+    Args: r_obj (mm) = min(X, Y)/2 of the object box; grip "precision" or "full".
+    Returns: (theta [rad], dHO [mm]); dHO = d_FH(θ) for a precision grip, r_obj + tol for a full one.
+    """
+    if grip not in ("precision", "full"):
+        raise ValueError(f"grip: expected 'precision' or 'full', got {grip!r}")
+    k = 1.0 + hand.distal_ratio if k is None else k
+    off = hand.phi2 + hand.phi3
+    if grip == "precision":
+        d_obj = 2.0 * r_obj + tol_grip
+    else:
+        d_obj = jnp.minimum(hand.max_aperture, 1.2 * 2.0 * r_obj + tol_grip)
+
+    def d_ff(th):
+        return (
+            2 * hand.A3 * jnp.cos(k * th + off) - 2 * hand.D3 * jnp.sin(k * th + off)
+            + 2 * hand.A2 * jnp.cos(th + hand.phi2) + 2 * hand.A1
+        )
+
+    def newton(_, th):
+        return th - (d_ff(th) - d_obj) / jax.grad(d_ff)(th)
+
+    theta = jax.lax.fori_loop(0, iterations, newton, jnp.deg2rad(60.0) * jnp.ones_like(d_obj))
+    d_fh = (
+        hand.A3 * jnp.sin(k * theta + off) + hand.D3 * jnp.cos(k * theta + off)
+        + hand.A2 * jnp.sin(theta + hand.phi2)
+    )
+    d_ho = d_fh if grip == "precision" else r_obj + tol_grip
+    return theta, d_ho
+
+
+# --------------------------------------------------------------------------- carried objects
+
+
+def object_sphere_layout(size) -> tuple[onp.ndarray, float]:
+    """Spheres approximating a carried box (reference §2.6), host side (fixes the sphere count).
+
+    Diameter = smallest box size; spheres spaced one diameter along the largest and middle axes,
+    centred on the box. Returns (offsets in the object frame (n_s, 3) mm, radius mm).
+    A 90x90x340 column gives 3 spheres of radius 45 at 0, ±90 mm along its axis.
+    """
+    size = onp.asarray(size, dtype=onp.float64)
+    if size.shape != (3,) or not onp.all(size > 0):
+        raise ValueError(f"size: expected 3 positive box sizes in mm, got {size.tolist()}")
+    order = onp.argsort(size)
+    diam = size[order[0]]
+    axes = []
+    for ax in order[1:]:
+        n = max(1, int(onp.floor(size[ax] / diam + 1e-9)))
+        axes.append((ax, (onp.arange(n) - (n - 1) / 2.0) * diam))
+    (ax1, o1), (ax2, o2) = axes
+    offsets = []
+    for a in o1:
+        for b in o2:
+            p = onp.zeros(3)
+            p[ax1], p[ax2] = a, b
+            offsets.append(p)
+    return onp.array(offsets), float(diam / 2.0)
+
+
+def object_in_hand(p_target, R_target, p_obj, R_obj, d_ho):
+    """Pose of a grasped object in the hand frame, (p (3,), R (3, 3)).
+
+    At the grasp the hand frame has the target's axes and Hand + dHO·z_H = p_target; this is the
+    rigid relation the carried object keeps (the correct rotation of HUMP's offset, QUIRK 11).
+    """
+    p = R_target.T @ (p_obj - p_target) + jnp.array([0.0, 0.0, 1.0]) * d_ho
+    return p, R_target.T @ R_obj
+
+
+def carried_object_spheres(T_world_hand, p_hand_obj, R_hand_obj, offsets, radius):
+    """World spheres (n_s, 4) of a carried object given its pose in the hand frame."""
+    R, p = T_world_hand[:3, :3], T_world_hand[:3, 3]
+    centres = p + (p_hand_obj + offsets @ R_hand_obj.T) @ R.T
+    return jnp.concatenate([centres, jnp.full((centres.shape[0], 1), radius)], axis=1)

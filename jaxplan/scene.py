@@ -1,0 +1,156 @@
+"""Scenes: boxes on a table, hand targets and what each hand does, from `experiments/scenes/*.toml`.
+
+Host-side, immutable; names live here, never in traced data. `Scene.ellipsoids()` gives the JAX
+pytree the problems use. Units: mm, rad; RPY as reference §2.2 (R = Rz(roll)·Ry(pitch)·Rx(yaw)).
+"""
+
+import dataclasses
+from pathlib import Path
+
+import numpy as onp
+
+from ._datafile import DataFileError, Fields, read_toml
+from .geometry import box_ellipsoid, rpy_matrix
+
+SCENE_DIR = Path(__file__).resolve().parent.parent / "experiments" / "scenes"
+GRIPS = ("precision", "full")
+STAGE_OFFSETS = ("approach", "retreat", "pre_place", "post_place")
+
+
+@dataclasses.dataclass(frozen=True)
+class Box:
+    """A scene object: centre (3,) mm, rpy (3,) rad, full size (3,) mm along its own axes."""
+
+    name: str
+    position: onp.ndarray
+    rpy: onp.ndarray
+    size: onp.ndarray
+
+    @property
+    def rotation(self) -> onp.ndarray:
+        return onp.asarray(rpy_matrix(self.rpy))
+
+
+@dataclasses.dataclass(frozen=True)
+class Pose:
+    """A hand goal frame: position (3,) mm, rpy (3,) rad; its z axis is the approach direction."""
+
+    name: str
+    position: onp.ndarray
+    rpy: onp.ndarray
+
+    @property
+    def rotation(self) -> onp.ndarray:
+        return onp.asarray(rpy_matrix(self.rpy))
+
+
+@dataclasses.dataclass(frozen=True)
+class Offset:
+    """A stage offset: unit direction (3,) in the target frame, distance mm (reference §3.3)."""
+
+    direction: onp.ndarray
+    distance: float
+
+
+@dataclasses.dataclass(frozen=True)
+class HandTask:
+    """What one hand does in the task: the object, the grip, the grasp and place goals, offsets."""
+
+    object: str
+    grip: str
+    grasp_target: str
+    place_target: str
+    offsets: dict  # name in STAGE_OFFSETS -> Offset
+
+
+@dataclasses.dataclass(frozen=True)
+class Scene:
+    """Objects, named targets and the two hands' tasks (index 0 = right, 1 = left)."""
+
+    name: str
+    description: str
+    objects: tuple
+    targets: dict
+    hands: tuple
+    path: Path
+
+    def object(self, name: str) -> Box:
+        for box in self.objects:
+            if box.name == name:
+                return box
+        raise KeyError(f"scene {self.name}: no object {name!r}; objects: {self.object_names}")
+
+    @property
+    def object_names(self) -> tuple:
+        return tuple(b.name for b in self.objects)
+
+    def ellipsoids(self, names=None, kind: str = "inscribed"):
+        """Ellipsoid pytree (K,) of the named objects (default: all), in that order."""
+        boxes = self.objects if names is None else [self.object(n) for n in names]
+        return box_ellipsoid(
+            onp.stack([b.position for b in boxes]),
+            onp.stack([b.rotation for b in boxes]),
+            onp.stack([b.size for b in boxes]),
+            kind,
+        )
+
+
+def _vector(f: Fields, key: str, unit=False, positive=False):
+    v = f.array(key, (3,), positive=positive)
+    if unit and abs(onp.linalg.norm(v) - 1.0) > 1e-3:
+        f.fail(key, v.tolist(), "a unit vector (norm 1 within 1e-3)")
+    return v
+
+
+def load_scene(name_or_path) -> Scene:
+    """Load and validate a scene: `experiments/scenes/<name>.toml` or a path to a TOML file.
+
+    Errors (`DataFileError`) name the file, the field and the value: missing fields, wrong shapes,
+    non-finite numbers, non-positive sizes, duplicate names, and references to unknown objects
+    or targets.
+    """
+    path = Path(name_or_path)
+    if not path.is_file() and (SCENE_DIR / f"{name_or_path}.toml").is_file():
+        path = SCENE_DIR / f"{name_or_path}.toml"
+    root = Fields(read_toml(path), path)
+    objects, targets = [], {}
+    for f in root.subs("objects"):
+        name = f.string("name")
+        if name in [b.name for b in objects]:
+            f.fail("name", name, "a name not used by another object")
+        objects.append(Box(name, _vector(f, "position"), _vector(f, "rpy"),
+                           _vector(f, "size", positive=True)))
+    for f in root.subs("targets"):
+        name = f.string("name")
+        if name in targets:
+            f.fail("name", name, "a name not used by another target")
+        targets[name] = Pose(name, _vector(f, "position"), _vector(f, "rpy"))
+    hands_f = root.sub("hands")
+    hands = []
+    for side in ("right", "left"):
+        h = hands_f.sub(side)
+        obj = h.string("object", choices=[b.name for b in objects])
+        grip = h.string("grip", choices=GRIPS)
+        grasp = h.string("grasp_target", choices=targets)
+        place = h.string("place_target", choices=targets)
+        offsets = {}
+        for key in STAGE_OFFSETS:
+            o = h.sub(key)
+            offsets[key] = Offset(_vector(o, "direction", unit=True), o.number("distance", nonnegative=True))
+        hands.append(HandTask(obj, grip, grasp, place, offsets))
+    if hands[0].object == hands[1].object:
+        raise DataFileError(
+            f"{path}: field 'hands.left.object' = {hands[1].object!r}: expected an object other "
+            "than the right hand's (two-handed carrying is not modelled)"
+        )
+    return Scene(
+        name=root.string("name"),
+        description=root.string("description") if root.has("description") else "",
+        objects=tuple(objects),
+        targets=targets,
+        hands=tuple(hands),
+        path=path,
+    )
+
+
+__all__ = ["Scene", "Box", "Pose", "HandTask", "Offset", "load_scene"]

@@ -1,0 +1,115 @@
+import jax.numpy as jnp
+import numpy as onp
+import pytest
+import trimesh
+from helpers import check_jacobians
+
+from jaxplan import geometry as G
+from jaxplan.meshes import box_mesh, sphere_box_distance
+
+RNG = onp.random.default_rng(7)
+
+
+def test_rpy_matches_reference_axes(task2):
+    # reference §6.3: listed x- and z-axes
+    expect = {"BlueColumn": ((0, 0, -1), (1, 0, 0)), "GreenColumn": ((0, 1, 0), (0, 0, -1)),
+              "Base": ((0, 0, 1), (0, 1, 0)), "RedColumn": ((0, 0, -1), (0.707, 0.707, 0))}
+    for name, (x, z) in expect.items():
+        R = task2.object(name).rotation
+        assert onp.allclose(R[:, 0], x, atol=2e-3) and onp.allclose(R[:, 2], z, atol=2e-3), name
+        assert onp.allclose(R.T @ R, onp.eye(3), atol=1e-12)
+    R = task2.targets["MagentaColumn_targetRight"].rotation
+    assert onp.allclose(R[:, 2], (-0.541, -0.738, -0.403), atol=1e-3)
+
+
+def _ellipsoid(box, kind):
+    return G.box_ellipsoid(box.position, box.rotation, box.size, kind)
+
+
+def _random_points_in_ellipsoid(ell, n):
+    d = RNG.normal(size=(n, 3))
+    d /= onp.linalg.norm(d, axis=1, keepdims=True)
+    local = d * RNG.random((n, 1)) ** (1 / 3) * onp.asarray(ell.semi_axes * ell.scale)
+    return onp.asarray(ell.center) + local @ onp.asarray(ell.rotation).T
+
+
+@pytest.mark.parametrize("name", ["MagentaColumn", "Base", "Nut1", "RedColumn"])
+def test_inscribed_ellipsoid_is_inside_the_box(task2, name):
+    box = task2.object(name)
+    ell = _ellipsoid(box, "inscribed")
+    pts = _random_points_in_ellipsoid(ell, 3000)
+    clear = onp.array([G.sphere_ellipsoid_clearance(jnp.append(p, 0.0), ell) for p in pts[:50]])
+    assert onp.all(clear <= 1e-12)
+    mesh = box_mesh(box)
+    # every point inside the inscribed ellipsoid is inside the box (trimesh: signed distance >= 0)
+    assert onp.all(trimesh.proximity.signed_distance(mesh, pts) >= -1e-9)
+
+
+def test_inscribed_ellipsoid_leaves_corners_unprotected(task2):
+    """A sphere that satisfies the inscribed clearance can still overlap the box near a corner."""
+    box = task2.object("MagentaColumn")
+    ell = _ellipsoid(box, "inscribed")
+    h, r = box.size / 2, 5.0
+    corner = onp.sign([1, 1, 1]) * h
+    # along the corner direction, just outside the inflated inscribed ellipsoid
+    u = corner / onp.linalg.norm(corner)
+    s = 1.0 / onp.sqrt(onp.sum((u / (h + r)) ** 2)) + 1e-6
+    p = box.position + box.rotation @ (u * s)
+    sphere = onp.append(p, r)
+    assert float(G.sphere_ellipsoid_clearance(jnp.asarray(sphere), ell)) >= 0
+    assert sphere_box_distance(sphere[None], box)[0] < -r  # deep inside the box, not just touching
+
+
+@pytest.mark.parametrize("name", ["MagentaColumn", "Base", "Table", "Wheel1"])
+@pytest.mark.parametrize("eps", [0.0, 5.0])
+def test_enclosing_clearance_guarantees_true_distance(task2, name, eps):
+    """Every sphere satisfying the `enclosing` clearance is at least its radius from the box mesh."""
+    box = task2.object(name)
+    ell = _ellipsoid(box, "enclosing")
+    n = 4000
+    radii = RNG.uniform(1.0, 60.0, size=n)
+    d = RNG.normal(size=(n, 3))
+    d /= onp.linalg.norm(d, axis=1, keepdims=True)
+    # sample near the clearance boundary: scale each direction to the boundary times [1, 1.05]
+    semi = onp.asarray(ell.scale * (ell.semi_axes[None] + radii[:, None] + eps))
+    s = 1.0 / onp.sqrt(onp.sum((d / semi) ** 2, axis=1)) * RNG.uniform(1.0, 1.05, size=n)
+    centres = box.position + (d * s[:, None]) @ box.rotation.T
+    spheres = onp.column_stack([centres, radii])
+    clear = onp.array([float(G.sphere_ellipsoid_clearance(jnp.asarray(x), ell, eps)) for x in spheres])
+    ok = clear >= 0
+    assert ok.sum() > 0.95 * n
+    dist = sphere_box_distance(spheres[ok], box)
+    assert dist.min() >= eps - 1e-6, dist.min()
+
+
+def test_enclosing_ellipsoid_contains_box(task2):
+    box = task2.object("MagentaColumn")
+    ell = _ellipsoid(box, "enclosing")
+    for v in box_mesh(box).vertices:
+        assert float(G.sphere_ellipsoid_clearance(jnp.append(jnp.asarray(v), 0.0), ell)) <= 1e-9
+
+
+def test_ellipsoid_kind_rejected():
+    with pytest.raises(ValueError, match="inscribed"):
+        G.box_ellipsoid(onp.zeros(3), onp.eye(3), onp.ones(3), "bigger")
+
+
+def test_torso_and_sphere_clearance_signs(robot):
+    c, size = robot.torso_center, robot.torso_size
+    assert G.torso_clearance(jnp.array([0.0, 0.0, 1000.0]), 10.0, c, size) < 0
+    assert G.torso_clearance(jnp.array([0.0, 300.0, 1000.0]), 10.0, c, size) > 0
+    assert G.torso_clearance(jnp.array([0.0, 260.0, 1000.0]), 10.0, c, size) < 0  # within r
+    a, b = jnp.array([0.0, 0, 0, 10]), jnp.array([25.0, 0, 0, 10])
+    assert G.sphere_sphere_clearance(a, b) > 0 and G.sphere_sphere_clearance(a, b, gamma=6.0) < 0
+
+
+def test_clearance_jacobians(task2, robot):
+    ell = _ellipsoid(task2.object("Base"), "inscribed")
+    x = onp.array([-500.0, 20.0, 1100.0, 30.0])
+    check_jacobians(lambda s: G.sphere_ellipsoid_clearance(s, ell, 5.0)[None], x)
+    check_jacobians(lambda s: G.sphere_ellipsoid_clearance(s, ell, s[:3] * 0.01)[None], x)
+    check_jacobians(lambda s: G.sphere_sphere_clearance(s[:4], s[4:], 1.0)[None],
+                    onp.array([1.0, 2.0, 3.0, 4.0, 30.0, -20.0, 10.0, 5.0]))
+    check_jacobians(lambda p: G.torso_clearance(p[:3], p[3], robot.torso_center, robot.torso_size)[None],
+                    onp.array([100.0, 300.0, 1000.0, 20.0]))
+    check_jacobians(lambda r: G.rpy_matrix(r), onp.array([0.3, -1.1, 2.0]))
