@@ -63,7 +63,7 @@ def sphere_ellipsoid_clearance(sphere, ellipsoid: Ellipsoid, eps=0.0):
     clearance margin added to every semi-axis (zeta_obs, zeta_tar or epsilon(t_i)). s = 1 is the
     reference's inscribed ellipsoid; s = sqrt(3) encloses the box inflated by r + ε.
     """
-    local = ellipsoid.rotation.T @ (sphere[:3] - ellipsoid.center)
+    local = jnp.sum(ellipsoid.rotation * (sphere[:3] - ellipsoid.center)[:, None], axis=0)  # Rᵀ(p − c)
     denom = ellipsoid.scale * (ellipsoid.semi_axes + sphere[3] + eps)
     return jnp.sum((local / denom) ** 2) - 1.0
 

@@ -24,6 +24,17 @@ def rot_z(a):
     return jnp.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
 
 
+def mm(A, B):
+    """Matrix product of small matrices as broadcast-and-sum, which XLA fuses on CPU (a `dot` per
+    4x4 product is a separate kernel call, the main cost of small-kernel FK)."""
+    return jnp.sum(A[..., :, :, None] * B[..., None, :, :], axis=-2)
+
+
+def mv(A, v):
+    """Matrix-vector product A·v as broadcast-and-sum (see `mm`)."""
+    return jnp.sum(A * v[..., None, :], axis=-1)
+
+
 def homogeneous(R, p):
     """4x4 transform from a rotation (3, 3) and a translation (3,)."""
     return jnp.concatenate(
@@ -49,7 +60,7 @@ def arm_frames(robot: Robot, side: int, q_arm):
     dh = robot.dh[side]
     frames = [robot.T_world_base[side]]
     for i in range(ARM_DOF):
-        frames.append(frames[-1] @ dh_link(dh[i, 0], dh[i, 1], dh[i, 2], q_arm[i]))
+        frames.append(mm(frames[-1], dh_link(dh[i, 0], dh[i, 1], dh[i, 2], q_arm[i])))
     return jnp.stack(frames)
 
 
@@ -84,22 +95,24 @@ def hand_transform(points: ArmPoints):
     return homogeneous(points.R_hand, points.hand)
 
 
+def _finger_chain(hand: BarrettHand, T_world_hand, q_s, r, j, q_k):
+    """Points (4, 3) of one finger: base, knuckle, distal joint, tip (see `finger_points`)."""
+    base = homogeneous(rot_z(r * q_s - 0.5 * jnp.pi * j), jnp.stack([r * hand.Aw, 0.0, 0.0]))
+    T1 = mm(T_world_hand, base)
+    T2 = mm(T1, dh_link(0.5 * jnp.pi, hand.A1, 0.0, q_k + hand.phi2))
+    T3 = mm(T2, dh_link(0.0, hand.A2, 0.0, hand.distal_ratio * q_k + hand.phi3))
+    T4 = mm(T3, dh_link(-0.5 * jnp.pi, hand.A3, hand.D3, 0.0))
+    return jnp.stack([T[:3, 3] for T in (T1, T2, T3, T4)])
+
+
 def finger_points(hand: BarrettHand, T_world_hand, q_hand):
     """Barrett finger chains (reference §1.7) in world coordinates, (3, 4, 3) mm.
 
     Axis 0: finger k = 1, 2, 3 (F3 = thumb); axis 1: base F_k0, knuckle F_k1, distal joint F_k2, tip.
     q_hand = (spread, F1, F2, F3) rad; the distal joint is coupled at `distal_ratio` of the flexion.
     """
-    fingers = []
-    for k in range(3):
-        r, j, q_k = hand.r_k[k], hand.j_k[k], q_hand[1 + k]
-        base = homogeneous(rot_z(r * q_hand[0] - 0.5 * jnp.pi * j), jnp.stack([r * hand.Aw, 0.0, 0.0]))
-        T1 = T_world_hand @ base
-        T2 = T1 @ dh_link(0.5 * jnp.pi, hand.A1, 0.0, q_k + hand.phi2)
-        T3 = T2 @ dh_link(0.0, hand.A2, 0.0, hand.distal_ratio * q_k + hand.phi3)
-        T4 = T3 @ dh_link(-0.5 * jnp.pi, hand.A3, hand.D3, 0.0)
-        fingers.append(jnp.stack([T[:3, 3] for T in (T1, T2, T3, T4)]))
-    return jnp.stack(fingers)
+    chain = lambda r, j, q_k: _finger_chain(hand, T_world_hand, q_hand[0], r, j, q_k)  # noqa: E731
+    return jax.vmap(chain)(hand.r_k, hand.j_k, q_hand[1:])
 
 
 def arm_spheres(robot: Robot, side: int, q_arm, q_hand, radii: SphereRadii):
@@ -109,8 +122,12 @@ def arm_spheres(robot: Robot, side: int, q_arm, q_hand, radii: SphereRadii):
     13-15 fingertips of fingers 1..3. Midpoint radii are the same interpolation of the end radii.
     radii: one arm's SphereRadii (arm (4,), fingers (4, 3)).
     """
-    pts = arm_points(robot, side, q_arm)
-    fing = finger_points(robot.hand, hand_transform(pts), q_hand)
+    return spheres_from_points(robot.hand, arm_points(robot, side, q_arm), q_hand, radii)
+
+
+def spheres_from_points(hand: BarrettHand, pts: ArmPoints, q_hand, radii: SphereRadii):
+    """The 15 spheres (15, 4) from an arm's points and its hand joints (see `arm_spheres`)."""
+    fing = finger_points(hand, hand_transform(pts), q_hand)
     r_sh, r_el, r_wr, r_ha = radii.arm[0], radii.arm[1], radii.arm[2], radii.arm[3]
     s4 = lambda p, r: jnp.concatenate([p, jnp.reshape(r, (1,))])  # noqa: E731
     lerp = lambda a, b, t: a + t * (b - a)  # noqa: E731
@@ -124,6 +141,27 @@ def arm_spheres(robot: Robot, side: int, q_arm, q_hand, radii: SphereRadii):
     ]
     finger = [s4(fing[k, row], radii.fingers[row, k]) for row in (1, 2, 3) for k in range(3)]
     return jnp.stack(arm + finger)
+
+
+def both_arm_points(robot: Robot, q_arms) -> ArmPoints:
+    """ArmPoints of both arms at once (leaves with a leading axis 2); q_arms (2, 7) rad."""
+
+    def one(dh, T0, q):
+        frames = [T0]
+        for i in range(ARM_DOF):
+            frames.append(mm(frames[-1], dh_link(dh[i, 0], dh[i, 1], dh[i, 2], q[i])))
+        s, e, w, h = robot.point_frames
+        return ArmPoints(frames[s][:3, 3], frames[e][:3, 3], frames[w][:3, 3], frames[h][:3, 3],
+                         frames[h][:3, :3])
+
+    return jax.vmap(one)(robot.dh, robot.T_world_base, q_arms)
+
+
+def both_arm_spheres(robot: Robot, q_arms, q_hands, radii: SphereRadii):
+    """The 15 spheres of both arms, (2, 15, 4), and their ArmPoints; q_arms (2, 7), q_hands (2, 4)."""
+    pts = both_arm_points(robot, q_arms)
+    sph = jax.vmap(lambda p, qh, r: spheres_from_points(robot.hand, p, qh, r))(pts, q_hands, radii)
+    return sph, pts
 
 
 def side_radii(radii: SphereRadii, side: int) -> SphereRadii:
@@ -238,5 +276,6 @@ def object_in_hand(p_target, R_target, p_obj, R_obj, d_ho):
 def carried_object_spheres(T_world_hand, p_hand_obj, R_hand_obj, offsets, radius):
     """World spheres (n_s, 4) of a carried object given its pose in the hand frame."""
     R, p = T_world_hand[:3, :3], T_world_hand[:3, 3]
-    centres = p + (p_hand_obj + offsets @ R_hand_obj.T) @ R.T
+    local = p_hand_obj + mv(R_hand_obj, offsets)
+    centres = p + mv(R, local)
     return jnp.concatenate([centres, jnp.full((centres.shape[0], 1), radius)], axis=1)

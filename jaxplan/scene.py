@@ -63,9 +63,28 @@ class HandTask:
     offsets: dict  # name in STAGE_OFFSETS -> Offset
 
 
+FINAL_STAGES = ("pre_grasp", "grasp", "post_grasp", "pre_place", "place", "post_place")
+MOVEMENT_KINDS = ("reach-to-grasp", "transport-insert", "go-home")
+MOVEMENT_PARAMS = ("N_t", "beta", "delta", "zeta_tar", "zeta_obs", "gamma", "lambda", "T", "t_b")
+
+
+@dataclasses.dataclass(frozen=True)
+class MovementSpec:
+    """One movement of a task: its kind, its P#a stages (in solving order) and its parameters.
+
+    params: N_t (steps), beta (mm²), delta, zeta_tar, zeta_obs, gamma (mm), lambda, T (s), t_b.
+    radii: per arm (arm radii (4,), finger radius) in mm.
+    """
+
+    name: str
+    finals: tuple
+    params: dict
+    radii: tuple
+
+
 @dataclasses.dataclass(frozen=True)
 class Scene:
-    """Objects, named targets and the two hands' tasks (index 0 = right, 1 = left)."""
+    """Objects, named targets, the two hands' tasks (index 0 = right, 1 = left) and the movements."""
 
     name: str
     description: str
@@ -73,6 +92,8 @@ class Scene:
     targets: dict
     hands: tuple
     path: Path
+    movements: tuple = ()
+    arm_arm: bool = True
 
     def object(self, name: str) -> Box:
         for box in self.objects:
@@ -143,7 +164,30 @@ def load_scene(name_or_path) -> Scene:
             f"{path}: field 'hands.left.object' = {hands[1].object!r}: expected an object other "
             "than the right hand's (two-handed carrying is not modelled)"
         )
+    movements = []
+    if root.has("movements"):
+        for f in root.subs("movements"):
+            kind = f.string("name", choices=MOVEMENT_KINDS)
+            finals = f.raw("finals")
+            if not isinstance(finals, list) or not finals or any(x not in FINAL_STAGES for x in finals):
+                f.fail("finals", finals, f"a non-empty list of stages from {list(FINAL_STAGES)}")
+            params = {"N_t": f.integer("N_t", 2, 200)}
+            for k in MOVEMENT_PARAMS[1:]:
+                params[k] = f.number(k, nonnegative=True)
+            if not 0.0 < params["t_b"] < 1.0:
+                f.fail("t_b", params["t_b"], "a number in (0, 1)")
+            if params["T"] <= 0:
+                f.fail("T", params["T"], "a duration > 0 s")
+            r = f.sub("radii")
+            radii = tuple((r.array(side, (4,), nonnegative=True), r.number(f"fingers_{side}", nonnegative=True))
+                          for side in ("right", "left"))
+            movements.append(MovementSpec(kind, tuple(finals), params, radii))
+    arm_arm = root.raw("arm_arm") if root.has("arm_arm") else True
+    if not isinstance(arm_arm, bool):
+        root.fail("arm_arm", arm_arm, "true or false")
     return Scene(
+        movements=tuple(movements),
+        arm_arm=arm_arm,
         name=root.string("name"),
         description=root.string("description") if root.has("description") else "",
         objects=tuple(objects),
@@ -153,4 +197,4 @@ def load_scene(name_or_path) -> Scene:
     )
 
 
-__all__ = ["Scene", "Box", "Pose", "HandTask", "Offset", "load_scene"]
+__all__ = ["Scene", "Box", "Pose", "HandTask", "Offset", "MovementSpec", "load_scene"]

@@ -1,0 +1,155 @@
+"""IPOPT through cyipopt for any `nlp.NLP`: sparse Jacobian, exact sparse Hessian, cached values.
+
+Knows nothing about robots. Option presets: `default` (exact Hessian, tol 1e-8, MUMPS) and `hump`
+(the original planner's options, reference §8.1).
+"""
+
+import dataclasses
+import time
+
+import cyipopt
+import numpy as onp
+
+INF = 1e19  # IPOPT's infinity (nlp_upper_bound_inf)
+
+PRESETS = {
+    "default": {"tol": 1e-8, "hessian_approximation": "exact", "linear_solver": "mumps",
+                "max_iter": 3000},
+    "hump": {"tol": 1e-2, "acceptable_tol": 1e-1, "hessian_approximation": "limited-memory",
+             "mu_init": 0.1, "mu_strategy": "monotone", "linear_solver": "mumps", "max_iter": 3000},
+}
+
+STATUS_OK = (0, 1)  # Solve_Succeeded, Solved_To_Acceptable_Level
+
+
+@dataclasses.dataclass
+class IpoptResult:
+    """Outcome of one IPOPT solve. Times in seconds."""
+
+    x: onp.ndarray
+    objective: float
+    g: onp.ndarray
+    status: int
+    message: str
+    iterations: int
+    solve_time: float
+    """Wall time of `solve` alone (JAX compile time excluded, reported apart)."""
+    eval_time: float
+    """Part of solve_time spent in the JAX callbacks (the rest is IPOPT itself)."""
+    compile_time: float
+    max_violation: float
+    """max(0, -g_i, x_lb - x, x - x_ub): the largest violation of any row or bound."""
+    mult_g: onp.ndarray
+    options: dict
+
+    @property
+    def success(self) -> bool:
+        return self.status in STATUS_OK
+
+
+class _Callbacks:
+    """cyipopt's problem object. (f, g) and (∇f, J) are each computed once per x and shared by the
+    callbacks that ask for them; the line search only pays for (f, g)."""
+
+    def __init__(self, nlp, data):
+        self.nlp, self.data = nlp, data
+        self._xv = self._xd = None
+        self.iterations = 0
+        self.eval_time = 0.0
+
+    def _values(self, x):
+        if self._xv is None or not onp.array_equal(x, self._xv):
+            t0 = time.perf_counter()
+            f, g = self.nlp.values(x, self.data)
+            self._v = (float(f), onp.asarray(g))
+            self.eval_time += time.perf_counter() - t0
+            self._xv = onp.array(x, copy=True)
+            if not (onp.isfinite(self._v[0]) and onp.all(onp.isfinite(self._v[1]))):
+                raise cyipopt.CyIpoptEvaluationError()
+        return self._v
+
+    def _derivs(self, x):
+        if self._xd is None or not onp.array_equal(x, self._xd):
+            t0 = time.perf_counter()
+            _, grad, _, jv = self.nlp.first(x, self.data)
+            self._d = (onp.asarray(grad), onp.asarray(jv))
+            self.eval_time += time.perf_counter() - t0
+            self._xd = onp.array(x, copy=True)
+        return self._d
+
+    def objective(self, x):
+        return self._values(x)[0]
+
+    def gradient(self, x):
+        return self._derivs(x)[0]
+
+    def constraints(self, x):
+        return self._values(x)[1]
+
+    def jacobian(self, x):
+        return self._derivs(x)[1]
+
+    def jacobianstructure(self):
+        s = self.nlp.structure
+        return s.jac_rows, s.jac_cols
+
+    def hessianstructure(self):
+        s = self.nlp.structure
+        return s.hess_rows, s.hess_cols
+
+    def hessian(self, x, lagrange, obj_factor):
+        t0 = time.perf_counter()
+        h = onp.asarray(self.nlp.hessian(x, lagrange, obj_factor, self.data))
+        self.eval_time += time.perf_counter() - t0
+        return h
+
+    def intermediate(self, alg_mod, iter_count, *args):
+        self.iterations = iter_count
+        return True
+
+
+def warm_up(nlp, data, x0) -> float:
+    """Compile the evaluators for this structure (no-op when already compiled); seconds spent."""
+    t0 = time.perf_counter()
+    _, g = nlp.values(x0, data)
+    _, _, _, jv = nlp.first(x0, data)
+    h = nlp.hessian(x0, onp.zeros(nlp.structure.m), 1.0, data)
+    g.block_until_ready(), jv.block_until_ready(), h.block_until_ready()
+    return time.perf_counter() - t0
+
+
+def solve(nlp, data, x0, x_lb, x_ub, preset: str = "default", options=None,
+          g_scaling=None) -> IpoptResult:
+    """Solve min f s.t. g(x) >= 0, x_lb <= x <= x_ub from x0 with IPOPT.
+
+    g_scaling: optional (m,) row scaling factors (IPOPT's user scaling; the problem is unchanged).
+    """
+    if preset not in PRESETS:
+        raise ValueError(f"preset: expected one of {sorted(PRESETS)}, got {preset!r}")
+    opts = {**PRESETS[preset], "print_level": 0, "sb": "yes", **(options or {})}
+    x0 = onp.clip(onp.asarray(x0, dtype=onp.float64), x_lb, x_ub)
+    compile_time = warm_up(nlp, data, x0)
+    cb = _Callbacks(nlp, data)
+    m = nlp.structure.m
+    prob = cyipopt.Problem(
+        n=nlp.n, m=m, problem_obj=cb, lb=onp.asarray(x_lb, float), ub=onp.asarray(x_ub, float),
+        cl=onp.zeros(m), cu=onp.full(m, INF),
+    )
+    if g_scaling is not None:
+        prob.set_problem_scaling(obj_scaling=1.0, g_scaling=onp.asarray(g_scaling, dtype=float))
+        opts.setdefault("nlp_scaling_method", "user-scaling")
+    for k, v in opts.items():
+        prob.add_option(k, v)
+    t0 = time.perf_counter()
+    x, info = prob.solve(x0)
+    solve_time = time.perf_counter() - t0
+    f, g = nlp.values(x, data)
+    g = onp.asarray(g)
+    viol = max(0.0, float(-g.min()) if g.size else 0.0, float(onp.max(x_lb - x)), float(onp.max(x - x_ub)))
+    msg = info["status_msg"]
+    return IpoptResult(
+        x=onp.asarray(x), objective=float(f), g=g, status=int(info["status"]),
+        message=msg.decode() if isinstance(msg, bytes) else str(msg),
+        iterations=cb.iterations, solve_time=solve_time, eval_time=cb.eval_time, compile_time=compile_time,
+        max_violation=viol, mult_g=onp.asarray(info["mult_g"]), options=opts,
+    )

@@ -1,0 +1,347 @@
+"""The paper's problems as NLPs: final posture P#a and bounce posture P#b (eq. 2).
+
+Every constraint row is written as g >= 0. Families (reported per family):
+  hand_position     β − ‖Hand + dHO·z_H − p_goal‖²                             [mm²]  (P#a)
+  hand_orientation  δ − ‖x_H − x_t‖² − ‖z_H − z_t‖²                             [1]    (P#a)
+  obstacles         spheres vs the arm's obstacle ellipsoids, margin ζ_obs / ε_obs(t_i)  [1]
+  other_target      spheres vs the other hand's target object, ζ_tar / ε_tar(t_i)      [1]
+  own_target        spheres 4..15 vs the own target object, ε_own(t_i) schedule        [1] (P#b)
+  body              elbow, wrist, hand points vs the torso cylinder                   [1]
+  arm_arm           ‖p_L − p_R‖² − (r_L + r_R + γ or ψ(t_i))²                          [mm²]
+Clearance rows "[1]" are Σ_k (local_k / semi_k)² − 1 (reference §2.2, §2.4).
+Joint limits are bounds on x: in P#a the limits themselves; in P#b the limits of θ_b (eq. 7) and of
+θ(t_i) at every sample (eq. 3), which are linear in a single variable each and fold exactly into
+bounds (reported as the family `joint_limits`, slack in rad).
+Both arms are evaluated together (batched), so the compiled functions stay small; the Jacobian and
+Hessian structure of the rows is found by the NLP (each arm's rows depend on its own joints only).
+Units: mm, rad, s. Variables: P#a x = (R arm 1..7, L arm 1..7); P#b x = per arm (arm 1..7, F1=F2, F3)
+with free hands (18), or the arm joints only when the hands hold objects (14).
+"""
+
+import jax
+import jax.numpy as jnp
+import numpy as onp
+
+from . import kinematics as K
+from ._pytree import pytree_dataclass, static
+from .geometry import Ellipsoid, sphere_ellipsoid_clearance, sphere_sphere_clearance, torso_clearance
+from .nlp import NLP, Group
+from .robot import Robot, SphereRadii, arm_slice
+from .trajectory import Boundary, _basis, bounce_profile, evaluate
+
+ARM_ARM_FIRST, ARM_ARM_LAST = 3, 9  # spheres 4..9 (wrist, two hand points, three knuckles)
+OWN_TARGET_SPHERES = (3, 15)  # spheres 4..15
+
+
+@pytree_dataclass
+class ArmsData:
+    """Collision data of both arms (leading axis 2 = right, left where stated)."""
+
+    radii: SphereRadii
+    """(2, 4) and (2, 4, 3) mm."""
+    obstacles: Ellipsoid
+    """(K,) every obstacle of either arm; `obstacle_rows` says which arm keeps which."""
+    other_target: Ellipsoid
+    """(2,) the object the other hand goes for (ignored unless `other_target_on`)."""
+    own_target: Ellipsoid
+    """(2,) each hand's own object (P#b own-target avoidance; ignored unless `own_target_on`)."""
+    carried_p: jnp.ndarray
+    """(2, 3) mm: carried object position in the hand frame."""
+    carried_R: jnp.ndarray
+    """(2, 3, 3): carried object axes in the hand frame."""
+    carried_offsets: jnp.ndarray
+    """(2, n_s, 3) mm: carried sphere centres in the object frame; n_s = 0 if nothing is held."""
+    carried_radius: jnp.ndarray
+    """(2,) mm."""
+    obstacle_rows: tuple = static(default=((), ()))
+    """Indices into `obstacles` kept by the right and by the left arm (reach filter)."""
+    other_target_on: bool = static(default=False)
+    own_target_on: bool = static(default=False)
+
+    @property
+    def num_spheres(self) -> int:
+        return 15 + self.carried_offsets.shape[1]
+
+
+def split_posture(q):
+    """(q_arms (2, 7), q_hands (2, 4)) from a posture (22,)."""
+    return jnp.stack([q[0:7], q[11:18]]), jnp.stack([q[7:11], q[18:22]])
+
+
+def posture_geometry(robot: Robot, q, ad: ArmsData):
+    """Spheres (2, 15 + n_s, 4), body points (2, 3, 3) with radii (2, 3), and ArmPoints at q (22,)."""
+    q_arms, q_hands = split_posture(q)
+    sph, pts = K.both_arm_spheres(robot, q_arms, q_hands, ad.radii)
+    T_H = jax.vmap(K.homogeneous)(pts.R_hand, pts.hand)
+    carried = jax.vmap(K.carried_object_spheres)(T_H, ad.carried_p, ad.carried_R, ad.carried_offsets,
+                                                 ad.carried_radius)
+    S = jnp.concatenate([sph, carried], axis=1)
+    body_p = jnp.stack([pts.elbow, pts.wrist, pts.hand], axis=1)
+    body_r = ad.radii.arm[:, 1:4]
+    return S, body_p, body_r, pts
+
+
+def _vs_ellipsoids(S, ell: Ellipsoid, eps):
+    """(K, n) clearances of spheres S (n, 4) vs ellipsoids (K,)."""
+    return jax.vmap(lambda e: jax.vmap(lambda s: sphere_ellipsoid_clearance(s, e, eps))(S))(ell)
+
+
+def _vs_ellipsoid(S, ell: Ellipsoid, eps):
+    """(n,) clearances of spheres S (n, 4) vs one ellipsoid."""
+    return jax.vmap(lambda s: sphere_ellipsoid_clearance(s, ell, eps))(S)
+
+
+def arm_arm_rows(S, gamma):
+    """‖p_L − p_R‖² − (r_L + r_R + γ)² for spheres 4..9 of both arms (4..15 + carried when the
+    hands hold objects, reference §2.5); S (2, n, 4) -> (n_sel, n_sel) mm²."""
+    hi = S.shape[1] if S.shape[1] > 15 else ARM_ARM_LAST
+    a, b = S[1, ARM_ARM_FIRST:hi], S[0, ARM_ARM_FIRST:hi]
+    return jax.vmap(lambda s: jax.vmap(lambda t: sphere_sphere_clearance(s, t, gamma))(b))(a)
+
+
+def clearance_families(robot: Robot, S, body_p, body_r, ad: ArmsData, eps_obs, eps_tar):
+    """obstacles, other_target and body rows at one posture (flattened, right arm first)."""
+    obs = []
+    for side in (0, 1):
+        idx = onp.asarray(ad.obstacle_rows[side], dtype=int)
+        ell = jax.tree_util.tree_map(lambda a: a[idx], ad.obstacles)
+        obs.append(_vs_ellipsoids(S[side], ell, eps_obs).ravel())
+    if ad.other_target_on:
+        tar = jax.vmap(lambda s, e: _vs_ellipsoid(s, e, eps_tar))(S, ad.other_target).ravel()
+    else:
+        tar = jnp.zeros(0)
+    torso = lambda p, r: torso_clearance(p, r, robot.torso_center, robot.torso_size)  # noqa: E731
+    body = jax.vmap(jax.vmap(torso))(body_p, body_r).ravel()
+    return jnp.concatenate(obs), tar, body
+
+
+# =========================================================================== P#a
+
+
+@pytree_dataclass
+class FinalData:
+    """Traced data of a final-posture problem P#a; static fields and shapes fix the structure."""
+
+    robot: Robot
+    q_ref: jnp.ndarray
+    """Reference posture (22,) rad: objective Σλ(θ_ref − θ_f)² over the 14 arm joints."""
+    q_hand: jnp.ndarray
+    """Fixed hand joints at the final posture, (2, 4) rad."""
+    lam: jnp.ndarray
+    """(14,) joint expense factors λ."""
+    arms: ArmsData
+    goal_pos: jnp.ndarray
+    """(2, 3) mm: the point that Hand + dHO·z_H must reach (target + stage offset)."""
+    goal_x: jnp.ndarray
+    """(2, 3) target x axes."""
+    goal_z: jnp.ndarray
+    """(2, 3) target z (approach) axes."""
+    d_ho: jnp.ndarray
+    """(2,) hand-to-target distance, mm."""
+    beta: jnp.ndarray
+    """(2,) position tolerance, mm²."""
+    delta: jnp.ndarray
+    """(2,) orientation tolerance."""
+    zeta_obs: jnp.ndarray
+    zeta_tar: jnp.ndarray
+    gamma: jnp.ndarray
+    arm_arm: bool = static(default=True)
+
+
+FINAL_FAMILIES = ("hand_position", "hand_orientation", "obstacles", "other_target", "body", "arm_arm")
+
+
+def final_posture(x, d: FinalData):
+    """Full posture (22,) from the P#a variables (14,) and the fixed hands."""
+    return jnp.concatenate([x[:7], d.q_hand[0], x[7:], d.q_hand[1]])
+
+
+def _final_fn(x, d: FinalData):
+    q = final_posture(x, d)
+    S, bp, br, pts = posture_geometry(d.robot, q, d.arms)
+    e = pts.hand + d.d_ho[:, None] * pts.R_hand[:, :, 2] - d.goal_pos
+    pos = d.beta - jnp.sum(e * e, axis=1)
+    ex, ez = pts.R_hand[:, :, 0] - d.goal_x, pts.R_hand[:, :, 2] - d.goal_z
+    ori = d.delta - jnp.sum(ex * ex, axis=1) - jnp.sum(ez * ez, axis=1)
+    obs, tar, body = clearance_families(d.robot, S, bp, br, d.arms, d.zeta_obs, d.zeta_tar)
+    aa = arm_arm_rows(S, d.gamma).ravel() if d.arm_arm else jnp.zeros(0)
+    ref = jnp.concatenate([d.q_ref[arm_slice(0)], d.q_ref[arm_slice(1)]])
+    f = jnp.sum(d.lam * (ref - x) ** 2)
+    return f, (pos, ori, obs, tar, body, aa)
+
+
+def final_nlp(d: FinalData, lo, hi) -> NLP:
+    """The (cached) NLP of P#a for the structure of `d`."""
+    return cached_nlp(("final",), [Group(tuple(range(14)), _final_fn, FINAL_FAMILIES)], 14, d, lo, hi)
+
+
+def final_bounds(robot: Robot, spacer: float = 0.0):
+    """Bounds of the 14 P#a variables: the arm joint limits shrunk by `spacer` rad."""
+    lo = onp.concatenate([onp.asarray(robot.q_min)[arm_slice(s)] for s in (0, 1)]) + spacer
+    hi = onp.concatenate([onp.asarray(robot.q_max)[arm_slice(s)] for s in (0, 1)]) - spacer
+    return lo, hi
+
+
+# =========================================================================== P#b
+
+
+@pytree_dataclass
+class BounceData:
+    """Traced data of a bounce-posture problem P#b."""
+
+    robot: Robot
+    boundary: Boundary
+    """Boundary of the 22 joints (its theta_b is unused: θ_b is built from x)."""
+    taus: jnp.ndarray
+    """Sample times τ_i of the rows, (N,) (the interior samples i = 1..N_t − 1, plus refinements)."""
+    lam: jnp.ndarray
+    """(n,) λ of the variables."""
+    arms: ArmsData
+    eps_obs: jnp.ndarray
+    """(N,) mm."""
+    eps_tar: jnp.ndarray
+    """(N,) mm."""
+    psi: jnp.ndarray
+    """(N,) mm."""
+    eps_own: jnp.ndarray
+    """(N_own,) margins of the own-target rows, at the samples `own_idx`."""
+    own_idx: tuple = static(default=())
+    """Indices into `taus` of the samples that carry own-target rows."""
+    free_hands: bool = static(default=True)
+    arm_arm: bool = static(default=True)
+    bounce: str = static(default="paper")
+
+
+BOUNCE_FAMILIES = ("obstacles", "other_target", "own_target", "body", "arm_arm")
+
+
+def bounce_num_vars(free_hands: bool) -> int:
+    return 18 if free_hands else 14
+
+
+def theta_b_from_x(x, theta_0, free_hands: bool):
+    """Full θ_b (22,) from the P#b variables; the spread (and held hands) stay at θ_0."""
+    x, theta_0 = jnp.asarray(x), jnp.asarray(theta_0)
+    if not free_hands:
+        return jnp.concatenate([x[:7], theta_0[7:11], x[7:14], theta_0[18:22]])
+    parts = []
+    for s in (0, 1):
+        z = x[9 * s:9 * s + 9]
+        parts += [z[:7], theta_0[11 * s + 7:11 * s + 8], z[7:8], z[7:8], z[8:9]]
+    return jnp.concatenate(parts)
+
+
+def x_from_theta(theta, free_hands: bool):
+    """P#b variables from a posture (22,): arm joints [and (F1, F3)] of each arm."""
+    theta = onp.asarray(theta)
+    if not free_hands:
+        return onp.concatenate([theta[0:7], theta[11:18]])
+    return onp.concatenate([theta[0:7], theta[[8, 10]], theta[11:18], theta[[19, 21]]])
+
+
+def _samples_min_jerk(d: BounceData):
+    """Min-jerk + boundary part m_i (N, 22) and bounce weights b_i (N,) at the sample times."""
+    bd = d.boundary
+    T = bd.T
+    coef = jnp.stack([bd.theta_f - bd.theta_0, bd.omega_0 * T, bd.omega_f * T, bd.alpha_0 * T**2,
+                      bd.alpha_f * T**2])
+    P = jax.vmap(lambda t: _basis(t)[0])(d.taus)
+    b = jax.vmap(lambda t: bounce_profile(t, bd.t_b, d.bounce)[0])(d.taus)
+    return bd.theta_0 + P @ coef, b
+
+
+def _bounce_fn(x, d: BounceData):
+    th0 = d.boundary.theta_0
+    th_b = theta_b_from_x(x, th0, d.free_hands)
+    m, b = _samples_min_jerk(d)
+    Q = m + b[:, None] * (th_b - th0)
+
+    def at(q, eo, et, psi):
+        S, bp, br, _ = posture_geometry(d.robot, q, d.arms)
+        obs, tar, body = clearance_families(d.robot, S, bp, br, d.arms, eo, et)
+        aa = arm_arm_rows(S, psi).ravel() if d.arm_arm else jnp.zeros(0)
+        return (obs, tar, body, aa), S
+
+    (obs, tar, body, aa), S = jax.vmap(at)(Q, d.eps_obs, d.eps_tar, d.psi)
+    if d.arms.own_target_on and d.own_idx:
+        idx = onp.asarray(d.own_idx, dtype=int)
+        lo, hi = OWN_TARGET_SPHERES
+        own = jax.vmap(lambda Ss, e: jax.vmap(lambda s, ell: _vs_ellipsoid(s[lo:hi], ell, e))(
+            Ss, d.arms.own_target))(S[idx], d.eps_own)
+    else:
+        own = jnp.zeros(0)
+    x0 = x_from_theta_jnp(th0, d.free_hands)
+    f = jnp.sum(d.lam * (x0 - x) ** 2)
+    return f, (obs, tar, own, body, aa)
+
+
+def x_from_theta_jnp(theta, free_hands: bool):
+    if not free_hands:
+        return jnp.concatenate([theta[0:7], theta[11:18]])
+    return jnp.concatenate([theta[0:7], theta[8:9], theta[10:11], theta[11:18], theta[19:20], theta[21:22]])
+
+
+def bounce_nlp(d: BounceData, lo, hi) -> NLP:
+    """The (cached) NLP of P#b for the structure of `d`."""
+    n = bounce_num_vars(d.free_hands)
+    return cached_nlp(("bounce",), [Group(tuple(range(n)), _bounce_fn, BOUNCE_FAMILIES)], n, d, lo, hi)
+
+
+def bounce_bounds(d: BounceData, robot: Robot):
+    """Bounds of the P#b variables: θ_m ≤ θ_b ≤ θ_M (eq. 7) intersected with the joint limits of
+    θ(t_i) at every sample (eq. 3), linear in one variable each: θ_m ≤ m_i + b_i(θ_b − θ_0) ≤ θ_M
+    with b_i > 0. Host side; returns (lo, hi) of the n variables."""
+    m, b = (onp.asarray(a) for a in _samples_min_jerk(d))
+    th0 = onp.asarray(d.boundary.theta_0)
+    q_min, q_max = onp.asarray(robot.q_min), onp.asarray(robot.q_max)
+    lo = onp.maximum(onp.max(th0 + (q_min - m) / b[:, None], axis=0), q_min)
+    hi = onp.minimum(onp.min(th0 + (q_max - m) / b[:, None], axis=0), q_max)
+    if not d.free_hands:
+        sel = onp.r_[0:7, 11:18]
+        return lo[sel], hi[sel]
+    out_lo, out_hi = [], []
+    for s in (0, 1):
+        o = 11 * s
+        out_lo += [lo[o:o + 7], [max(lo[o + 8], lo[o + 9])], [lo[o + 10]]]
+        out_hi += [hi[o:o + 7], [min(hi[o + 8], hi[o + 9])], [hi[o + 10]]]
+    return onp.concatenate(out_lo), onp.concatenate(out_hi)
+
+
+def bounce_boundary(d: BounceData, x) -> Boundary:
+    """The movement's Boundary with θ_b from the P#b solution x."""
+    bd = d.boundary
+    th_b = theta_b_from_x(x, bd.theta_0, d.free_hands)
+    return Boundary(bd.theta_0, bd.theta_f, th_b, bd.omega_0, bd.omega_f, bd.alpha_0, bd.alpha_f, bd.T, bd.t_b)
+
+
+def joint_limit_slack(robot: Robot, Q):
+    """min(θ − θ_m, θ_M − θ) per posture and joint (rad); Q (..., 22)."""
+    Q = onp.asarray(Q)
+    return onp.minimum(Q - onp.asarray(robot.q_min), onp.asarray(robot.q_max) - Q)
+
+
+def bounce_samples(d: BounceData, x):
+    """Postures (N, 22) of the trajectory at the P#b sample times."""
+    bd = bounce_boundary(d, x)
+    return onp.asarray(evaluate(bd, onp.asarray(d.taus) * float(bd.T), d.bounce)[0])
+
+
+# =========================================================================== NLP cache
+
+_NLP_CACHE: dict = {}
+
+
+def _structure_key(kind, n, d):
+    leaves, treedef = jax.tree_util.tree_flatten(d)
+    return (kind, n, treedef, tuple((onp.shape(x), onp.result_type(x).str) for x in leaves))
+
+
+def cached_nlp(kind, groups, n, d, lo, hi, probes=3, seed=0) -> NLP:
+    """One NLP (and one compilation) per structure: same static fields and leaf shapes reuse it."""
+    key = _structure_key(kind, n, d)
+    if key not in _NLP_CACHE:
+        rng = onp.random.default_rng(seed)
+        lo, hi = onp.asarray(lo), onp.asarray(hi)
+        pts = [lo + (hi - lo) * rng.random(n) for _ in range(probes)]
+        _NLP_CACHE[key] = NLP(n, groups, d, pts)
+    return _NLP_CACHE[key]

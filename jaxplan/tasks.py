@@ -1,0 +1,591 @@
+"""Whole tasks: sequences of movements, each a chain of P#a problems and one P#b, solved with IPOPT.
+
+A movement (scene `[[movements]]`) lists its final-posture stages in solving order, e.g.
+reach-to-grasp = (pre_grasp, grasp): P#a(k+1) takes P#a(k)'s solution as reference and initial
+guess. Its trajectory is made of stages, all eq. (1) with static ends:
+  retreat  (min-jerk, no bounce) from the movement's start to a leading post_* posture, if any;
+  plan     (min-jerk + bounce from P#b) to the pre_* posture (or home, for go-home);
+  approach (min-jerk, no bounce) from the pre_* posture to the final grasp/place posture.
+Fingers open (by the hand's `aperture_opening`) before grasping, close on the object in the approach,
+and open again in the retreat after placing. Units: mm, rad, s.
+"""
+
+import dataclasses
+import math
+import time
+
+import jax
+import jax.numpy as jnp
+import numpy as onp
+
+from . import ipopt
+from . import kinematics as K
+from . import problems as P
+from .geometry import box_ellipsoid
+from .robot import Robot, SphereRadii, load_robot
+from .scene import Box, Scene, load_scene
+from .trajectory import Boundary, evaluate, static_boundary
+
+# Row scaling handed to IPOPT (the problem is unchanged): mm² rows in units of about (100 mm)².
+FAMILY_SCALING = {"hand_position": 1e-4, "arm_arm": 1e-5}
+HAND_SPHERES = 4  # spheres 5..15 (hand points and fingers) may touch the object they grasp
+PRESET_SPACER = {"default": 0.0, "hump": math.radians(1.0)}
+OWN_TARGET_SCHEDULE = (0.8, 0.95, 0.10)  # ε_own: ζ until 80 % of samples, ζ/100 until 95 %; last 10 % free
+PAPER = {  # the paper's Tables 2-3: problem -> (N, N_t, M, Obj, CPU s)
+    "task1": {"P1a1": (14, None, 226, 17.997, 0.87), "P1a2": (14, None, 226, 0.61, 0.43),
+              "P1b": (18, 15, 2406, 0.085, 1.01), "P2a1": (14, None, 226, 4.106, 0.63),
+              "P2a2": (14, None, 226, 3.362, 0.41), "P2b": (14, 20, 1984, 0.021, 1.14),
+              "P3a1": (14, None, 272, 0.077, 0.62), "P3b": (18, 10, 1531, 0.034, 1.53)},
+    "task2": {"P1a1": (14, None, 151, 15.886, 0.33), "P1a2": (14, None, 151, 0.102, 0.40),
+              "P1b": (18, 20, 1597, 0.137, 2.17), "P2a1": (14, None, 151, 0.102, 0.56),
+              "P2a2": (14, None, 151, 1.40, 0.31), "P2a3": (14, None, 116, 0.124, 0.22),
+              "P2b": (14, 10, 1792, 0.033, 2.34), "P3a1": (14, None, 116, 0.421, 0.56),
+              "P3b": (18, 10, 566, 0.196, 0.67)},
+}
+
+
+class UnreachableTarget(ValueError):
+    """A hand goal lies beyond the arm's reach (checked before solving)."""
+
+
+@dataclasses.dataclass
+class ProblemResult:
+    """One solved P#a or P#b. Times in s; slacks per family (units of the family, see problems)."""
+
+    name: str
+    kind: str
+    N: int
+    N_t: int | None
+    added_samples: int
+    M: int
+    objective: float
+    status: int
+    message: str
+    iterations: int
+    solve_time: float
+    compile_time: float
+    max_violation: float
+    min_slack: dict
+    eval_time: float
+    x: onp.ndarray
+    hand_errors: dict | None = None
+
+    @property
+    def success(self) -> bool:
+        return self.status in ipopt.STATUS_OK
+
+    def to_dict(self) -> dict:
+        out = {k: v for k, v in dataclasses.asdict(self).items() if k != "x"}
+        out["x"] = onp.asarray(self.x).tolist()
+        return out
+
+
+@dataclasses.dataclass
+class Stage:
+    """A piece of the trajectory: eq. (1) over [t0, t0 + T] with its collision context."""
+
+    movement: int
+    name: str
+    t0: float
+    boundary: Boundary
+    bounce: str
+    check: "CheckContext"
+    N_t: int
+
+
+@dataclasses.dataclass
+class CheckContext:
+    """What the verification checks along a stage (the model's families and the true boxes)."""
+
+    arms: P.ArmsData
+    eps_obs: float
+    eps_tar: float
+    gamma: float
+    arm_arm: bool
+    own_schedule: str | None  # "approach", "retreat" or None
+    zeta_own: float
+    boxes: tuple  # Box objects in the world during the stage
+    exempt: tuple  # ((side, box name, first sphere index), ...): spheres from that index on are not
+    # checked against that true box (intended contact: fingers on the grasped object, a carried
+    # column going into its hole)
+    carried_names: tuple  # names of carried objects (not in `boxes`)
+
+
+@dataclasses.dataclass
+class Plan:
+    """A planned task: problems in solving order, trajectory stages, parameters, verification."""
+
+    task: str
+    problems: list
+    stages: list
+    params: dict
+    verification: dict | None = None
+    refinements: dict = dataclasses.field(default_factory=dict)
+
+    @property
+    def duration(self) -> float:
+        last = self.stages[-1]
+        return last.t0 + float(last.boundary.T)
+
+    def sample(self, dt: float = 0.01):
+        """t (K,), θ, θ̇, θ̈ (K, 22) of the whole task on a grid of step ≤ dt s (stage ends included)."""
+        ts, pos, vel, acc = [], [], [], []
+        for i, st in enumerate(self.stages):
+            T = float(st.boundary.T)
+            n = max(2, int(math.ceil(T / dt)) + 1)
+            t = onp.linspace(0.0, T, n)
+            if i > 0:
+                t = t[1:]
+            p, v, a = (onp.asarray(z) for z in evaluate(st.boundary, t, st.bounce))
+            ts.append(st.t0 + t), pos.append(p), vel.append(v), acc.append(a)
+        return onp.concatenate(ts), onp.concatenate(pos), onp.concatenate(vel), onp.concatenate(acc)
+
+    def result(self, name: str) -> ProblemResult:
+        for r in self.problems:
+            if r.name == name:
+                return r
+        raise KeyError(name)
+
+    @property
+    def all_solved(self) -> bool:
+        return all(r.success for r in self.problems)
+
+
+# --------------------------------------------------------------------------- parameters
+
+
+def movement_params(scene: Scene, overrides: dict | None = None) -> list:
+    """Per-movement parameter dicts from the scene, with overrides applied.
+
+    overrides: {"zeta_obs": 5.0} applies to every movement; {"m2.N_t": 15} to movement 2 only.
+    Names: N_t, beta, delta, zeta_tar, zeta_obs, gamma, lambda, T, t_b, T_approach.
+    """
+    out = []
+    for i, mv in enumerate(scene.movements):
+        p = dict(mv.params)
+        p["T_approach"] = 0.5
+        out.append(p)
+    for key, value in (overrides or {}).items():
+        target = range(len(out))
+        name = key
+        if "." in key:
+            head, name = key.split(".", 1)
+            if not (head.startswith("m") and head[1:].isdigit() and 1 <= int(head[1:]) <= len(out)):
+                raise ValueError(f"parameter {key!r}: expected a movement prefix m1..m{len(out)}")
+            target = [int(head[1:]) - 1]
+        if name not in out[0]:
+            raise ValueError(f"parameter {key!r}: unknown; expected one of {sorted(out[0])}")
+        for i in target:
+            out[i][name] = value
+    for i, p in enumerate(out):
+        validate_params(p, f"movement {i + 1}")
+    return out
+
+
+def validate_params(p: dict, where: str):
+    """Reject invalid parameter values with a message naming the field, the value and the rule."""
+    def bad(name, rule):
+        raise ValueError(f"{where}: parameter {name} = {p[name]!r}: expected {rule}")
+
+    for name in ("beta", "delta", "zeta_tar", "zeta_obs", "gamma", "lambda", "T", "t_b", "T_approach"):
+        v = p[name]
+        if not isinstance(v, (int, float)) or isinstance(v, bool) or not math.isfinite(v):
+            bad(name, "a finite number")
+    for name in ("zeta_tar", "zeta_obs", "gamma", "lambda"):
+        if p[name] < 0:
+            bad(name, "a number >= 0")
+    for name in ("beta", "delta", "T", "T_approach"):
+        if p[name] <= 0:
+            bad(name, "a number > 0")
+    if not 0.0 < p["t_b"] < 1.0:
+        bad("t_b", "a number in the open interval (0, 1)")
+    if not isinstance(p["N_t"], int) or isinstance(p["N_t"], bool) or p["N_t"] < 2:
+        bad("N_t", "an integer >= 2")
+
+
+# --------------------------------------------------------------------------- scene helpers
+
+
+def _ellipsoids(boxes, kind):
+    if not boxes:
+        return box_ellipsoid(onp.zeros((0, 3)), onp.zeros((0, 3, 3)), onp.ones((0, 3)), kind)
+    return box_ellipsoid(onp.stack([b.position for b in boxes]), onp.stack([b.rotation for b in boxes]),
+                         onp.stack([b.size for b in boxes]), kind)
+
+
+def arm_reach(robot: Robot) -> float:
+    """Upper arm + forearm + wrist-to-palm length (mm): 1044 for ARoS."""
+    return float(onp.sum(onp.asarray(robot.dh)[0, :, 2]) - onp.asarray(robot.dh)[0, 0, 2])
+
+
+def obstacle_filter(robot: Robot, boxes, shoulder, margin=5.0):
+    """Indices of the boxes an arm can reach: its shoulder lies inside the box's reach ellipsoid
+    Σ_k (R_kᵀ(s − c) / (reach + size_k/2 + margin))² < 1 (reference §2.2, with Rᵀ and half sizes)."""
+    reach = arm_reach(robot)
+    keep = []
+    for i, b in enumerate(boxes):
+        loc = b.rotation.T @ (onp.asarray(shoulder) - b.position)
+        if onp.sum((loc / (reach + b.size / 2 + margin)) ** 2) < 1.0:
+            keep.append(i)
+    return tuple(keep)
+
+
+def _radii(mv_radii) -> SphereRadii:
+    arm = onp.stack([onp.asarray(mv_radii[s][0]) for s in (0, 1)])
+    fingers = onp.stack([onp.full((4, 3), mv_radii[s][1]) for s in (0, 1)])
+    return SphereRadii(jnp.asarray(arm), jnp.asarray(fingers))
+
+
+def _moved(box: Box, T_new_old_R, p_old_t, p_new_t) -> Box:
+    """The box carried rigidly from a target pose (p_old_t, R_old) to (p_new_t, R_new):
+    p' = p'_t + R'R_oldᵀ(p − p_t), R'_obj = R'R_oldᵀR_obj (the intended rotation, QUIRK 11)."""
+    R_rel = T_new_old_R
+    p = p_new_t + R_rel @ (box.position - p_old_t)
+    R = R_rel @ box.rotation
+    # back to the scene's rpy convention
+    pitch = math.asin(max(-1.0, min(1.0, -R[2, 0])))
+    roll, yaw = math.atan2(R[1, 0], R[0, 0]), math.atan2(R[2, 1], R[2, 2])
+    return Box(box.name, p, onp.array([roll, pitch, yaw]), box.size)
+
+
+# --------------------------------------------------------------------------- the planner
+
+
+class TaskPlanner:
+    """Plans a task of a scene with IPOPT; keeps the world state (object poses) between movements."""
+
+    def __init__(self, scene, robot=None, overrides=None, preset="default", bounce="paper",
+                 ellipsoid="inscribed", refine=True, max_refinements=6, fine_factor=10,
+                 ipopt_options=None):
+        self.scene = load_scene(scene) if isinstance(scene, str) else scene
+        self.robot = load_robot("aros") if robot is None else robot
+        if preset not in ipopt.PRESETS:
+            raise ValueError(f"preset: expected one of {sorted(ipopt.PRESETS)}, got {preset!r}")
+        if bounce not in ("paper", "hump"):
+            raise ValueError(f"bounce: expected 'paper' or 'hump', got {bounce!r}")
+        self.params = movement_params(self.scene, overrides)
+        self.preset, self.bounce, self.ellipsoid = preset, bounce, ellipsoid
+        self.refine, self.max_refinements, self.fine_factor = refine, max_refinements, fine_factor
+        self.ipopt_options = dict(ipopt_options or {})
+        r = self.robot
+        self.hands = []  # per side: grasp angle, dHO, closed and open hand vectors
+        for side, h in enumerate(self.scene.hands):
+            obj = self.scene.object(h.object)
+            theta, d_ho = K.grasp_closure(r.hand, float(min(obj.size[:2])) / 2.0, h.grip)
+            theta, d_ho = float(theta), float(d_ho)
+            q_min = onp.asarray(r.q_min)[11 * side + 8:11 * side + 11]
+            opened = onp.maximum(theta - float(r.hand.aperture_opening), q_min)
+            self.hands.append(dict(theta=theta, d_ho=d_ho, closed=onp.array([0.0, theta, theta, theta]),
+                                   open=onp.concatenate([[0.0], opened])))
+        self.shoulders = [onp.asarray(p.shoulder) for p in K.posture_points(r, r.q_home)]
+
+    # ----------------------------------------------------------------- goals
+    def _goal(self, side, stage):
+        """(target Pose, point for Hand + dHO·z_H) of a P#a stage for one hand."""
+        h = self.scene.hands[side]
+        tgt_name = h.grasp_target if stage in ("pre_grasp", "grasp", "post_grasp") else h.place_target
+        tgt = self.scene.targets[tgt_name]
+        key = {"pre_grasp": "approach", "post_grasp": "retreat", "pre_place": "pre_place",
+               "post_place": "post_place"}.get(stage)
+        p = tgt.position.copy()
+        if key is not None:
+            off = h.offsets[key]
+            p = p + off.distance * tgt.rotation @ off.direction
+        return tgt, p
+
+    def check_reach(self, stage):
+        """Raise UnreachableTarget if a goal of this stage is beyond an arm's reach."""
+        reach = arm_reach(self.robot)
+        for side, name in enumerate(("right", "left")):
+            tgt, p = self._goal(side, stage)
+            dist = float(onp.linalg.norm(p - self.shoulders[side]))
+            d_t = float(onp.linalg.norm(tgt.position - self.shoulders[side]))
+            if dist >= reach or d_t >= reach:
+                raise UnreachableTarget(
+                    f"{name} arm cannot reach {tgt.name} ({stage}): the target is {d_t:.1f} mm and the "
+                    f"stage goal {dist:.1f} mm from the {name} shoulder, beyond the arm's reach of "
+                    f"{reach:.1f} mm")
+
+    # ----------------------------------------------------------------- arm data
+    def _arms_data(self, params_radii, world, obstacles, other=None, own=None, carried=None) -> P.ArmsData:
+        """ArmsData from box lists. other/own: per side Box or None; carried: per side (p, R) or None."""
+        kind = self.ellipsoid
+        rows = tuple(obstacle_filter(self.robot, obstacles, self.shoulders[s]) for s in (0, 1))
+        dummy = world[0]
+        other_on = other is not None
+        own_on = own is not None
+        if carried is not None:
+            offs, rad = [], []
+            for s in (0, 1):
+                o, r = K.object_sphere_layout(self.scene.object(self.scene.hands[s].object).size)
+                offs.append(o), rad.append(r)
+            cp = onp.stack([c[0] for c in carried])
+            cR = onp.stack([c[1] for c in carried])
+            offsets, radius = onp.stack(offs), onp.array(rad)
+        else:
+            cp, cR = onp.zeros((2, 3)), onp.tile(onp.eye(3), (2, 1, 1))
+            offsets, radius = onp.zeros((2, 0, 3)), onp.zeros(2)
+        return P.ArmsData(
+            radii=params_radii, obstacles=_ellipsoids(list(obstacles), kind),
+            other_target=_ellipsoids(list(other) if other_on else [dummy, dummy], kind),
+            own_target=_ellipsoids(list(own) if own_on else [dummy, dummy], kind),
+            carried_p=jnp.asarray(cp), carried_R=jnp.asarray(cR), carried_offsets=jnp.asarray(offsets),
+            carried_radius=jnp.asarray(radius), obstacle_rows=rows, other_target_on=other_on,
+            own_target_on=own_on,
+        )
+
+    # ----------------------------------------------------------------- P#a
+    def solve_final(self, name, stage, p, ad, q_ref, q_hand, x0) -> ProblemResult:
+        self.check_reach(stage)
+        gp, gx, gz = [], [], []
+        for side in (0, 1):
+            tgt, point = self._goal(side, stage)
+            R = tgt.rotation
+            gp.append(point), gx.append(R[:, 0]), gz.append(R[:, 2])
+        d = P.FinalData(
+            robot=self.robot, q_ref=jnp.asarray(q_ref), q_hand=jnp.asarray(q_hand),
+            lam=jnp.full(14, float(p["lambda"])), arms=ad, goal_pos=jnp.asarray(onp.array(gp)),
+            goal_x=jnp.asarray(onp.array(gx)), goal_z=jnp.asarray(onp.array(gz)),
+            d_ho=jnp.asarray([self.hands[s]["d_ho"] for s in (0, 1)]),
+            beta=jnp.full(2, float(p["beta"])), delta=jnp.full(2, float(p["delta"])),
+            zeta_obs=jnp.asarray(float(p["zeta_obs"])), zeta_tar=jnp.asarray(float(p["zeta_tar"])),
+            gamma=jnp.asarray(float(p["gamma"])), arm_arm=self.scene.arm_arm,
+        )
+        lo, hi = P.final_bounds(self.robot, PRESET_SPACER[self.preset])
+        nlp = P.final_nlp(d, lo, hi)
+        res = ipopt.solve(nlp, d, x0, lo, hi, self.preset, self.ipopt_options, self._scaling(nlp))
+        fam = nlp.family_values(res.g)
+        slack = {k: float(v.min()) for k, v in fam.items() if v.size}
+        slack["joint_limits"] = float(min(onp.min(res.x - lo), onp.min(hi - res.x)))
+        q = onp.asarray(P.final_posture(jnp.asarray(res.x), d))
+        errs = self.hand_errors(q, d)
+        return ProblemResult(name, "P#a", 14, None, 0, nlp.structure.m, res.objective, res.status,
+                             res.message, res.iterations, res.solve_time, res.compile_time,
+                             res.max_violation, slack, res.eval_time, res.x, errs), d, q
+
+    def hand_errors(self, q, d: P.FinalData) -> dict:
+        """Final hand pose errors of a P#a posture: position (mm) and axis errors (norms)."""
+        pts = K.posture_points(self.robot, q)
+        out = {}
+        for side, nm in enumerate(("right", "left")):
+            pt = pts[side]
+            R = onp.asarray(pt.R_hand)
+            e = onp.asarray(pt.hand) + float(d.d_ho[side]) * R[:, 2] - onp.asarray(d.goal_pos[side])
+            out[nm] = {"position_mm": float(onp.linalg.norm(e)),
+                       "x_axis": float(onp.linalg.norm(R[:, 0] - onp.asarray(d.goal_x[side]))),
+                       "z_axis": float(onp.linalg.norm(R[:, 2] - onp.asarray(d.goal_z[side])))}
+        return out
+
+    def _scaling(self, nlp):
+        g = onp.ones(nlp.structure.m)
+        for fam, ranges in nlp.structure.family_slices.items():
+            for a, b in ranges:
+                g[a:b] = FAMILY_SCALING.get(fam, 1.0)
+        return g
+
+    # ----------------------------------------------------------------- P#b
+    def bounce_data(self, p, ad, q0, qf, free_hands, taus, own_schedule):
+        N_t = p["N_t"]
+        bd = static_boundary(jnp.asarray(q0), jnp.asarray(qf), jnp.asarray(q0), p["T"], p["t_b"])
+        taus = onp.asarray(taus, dtype=float)
+        own_idx, eps_own = (), onp.zeros(0)
+        if own_schedule is not None and ad.own_target_on:
+            eps = own_margin(taus, N_t, float(p["zeta_tar"]), own_schedule)
+            own_idx = tuple(int(i) for i in onp.nonzero(~onp.isnan(eps))[0])
+            eps_own = eps[list(own_idx)] if own_idx else onp.zeros(0)
+        N = len(taus)
+        return P.BounceData(
+            robot=self.robot, boundary=bd, taus=jnp.asarray(taus),
+            lam=jnp.full(P.bounce_num_vars(free_hands), float(p["lambda"])), arms=ad,
+            eps_obs=jnp.full(N, float(p["zeta_obs"])), eps_tar=jnp.full(N, float(p["zeta_tar"])),
+            psi=jnp.full(N, float(p["gamma"])), eps_own=jnp.asarray(eps_own), own_idx=own_idx,
+            free_hands=free_hands, arm_arm=self.scene.arm_arm, bounce=self.bounce,
+        )
+
+    def solve_bounce(self, name, p, ad, q0, qf, free_hands, own_schedule, check) -> tuple:
+        """P#b with adaptive refinement: re-solve with the sample times where the fine check failed."""
+        N_t = p["N_t"]
+        base = onp.arange(1, N_t) / N_t
+        extra = []
+        for attempt in range(self.max_refinements + 1):
+            taus = onp.sort(onp.concatenate([base, onp.asarray(extra, dtype=float)]))
+            d = self.bounce_data(p, ad, q0, qf, free_hands, taus, own_schedule)
+            lo, hi = P.bounce_bounds(d, self.robot)
+            x0 = onp.clip(P.x_from_theta(q0, free_hands), lo, hi)
+            nlp = P.bounce_nlp(d, lo, hi)
+            res = ipopt.solve(nlp, d, x0, lo, hi, self.preset, self.ipopt_options, self._scaling(nlp))
+            bd = P.bounce_boundary(d, res.x)
+            stage_check = dataclasses.replace(check)
+            from .verify import fine_taus, model_check
+
+            fine = fine_taus(N_t, self.fine_factor)
+            worst, where = model_check(self.robot, bd, self.bounce, stage_check, fine, N_t)
+            failing = sorted({float(t) for t in where if not onp.any(onp.isclose(taus, t))})
+            if not self.refine or not failing or not res.success:
+                break
+            extra += failing
+        fam = nlp.family_values(res.g)
+        slack = {k: float(v.min()) for k, v in fam.items() if v.size}
+        Q = P.bounce_samples(d, res.x)
+        slack["joint_limits"] = float(P.joint_limit_slack(self.robot, Q).min())
+        result = ProblemResult(name, "P#b", P.bounce_num_vars(free_hands), N_t, len(extra),
+                               nlp.structure.m, res.objective, res.status, res.message, res.iterations,
+                               res.solve_time, res.compile_time, res.max_violation, slack, res.eval_time,
+                               res.x)
+        return result, bd, sorted(extra)
+
+    # ----------------------------------------------------------------- a whole task
+    def plan(self) -> Plan:
+        sc, r = self.scene, self.robot
+        world = {b.name: b for b in sc.objects}
+        own_names = [h.object for h in sc.hands]
+        q = onp.asarray(r.q_home).copy()
+        t = 0.0
+        problems, stages, refinements = [], [], {}
+        grasp_rel = [None, None]  # carried object pose in the hand frame
+        grasp_target = [sc.targets[h.grasp_target] for h in sc.hands]
+
+        for mi, (mv, p) in enumerate(zip(sc.movements, self.params)):
+            radii = _radii(mv.radii)
+            kind = mv.name
+            carrying = kind == "transport-insert"
+            if kind == "reach-to-grasp":
+                obstacles = [b for n, b in world.items() if n not in own_names]
+                other = [world[own_names[1]], world[own_names[0]]]
+                ad = self._arms_data(radii, list(world.values()), obstacles, other=other)
+                hands_pre, hands_final = (self.hands[s]["open"] for s in (0, 1)), None
+                q_hand_pre = onp.stack([self.hands[s]["open"] for s in (0, 1)])
+                q_hand_final = onp.stack([self.hands[s]["closed"] for s in (0, 1)])
+                del hands_pre, hands_final
+            elif carrying:
+                for s in (0, 1):
+                    tgt = grasp_target[s]
+                    obj = world[own_names[s]]
+                    grasp_rel[s] = tuple(onp.asarray(a) for a in K.object_in_hand(
+                        jnp.asarray(tgt.position), jnp.asarray(tgt.rotation), jnp.asarray(obj.position),
+                        jnp.asarray(obj.rotation), self.hands[s]["d_ho"]))
+                obstacles = [b for n, b in world.items() if n not in own_names]
+                ad = self._arms_data(radii, list(world.values()), obstacles, carried=grasp_rel)
+                q_hand_pre = q_hand_final = onp.stack([self.hands[s]["closed"] for s in (0, 1)])
+            else:  # go-home: the placed objects are obstacles of the other arm and own targets
+                obstacles = [b for n, b in world.items() if n not in own_names]
+                other = [world[own_names[1]], world[own_names[0]]]
+                ad = self._arms_data(radii, list(world.values()), obstacles, other=other)
+                q_hand_pre = q_hand_final = onp.stack([self.hands[s]["open"] for s in (0, 1)])
+
+            ctx_base = dict(eps_obs=float(p["zeta_obs"]), eps_tar=float(p["zeta_tar"]),
+                            gamma=float(p["gamma"]), arm_arm=sc.arm_arm, zeta_own=float(p["zeta_tar"]))
+            # ---- the P#a chain
+            finals = list(mv.finals)
+            q_start = q.copy()
+            solved = {}
+            q_ref = q.copy()
+            x_prev = onp.concatenate([q[0:7], q[11:18]])
+            for k, stage in enumerate(finals):
+                qh = q_hand_final if stage in ("grasp", "place", "post_grasp") else q_hand_pre
+                if kind == "go-home":
+                    qh = q_hand_pre
+                res, d, qf = self.solve_final(f"P{mi + 1}a{k + 1}", stage, p, ad, q_ref, qh, x_prev)
+                problems.append(res)
+                solved[stage] = qf
+                q_ref, x_prev = qf, res.x
+            # ---- stages: leading retreat, plan (P#b), approach
+            lead = finals[0] if finals[0].startswith("post_") else None
+            pre = next((s for s in finals if s.startswith("pre_")), None)
+            final = next((s for s in finals if s in ("grasp", "place")), None)
+            q_plan0 = q_start
+            if lead is not None:
+                q_lead = solved[lead]
+                exempt = tuple((s, own_names[s], HAND_SPHERES) for s in (0, 1)) if kind == "go-home" else ()
+                chk = CheckContext(arms=ad, own_schedule=None, boxes=self._boxes(world, carrying),
+                                   exempt=exempt, carried_names=tuple(own_names) if carrying else (),
+                                   **ctx_base)
+                stages.append(Stage(mi + 1, "retreat", t, static_boundary(
+                    jnp.asarray(q_start), jnp.asarray(q_lead), jnp.asarray(q_start), p["T_approach"], p["t_b"]),
+                    "paper", chk, p["N_t"]))
+                t += p["T_approach"]
+                q_plan0 = q_lead
+            q_plan_end = solved[pre] if pre is not None else onp.asarray(r.q_home)
+            own_schedule = {"reach-to-grasp": "approach", "go-home": "retreat"}.get(kind)
+            if own_schedule is not None:
+                own = [world[own_names[0]], world[own_names[1]]]
+                ad_b = self._arms_data(radii, list(world.values()), obstacles,
+                                       other=[world[own_names[1]], world[own_names[0]]], own=own)
+            else:
+                ad_b = ad
+            chk = CheckContext(arms=ad_b, own_schedule=own_schedule, boxes=self._boxes(world, carrying),
+                               exempt=(),
+                               carried_names=tuple(own_names) if carrying else (), **ctx_base)
+            res, bd, extra = self.solve_bounce(f"P{mi + 1}b", p, ad_b, q_plan0, q_plan_end,
+                                               free_hands=not carrying, own_schedule=own_schedule,
+                                               check=chk)
+            problems.append(res)
+            refinements[res.name] = extra
+            stages.append(Stage(mi + 1, "plan", t, bd, self.bounce, chk, p["N_t"]))
+            t += p["T"]
+            q = q_plan_end.copy()
+            if final is not None:
+                q_fin = solved[final]
+                exempt = tuple((s, own_names[s], HAND_SPHERES) for s in (0, 1))
+                if carrying:  # the carried column goes into a hole of the base
+                    exempt = tuple((s, b.name, 15) for s in (0, 1) for b in world.values()
+                                   if b.name not in own_names and self._holds_place(b, s))
+                chk = CheckContext(arms=ad, own_schedule=None, boxes=self._boxes(world, carrying),
+                                   exempt=exempt, carried_names=tuple(own_names) if carrying else (),
+                                   **ctx_base)
+                stages.append(Stage(mi + 1, "approach", t, static_boundary(
+                    jnp.asarray(q), jnp.asarray(q_fin), jnp.asarray(q), p["T_approach"], p["t_b"]),
+                    "paper", chk, p["N_t"]))
+                t += p["T_approach"]
+                q = q_fin.copy()
+            if carrying:  # objects now stand at their place poses
+                for s in (0, 1):
+                    h = sc.hands[s]
+                    g_t, pl_t = sc.targets[h.grasp_target], sc.targets[h.place_target]
+                    world[own_names[s]] = _moved(world[own_names[s]], pl_t.rotation @ g_t.rotation.T,
+                                                 g_t.position, pl_t.position)
+        params = {"movements": self.params, "preset": self.preset, "bounce": self.bounce,
+                  "ellipsoid": self.ellipsoid, "ipopt_options": ipopt.PRESETS[self.preset],
+                  "row_scaling": FAMILY_SCALING, "refine": self.refine}
+        return Plan(sc.name, problems, stages, params, None, refinements)
+
+    def _boxes(self, world, carrying):
+        own = [h.object for h in self.scene.hands]
+        return tuple(b for n, b in world.items() if not (carrying and n in own))
+
+    def _holds_place(self, box: Box, side: int) -> bool:
+        """Whether `box` is the support the carried object of `side` is placed into (its place
+        position, projected, lies inside the box's footprint and the object overlaps it)."""
+        h = self.scene.hands[side]
+        g_t, pl_t = self.scene.targets[h.grasp_target], self.scene.targets[h.place_target]
+        obj = _moved(self.scene.object(h.object), pl_t.rotation @ g_t.rotation.T, g_t.position,
+                     pl_t.position)
+        loc = box.rotation.T @ (obj.position - box.position)
+        reach = onp.abs(box.rotation.T @ obj.rotation) @ (obj.size / 2)
+        return bool(onp.all(onp.abs(loc) <= box.size / 2 + reach))
+
+
+def own_margin(taus, N_t: int, zeta: float, schedule: str):
+    """ε_own at sample times τ (NaN where the samples carry no own-target rows).
+
+    approach: ζ for l ≤ 0.8(N_t + 1), ζ/100 for l < 0.95(N_t + 1), 0 after, no rows for
+    l > N_t − ⌊0.1 N_t⌋ (HUMP's 1-based sample index l = τ·N_t + 1); retreat mirrors it in time.
+    """
+    taus = onp.asarray(taus, dtype=float)
+    tt = taus if schedule == "approach" else 1.0 - taus
+    l = tt * N_t + 1.0
+    a, b, blank = OWN_TARGET_SCHEDULE
+    eps = onp.where(l <= a * (N_t + 1), zeta, onp.where(l < b * (N_t + 1), zeta / 100.0, 0.0))
+    return onp.where(l <= N_t - math.floor(blank * N_t) + 1e-9, eps, onp.nan)
+
+
+def plan_task(scene, robot=None, overrides=None, preset="default", bounce="paper",
+              ellipsoid="inscribed", refine=True, verify=True) -> Plan:
+    """Plan a whole task (e.g. "task1", "task2" or a Scene) and verify it independently."""
+    planner = TaskPlanner(scene, robot, overrides, preset, bounce, ellipsoid, refine)
+    plan = planner.plan()
+    if verify:
+        from .verify import verify_plan
+
+        plan.verification = verify_plan(planner.robot, plan)
+    return plan

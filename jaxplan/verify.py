@@ -1,0 +1,161 @@
+"""Independent verification of a plan, separate from the solver.
+
+Each stage is re-sampled at >= 10·N_t times and checked: joint limits; every clearance family of the
+model (obstacles, other target, own target with its schedule, body, arm-arm) with the margins the
+problems used; the true distance, with trimesh, between every sphere and every real box mesh in the
+world; the continuity of the chained stages; the final hand pose errors of every P#a.
+"""
+
+import math
+
+import jax
+import jax.numpy as jnp
+import numpy as onp
+
+from . import problems as P
+from .meshes import sphere_box_distance
+from .trajectory import evaluate
+
+TOL = {"joint_limits": 1e-9, "clearance": 1e-6, "arm_arm": 1e-3}
+"""Allowed violation per check: rad; clearance rows (dimensionless); mm²."""
+
+
+def fine_taus(N_t: int, factor: int = 10):
+    """Normalised times of a fine check: factor·N_t steps over [0, 1]."""
+    return onp.linspace(0.0, 1.0, factor * int(N_t) + 1)
+
+
+@jax.jit
+def _model_rows(robot, Q, ad, eps_obs, eps_tar, psi, eps_own):
+    def at(q, eo, et, ps, ew):
+        S, bp, br, _ = P.posture_geometry(robot, q, ad)
+        obs, tar, body = P.clearance_families(robot, S, bp, br, ad, eo, et)
+        aa = P.arm_arm_rows(S, ps).ravel()
+        lo, hi = P.OWN_TARGET_SPHERES
+        own = jax.vmap(lambda s, e: P._vs_ellipsoid(s[lo:hi], e, ew))(S, ad.own_target).ravel()
+        return {"obstacles": obs, "other_target": tar, "body": body, "arm_arm": aa, "own_target": own}, S
+
+    return jax.vmap(at)(Q, eps_obs, eps_tar, psi, eps_own)
+
+
+def stage_postures(bd, bounce, taus):
+    """θ at normalised times taus, (N, 22)."""
+    return onp.asarray(evaluate(bd, onp.asarray(taus) * float(bd.T), bounce)[0])
+
+
+def model_families(robot, bd, bounce, ctx, taus, N_t):
+    """Per-family worst row at each τ, {name: (N,)}, and the spheres (N, 2, n, 4)."""
+    from .tasks import own_margin
+
+    Q = stage_postures(bd, bounce, taus)
+    n = len(taus)
+    if ctx.own_schedule is not None and ctx.arms.own_target_on:
+        eps_own = own_margin(taus, N_t, ctx.zeta_own, ctx.own_schedule)
+    else:
+        eps_own = onp.full(n, onp.nan)
+    rows, S = _model_rows(robot, jnp.asarray(Q), ctx.arms, jnp.full(n, ctx.eps_obs),
+                          jnp.full(n, ctx.eps_tar), jnp.full(n, ctx.gamma),
+                          jnp.asarray(onp.nan_to_num(eps_own)))
+    out = {}
+    for name, v in rows.items():
+        v = onp.asarray(v)
+        if name == "other_target" and not ctx.arms.other_target_on:
+            continue
+        if name == "arm_arm" and not ctx.arm_arm:
+            continue
+        if name == "own_target":
+            if not ctx.arms.own_target_on or ctx.own_schedule is None:
+                continue
+            v = onp.where(onp.isnan(eps_own)[:, None], onp.inf, v)
+        out[name] = v.min(axis=1) if v.shape[1] else onp.full(n, onp.inf)
+    lim = P.joint_limit_slack(robot, Q)
+    out["joint_limits"] = lim.min(axis=1)
+    return out, onp.asarray(S), Q
+
+
+def _tol(name):
+    return TOL.get(name, TOL["clearance"])
+
+
+def model_check(robot, bd, bounce, ctx, taus, N_t):
+    """(worst value per family, τ of the worst sample of every run of failing samples)."""
+    fam, _, _ = model_families(robot, bd, bounce, ctx, taus, N_t)
+    worst = {k: float(v.min()) for k, v in fam.items()}
+    where = []
+    for name, v in fam.items():
+        bad = v < -_tol(name)
+        i = 0
+        while i < len(v):
+            if bad[i]:
+                j = i
+                while j < len(v) and bad[j]:
+                    j += 1
+                k = i + int(onp.argmin(v[i:j]))
+                if 0 < k < len(v) - 1:  # the ends are fixed by the P#a problems
+                    where.append(float(taus[k]))
+                i = j
+            else:
+                i += 1
+    return worst, where
+
+
+def true_distances(S, ctx):
+    """Worst true sphere-to-box distance per arm and box, {(side, box): (mm, τ index)}; S (N, 2, n, 4)."""
+    out = {}
+    N, _, n, _ = S.shape
+    for side in (0, 1):
+        for box in ctx.boxes:
+            first = n
+            for s, name, k in ctx.exempt:
+                if s == side and name == box.name:
+                    first = min(first, k)
+            sph = S[:, side, :n]
+            keep = onp.arange(n) < first if first < n else onp.ones(n, bool)
+            d = sphere_box_distance(sph[:, keep].reshape(-1, 4), box).reshape(N, int(keep.sum()))
+            i = int(onp.argmin(d.min(axis=1)))
+            out[(side, box.name)] = (float(d.min()), i)
+    return out
+
+
+def verify_plan(robot, plan, factor: int = 10) -> dict:
+    """Check every stage of a plan; returns a JSON-ready report with `passed` and its failures."""
+    stages, failures = [], []
+    for st in plan.stages:
+        taus = fine_taus(st.N_t, factor)
+        fam, S, Q = model_families(robot, st.boundary, st.bounce, st.check, taus, st.N_t)
+        worst = {k: float(v.min()) for k, v in fam.items()}
+        true = true_distances(S, st.check)
+        worst_true = min(true.items(), key=lambda kv: kv[1][0])
+        entry = {
+            "movement": st.movement, "stage": st.name, "t0": st.t0, "T": float(st.boundary.T),
+            "samples": len(taus), "model": worst,
+            "true_min_distance_mm": worst_true[1][0],
+            "true_worst": {"arm": ("right", "left")[worst_true[0][0]], "box": worst_true[0][1],
+                           "t": st.t0 + float(taus[worst_true[1][1]]) * float(st.boundary.T)},
+            "exempt": [[("right", "left")[s], n, k] for s, n, k in st.check.exempt],
+        }
+        for name, v in worst.items():
+            if v < -_tol(name):
+                failures.append(f"movement {st.movement} {st.name}: {name} violated by {-v:.3g}")
+        for (side, box), (dist, i) in true.items():
+            if dist < 0:
+                t = st.t0 + float(taus[i]) * float(st.boundary.T)
+                failures.append(f"movement {st.movement} {st.name}: {('right', 'left')[side]} arm sphere "
+                                f"{-dist:.2f} mm inside the box {box} at t = {t:.3f} s")
+        stages.append(entry)
+    # chaining: positions and velocities match at the stage junctions
+    jumps = []
+    for a, b in zip(plan.stages[:-1], plan.stages[1:]):
+        pa, va, aa = (onp.asarray(z)[0] for z in evaluate(a.boundary, onp.array([float(a.boundary.T)]), a.bounce))
+        pb, vb, ab = (onp.asarray(z)[0] for z in evaluate(b.boundary, onp.array([0.0]), b.bounce))
+        jumps.append({"t": b.t0, "position": float(onp.abs(pa - pb).max()),
+                      "velocity": float(onp.abs(va - vb).max()),
+                      "acceleration": float(onp.abs(aa - ab).max())})
+        if abs(a.t0 + float(a.boundary.T) - b.t0) > 1e-9 or jumps[-1]["position"] > 1e-9 or jumps[-1]["velocity"] > 1e-9:
+            failures.append(f"stages at t = {b.t0:.3f} s do not chain (position or velocity jump)")
+    hand = {r.name: r.hand_errors for r in plan.problems if r.hand_errors}
+    for r in plan.problems:
+        if not r.success:
+            failures.append(f"{r.name}: IPOPT status {r.status} ({r.message})")
+    return {"passed": not failures, "failures": failures, "stages": stages, "junctions": jumps,
+            "hand_errors": hand, "factor": factor}
