@@ -55,6 +55,41 @@ def _scene(args) -> int:
     return 0
 
 
+def _parse_set(items):
+    out = {}
+    for item in items or []:
+        if "=" not in item:
+            raise ValueError(f"--set {item!r}: expected name=value")
+        k, v = item.split("=", 1)
+        try:
+            out[k] = int(v)
+        except ValueError:
+            try:
+                out[k] = float(v)
+            except ValueError:
+                raise ValueError(f"--set {item!r}: expected a number after '='") from None
+    return out
+
+
+def _plan(args) -> int:
+    import jaxplan
+    from jaxplan.report import paper_table, save_plan, verification_summary
+    from jaxplan.tasks import plan_task
+
+    robot = jaxplan.load_robot(args.robot)
+    scene = jaxplan.load_scene(args.task)
+    plan = plan_task(scene, robot, overrides=_parse_set(args.set), preset=args.preset,
+                     bounce=args.bounce, ellipsoid=args.ellipsoid, refine=not args.no_refine,
+                     screen=args.screen)
+    print(paper_table(plan))
+    print()
+    print(verification_summary(plan.verification))
+    if args.out:
+        paths = save_plan(plan, robot, scene, args.out)
+        print("\nwrote " + ", ".join(str(p) for p in paths.values()))
+    return 0 if plan.all_solved else 1
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="jaxplan", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
@@ -68,7 +103,22 @@ def main(argv=None) -> int:
     p.add_argument("--out", required=True, help="output .glb file")
     p.add_argument("--robot", default="aros")
     p.set_defaults(func=_scene)
+    p = sub.add_parser("plan", help="plan a task with IPOPT, verify it, write the results")
+    p.add_argument("task", help="task1, task2 or a scene file")
+    p.add_argument("--out", help="output directory (results.json, trajectory.npz, plots, motion.glb)")
+    p.add_argument("--set", action="append", metavar="NAME=VALUE",
+                   help="override a parameter for every movement (zeta_obs=5) or one (m2.N_t=15)")
+    p.add_argument("--preset", default="default", choices=["default", "hump"], help="IPOPT options")
+    p.add_argument("--bounce", default="paper", choices=["paper", "hump"])
+    p.add_argument("--ellipsoid", default="scene", choices=["scene", "inscribed", "enclosing"])
+    p.add_argument("--no-refine", action="store_true", help="no adaptive refinement of P#b samples")
+    p.add_argument("--screen", type=float, default=10.0,
+                   help="P#b row screening threshold (scaled row value); 0 disables")
+    p.add_argument("--robot", default="aros")
+    p.set_defaults(func=_plan)
     args = parser.parse_args(argv)
+    if getattr(args, "screen", None) == 0:
+        args.screen = None
     try:
         return args.func(args)
     except (ValueError, KeyError) as err:

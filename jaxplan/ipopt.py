@@ -8,6 +8,7 @@ import dataclasses
 import time
 
 import cyipopt
+import jax.numpy as jnp
 import numpy as onp
 
 INF = 1e19  # IPOPT's infinity (nlp_upper_bound_inf)
@@ -41,6 +42,10 @@ class IpoptResult:
     """max(0, -g_i, x_lb - x, x - x_ub): the largest violation of any row or bound."""
     mult_g: onp.ndarray
     options: dict
+    rows_passed: int = 0
+    """Rows IPOPT carried in the last solve (after screening)."""
+    solves: int = 1
+    """IPOPT solves (more than one when screening added rows)."""
 
     @property
     def success(self) -> bool:
@@ -51,8 +56,16 @@ class _Callbacks:
     """cyipopt's problem object. (f, g) and (∇f, J) are each computed once per x and shared by the
     callbacks that ask for them; the line search only pays for (f, g)."""
 
-    def __init__(self, nlp, data):
-        self.nlp, self.data = nlp, data
+    def __init__(self, nlp, data, rows):
+        self.nlp, self.data, self.rows = nlp, data, rows
+        st = nlp.structure
+        keep = onp.zeros(st.m, bool)
+        keep[rows] = True
+        self._nz = onp.nonzero(keep[st.jac_rows])[0]  # Jacobian entries of the passed rows
+        new_index = onp.full(st.m, -1)
+        new_index[rows] = onp.arange(len(rows))
+        self._jac = (new_index[st.jac_rows[self._nz]], st.jac_cols[self._nz])
+        self._lam = onp.zeros(st.m)
         self._xv = self._xd = None
         self.iterations = 0
         self.eval_time = 0.0
@@ -60,8 +73,8 @@ class _Callbacks:
     def _values(self, x):
         if self._xv is None or not onp.array_equal(x, self._xv):
             t0 = time.perf_counter()
-            f, g = self.nlp.values(x, self.data)
-            self._v = (float(f), onp.asarray(g))
+            f, g = self.nlp._values(x, self.data)
+            self._v = (float(f), onp.asarray(g)[self.rows])
             self.eval_time += time.perf_counter() - t0
             self._xv = onp.array(x, copy=True)
             if not (onp.isfinite(self._v[0]) and onp.all(onp.isfinite(self._v[1]))):
@@ -71,8 +84,8 @@ class _Callbacks:
     def _derivs(self, x):
         if self._xd is None or not onp.array_equal(x, self._xd):
             t0 = time.perf_counter()
-            _, grad, _, jv = self.nlp.first(x, self.data)
-            self._d = (onp.asarray(grad), onp.asarray(jv))
+            _, grad, _, jv = self.nlp._first(x, self.data)
+            self._d = (onp.asarray(grad), onp.asarray(jv)[self._nz])
             self.eval_time += time.perf_counter() - t0
             self._xd = onp.array(x, copy=True)
         return self._d
@@ -90,8 +103,7 @@ class _Callbacks:
         return self._derivs(x)[1]
 
     def jacobianstructure(self):
-        s = self.nlp.structure
-        return s.jac_rows, s.jac_cols
+        return self._jac
 
     def hessianstructure(self):
         s = self.nlp.structure
@@ -99,7 +111,8 @@ class _Callbacks:
 
     def hessian(self, x, lagrange, obj_factor):
         t0 = time.perf_counter()
-        h = onp.asarray(self.nlp.hessian(x, lagrange, obj_factor, self.data))
+        self._lam[self.rows] = lagrange
+        h = onp.asarray(self.nlp._hess(x, self._lam, jnp.asarray(obj_factor, dtype=jnp.float64), self.data))
         self.eval_time += time.perf_counter() - t0
         return h
 
@@ -119,37 +132,77 @@ def warm_up(nlp, data, x0) -> float:
 
 
 def solve(nlp, data, x0, x_lb, x_ub, preset: str = "default", options=None,
-          g_scaling=None) -> IpoptResult:
-    """Solve min f s.t. g(x) >= 0, x_lb <= x <= x_ub from x0 with IPOPT.
+          g_scaling=None, row_mask=None, screen=None) -> IpoptResult:
+    """Solve min f s.t. g(x) >= 0 (rows in `row_mask`), x_lb <= x <= x_ub from x0 with IPOPT.
 
     g_scaling: optional (m,) row scaling factors (IPOPT's user scaling; the problem is unchanged).
+    row_mask: (m,) rows of the model (default all); the others are computed but never passed.
+    screen: optional threshold on scaled row values, s_i·g_i(x). IPOPT then carries only the rows
+      below it at x0; at the solution every model row is evaluated, and if one that was left out
+      is below screen/2 (or violated), the rows below `screen` there are added and IPOPT solves
+      again from x0. The result is a solution of the full problem: every left-out row is
+      inactive, with zero multiplier.
     """
     if preset not in PRESETS:
         raise ValueError(f"preset: expected one of {sorted(PRESETS)}, got {preset!r}")
-    opts = {**PRESETS[preset], "print_level": 0, "sb": "yes", **(options or {})}
-    x0 = onp.clip(onp.asarray(x0, dtype=onp.float64), x_lb, x_ub)
-    compile_time = warm_up(nlp, data, x0)
-    cb = _Callbacks(nlp, data)
+    from .nlp import canonical
+
+    data = canonical(data)
     m = nlp.structure.m
-    prob = cyipopt.Problem(
-        n=nlp.n, m=m, problem_obj=cb, lb=onp.asarray(x_lb, float), ub=onp.asarray(x_ub, float),
-        cl=onp.zeros(m), cu=onp.full(m, INF),
+    mask = onp.ones(m, bool) if row_mask is None else onp.asarray(row_mask, bool)
+    scale = onp.ones(m) if g_scaling is None else onp.asarray(g_scaling, float)
+    x = x_start = onp.clip(onp.asarray(x0, dtype=onp.float64), x_lb, x_ub)
+    compile_time = warm_up(nlp, data, x)
+    passed = mask.copy()
+    if screen is not None:
+        _, g0 = nlp.values(x, data)
+        passed &= onp.asarray(g0) * scale < screen
+    total = dict(iterations=0, solve_time=0.0, eval_time=0.0, solves=0)
+    while True:
+        rows = onp.nonzero(passed)[0]
+        x, info, cb, t = _solve_rows(nlp, data, x_start, x_lb, x_ub, preset, options, scale, rows)
+        total["iterations"] += cb.iterations
+        total["solve_time"] += t
+        total["eval_time"] += cb.eval_time
+        total["solves"] += 1
+        f, g = nlp.values(x, data)
+        g = onp.asarray(g)
+        if screen is None:
+            break
+        left = mask & ~passed
+        if not onp.any(left & (g * scale < 0.5 * screen)) or total["solves"] >= 10:
+            break
+        passed |= mask & (g * scale < screen)
+    gm = g[mask]
+    viol = max(0.0, float(-gm.min()) if gm.size else 0.0, float(onp.max(x_lb - x)), float(onp.max(x - x_ub)))
+    msg = info["status_msg"]
+    mult = onp.zeros(m)
+    mult[rows] = info["mult_g"]
+    return IpoptResult(
+        x=onp.asarray(x), objective=float(f), g=g, status=int(info["status"]),
+        message=msg.decode() if isinstance(msg, bytes) else str(msg),
+        iterations=total["iterations"], solve_time=total["solve_time"], eval_time=total["eval_time"],
+        compile_time=compile_time, max_violation=viol, mult_g=mult, options=_options(preset, options),
+        rows_passed=int(len(rows)), solves=total["solves"],
     )
-    if g_scaling is not None:
-        prob.set_problem_scaling(obj_scaling=1.0, g_scaling=onp.asarray(g_scaling, dtype=float))
+
+
+def _options(preset, options):
+    return {**PRESETS[preset], "print_level": 0, "sb": "yes", **(options or {})}
+
+
+def _solve_rows(nlp, data, x0, x_lb, x_ub, preset, options, scale, rows):
+    opts = _options(preset, options)
+    cb = _Callbacks(nlp, data, rows)
+    prob = cyipopt.Problem(
+        n=nlp.n, m=len(rows), problem_obj=cb, lb=onp.asarray(x_lb, float), ub=onp.asarray(x_ub, float),
+        cl=onp.zeros(len(rows)), cu=onp.full(len(rows), INF),
+    )
+    if onp.any(scale != 1.0):
+        prob.set_problem_scaling(obj_scaling=1.0, g_scaling=scale[rows])
         opts.setdefault("nlp_scaling_method", "user-scaling")
     for k, v in opts.items():
         prob.add_option(k, v)
     t0 = time.perf_counter()
     x, info = prob.solve(x0)
-    solve_time = time.perf_counter() - t0
-    f, g = nlp.values(x, data)
-    g = onp.asarray(g)
-    viol = max(0.0, float(-g.min()) if g.size else 0.0, float(onp.max(x_lb - x)), float(onp.max(x - x_ub)))
-    msg = info["status_msg"]
-    return IpoptResult(
-        x=onp.asarray(x), objective=float(f), g=g, status=int(info["status"]),
-        message=msg.decode() if isinstance(msg, bytes) else str(msg),
-        iterations=cb.iterations, solve_time=solve_time, eval_time=cb.eval_time, compile_time=compile_time,
-        max_violation=viol, mult_g=onp.asarray(info["mult_g"]), options=opts,
-    )
+    return onp.asarray(x), info, cb, time.perf_counter() - t0

@@ -34,15 +34,19 @@ def sphere_box_distance(spheres, box) -> onp.ndarray:
 
 
 def scene_to_trimesh(scene, spheres=None, sphere_colors=None) -> trimesh.Scene:
-    """A trimesh scene with every object's box and, optionally, spheres (..., 4) (e.g. the robot's)."""
+    """A trimesh scene with every object's box and, optionally, spheres: an array (..., n, 4) or a
+    list of (n_i, 4) groups (e.g. each arm at each key frame), coloured by group."""
     out = trimesh.Scene()
     for box in scene.objects:
         mesh = box_mesh(box)
         mesh.visual.face_colors = COLORS.get(box.name, (200, 200, 120, 255))
         out.add_geometry(mesh, node_name=box.name, geom_name=box.name)
     if spheres is not None:
-        spheres = onp.asarray(spheres, dtype=onp.float64)
-        groups = spheres.reshape(-1, *spheres.shape[-2:]) if spheres.ndim > 2 else spheres[None]
+        if isinstance(spheres, (list, tuple)):
+            groups = [onp.asarray(g, dtype=onp.float64) for g in spheres]
+        else:
+            spheres = onp.asarray(spheres, dtype=onp.float64)
+            groups = spheres.reshape(-1, *spheres.shape[-2:]) if spheres.ndim > 2 else spheres[None]
         for g, group in enumerate(groups):
             color = (sphere_colors or ARM_COLORS)[g % len(sphere_colors or ARM_COLORS)]
             for i, (x, y, z, r) in enumerate(group):

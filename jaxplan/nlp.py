@@ -19,6 +19,18 @@ import jax.numpy as jnp
 import numpy as onp
 
 
+def canonical(data):
+    """The data pytree with every leaf a strongly typed array of its dtype, so that Python scalars
+    and weakly typed values (e.g. `jnp.asarray(0.4)`) never cause a second trace."""
+    def leaf(a):
+        if isinstance(a, jax.Array) and not getattr(a, "weak_type", False):
+            return a
+        arr = onp.asarray(a)
+        return jnp.asarray(arr, dtype=arr.dtype)
+
+    return jax.tree_util.tree_map(leaf, data)
+
+
 @dataclasses.dataclass(frozen=True)
 class Group:
     """Rows and an objective part that depend on x[cols] only.
@@ -173,14 +185,15 @@ class NLP:
     # ------------------------------------------------------------------ public evaluators
     def first(self, x, data):
         """(f, ∇f, g, Jacobian values in (jac_rows, jac_cols) order) at x."""
-        return self._first(jnp.asarray(x), data)
+        return self._first(jnp.asarray(x, dtype=jnp.float64), canonical(data))
 
     def hessian(self, x, lam, sigma, data):
-        return self._hess(jnp.asarray(x), jnp.asarray(lam), jnp.asarray(sigma, dtype=jnp.float64), data)
+        return self._hess(jnp.asarray(x, dtype=jnp.float64), jnp.asarray(lam, dtype=jnp.float64),
+                          jnp.asarray(sigma, dtype=jnp.float64), canonical(data))
 
     def values(self, x, data):
         """(f, g) at x."""
-        return self._values(jnp.asarray(x), data)
+        return self._values(jnp.asarray(x, dtype=jnp.float64), canonical(data))
 
     def family_values(self, g) -> dict:
         """Split a constraint vector g (m,) into its families: name -> 1-D array."""

@@ -204,9 +204,7 @@ class BounceData:
     psi: jnp.ndarray
     """(N,) mm."""
     eps_own: jnp.ndarray
-    """(N_own,) margins of the own-target rows, at the samples `own_idx`."""
-    own_idx: tuple = static(default=())
-    """Indices into `taus` of the samples that carry own-target rows."""
+    """(N,) margins of the own-target rows (rows of samples outside the schedule are masked)."""
     free_hands: bool = static(default=True)
     arm_arm: bool = static(default=True)
     bounce: str = static(default="paper")
@@ -263,11 +261,10 @@ def _bounce_fn(x, d: BounceData):
         return (obs, tar, body, aa), S
 
     (obs, tar, body, aa), S = jax.vmap(at)(Q, d.eps_obs, d.eps_tar, d.psi)
-    if d.arms.own_target_on and d.own_idx:
-        idx = onp.asarray(d.own_idx, dtype=int)
+    if d.arms.own_target_on:
         lo, hi = OWN_TARGET_SPHERES
         own = jax.vmap(lambda Ss, e: jax.vmap(lambda s, ell: _vs_ellipsoid(s[lo:hi], ell, e))(
-            Ss, d.arms.own_target))(S[idx], d.eps_own)
+            Ss, d.arms.own_target))(S, d.eps_own)
     else:
         own = jnp.zeros(0)
     x0 = x_from_theta_jnp(th0, d.free_hands)
@@ -279,6 +276,20 @@ def x_from_theta_jnp(theta, free_hands: bool):
     if not free_hands:
         return jnp.concatenate([theta[0:7], theta[11:18]])
     return jnp.concatenate([theta[0:7], theta[8:9], theta[10:11], theta[11:18], theta[19:20], theta[21:22]])
+
+
+def bounce_row_mask(nlp: NLP, num_real: int, num_samples: int, own_rows) -> onp.ndarray:
+    """Model rows of a P#b whose samples were padded: rows of samples >= num_real are not model
+    rows; own-target rows only where `own_rows` (N,) is True. Rows are sample-major per family."""
+    mask = onp.zeros(nlp.structure.m, bool)
+    for fam, ranges in nlp.structure.family_slices.items():
+        for a, b in ranges:
+            per = (b - a) // num_samples
+            ok = onp.arange(num_samples) < num_real
+            if fam == "own_target":
+                ok &= onp.asarray(own_rows, bool)
+            mask[a:b] = onp.repeat(ok, per)
+    return mask
 
 
 def bounce_nlp(d: BounceData, lo, hi) -> NLP:
@@ -333,7 +344,7 @@ _NLP_CACHE: dict = {}
 
 def _structure_key(kind, n, d):
     leaves, treedef = jax.tree_util.tree_flatten(d)
-    return (kind, n, treedef, tuple((onp.shape(x), onp.result_type(x).str) for x in leaves))
+    return (kind, n, treedef, tuple((onp.shape(x), onp.asarray(x).dtype.str) for x in leaves))
 
 
 def cached_nlp(kind, groups, n, d, lo, hi, probes=3, seed=0) -> NLP:

@@ -10,7 +10,9 @@ from pathlib import Path
 import numpy as onp
 
 from ._datafile import DataFileError, Fields, read_toml
-from .geometry import box_ellipsoid, rpy_matrix
+import jax.numpy as jnp
+
+from .geometry import ELLIPSOID_SIZES, box_ellipsoid, rpy_matrix
 
 SCENE_DIR = Path(__file__).resolve().parent.parent / "experiments" / "scenes"
 GRIPS = ("precision", "full")
@@ -25,6 +27,8 @@ class Box:
     position: onp.ndarray
     rpy: onp.ndarray
     size: onp.ndarray
+    collision: str = "inscribed"
+    """Which ellipsoid stands for the box in the model (geometry.ELLIPSOID_SIZES)."""
 
     @property
     def rotation(self) -> onp.ndarray:
@@ -105,15 +109,25 @@ class Scene:
     def object_names(self) -> tuple:
         return tuple(b.name for b in self.objects)
 
-    def ellipsoids(self, names=None, kind: str = "inscribed"):
-        """Ellipsoid pytree (K,) of the named objects (default: all), in that order."""
+    def ellipsoids(self, names=None, kind: str = "scene"):
+        """Ellipsoid pytree (K,) of the named objects (default: all), in that order.
+
+        kind: "scene" (each object's own `collision` setting), "inscribed" or "enclosing" (all).
+        """
         boxes = self.objects if names is None else [self.object(n) for n in names]
-        return box_ellipsoid(
-            onp.stack([b.position for b in boxes]),
-            onp.stack([b.rotation for b in boxes]),
-            onp.stack([b.size for b in boxes]),
-            kind,
-        )
+        return boxes_ellipsoids(boxes, kind)
+
+
+def boxes_ellipsoids(boxes, kind: str = "scene"):
+    """Ellipsoid pytree (K,) of a list of Boxes; K = 0 gives empty leaves."""
+    if kind != "scene" and kind not in ELLIPSOID_SIZES:
+        raise ValueError(f"ellipsoid: expected 'scene' or one of {sorted(ELLIPSOID_SIZES)}, got {kind!r}")
+    if not boxes:
+        return box_ellipsoid(onp.zeros((0, 3)), onp.zeros((0, 3, 3)), onp.ones((0, 3)))
+    ell = box_ellipsoid(onp.stack([b.position for b in boxes]), onp.stack([b.rotation for b in boxes]),
+                        onp.stack([b.size for b in boxes]))
+    scale = [ELLIPSOID_SIZES[b.collision if kind == "scene" else kind] for b in boxes]
+    return dataclasses.replace(ell, scale=jnp.asarray(scale))
 
 
 def _vector(f: Fields, key: str, unit=False, positive=False):
@@ -139,8 +153,9 @@ def load_scene(name_or_path) -> Scene:
         name = f.string("name")
         if name in [b.name for b in objects]:
             f.fail("name", name, "a name not used by another object")
+        collision = f.string("collision", choices=ELLIPSOID_SIZES) if f.has("collision") else "inscribed"
         objects.append(Box(name, _vector(f, "position"), _vector(f, "rpy"),
-                           _vector(f, "size", positive=True)))
+                           _vector(f, "size", positive=True), collision))
     for f in root.subs("targets"):
         name = f.string("name")
         if name in targets:

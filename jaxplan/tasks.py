@@ -23,11 +23,12 @@ from . import kinematics as K
 from . import problems as P
 from .geometry import box_ellipsoid
 from .robot import Robot, SphereRadii, load_robot
-from .scene import Box, Scene, load_scene
+from .scene import Box, Scene, boxes_ellipsoids, load_scene
 from .trajectory import Boundary, evaluate, static_boundary
 
 # Row scaling handed to IPOPT (the problem is unchanged): mm² rows in units of about (100 mm)².
 FAMILY_SCALING = {"hand_position": 1e-4, "arm_arm": 1e-5}
+SAMPLE_BUCKET = 4  # P#b sample counts are padded to a multiple of this (refinement re-uses compiles)
 HAND_SPHERES = 4  # spheres 5..15 (hand points and fingers) may touch the object they grasp
 PRESET_SPACER = {"default": 0.0, "hump": math.radians(1.0)}
 OWN_TARGET_SCHEDULE = (0.8, 0.95, 0.10)  # ε_own: ζ until 80 % of samples, ζ/100 until 95 %; last 10 % free
@@ -69,6 +70,9 @@ class ProblemResult:
     eval_time: float
     x: onp.ndarray
     hand_errors: dict | None = None
+    rows_passed: int = 0
+    """Rows IPOPT carried after screening (M counts the model's rows)."""
+    solves: int = 1
 
     @property
     def success(self) -> bool:
@@ -206,11 +210,7 @@ def validate_params(p: dict, where: str):
 # --------------------------------------------------------------------------- scene helpers
 
 
-def _ellipsoids(boxes, kind):
-    if not boxes:
-        return box_ellipsoid(onp.zeros((0, 3)), onp.zeros((0, 3, 3)), onp.ones((0, 3)), kind)
-    return box_ellipsoid(onp.stack([b.position for b in boxes]), onp.stack([b.rotation for b in boxes]),
-                         onp.stack([b.size for b in boxes]), kind)
+_ellipsoids = boxes_ellipsoids
 
 
 def arm_reach(robot: Robot) -> float:
@@ -245,7 +245,7 @@ def _moved(box: Box, T_new_old_R, p_old_t, p_new_t) -> Box:
     # back to the scene's rpy convention
     pitch = math.asin(max(-1.0, min(1.0, -R[2, 0])))
     roll, yaw = math.atan2(R[1, 0], R[0, 0]), math.atan2(R[2, 1], R[2, 2])
-    return Box(box.name, p, onp.array([roll, pitch, yaw]), box.size)
+    return Box(box.name, p, onp.array([roll, pitch, yaw]), box.size, box.collision)
 
 
 # --------------------------------------------------------------------------- the planner
@@ -255,8 +255,8 @@ class TaskPlanner:
     """Plans a task of a scene with IPOPT; keeps the world state (object poses) between movements."""
 
     def __init__(self, scene, robot=None, overrides=None, preset="default", bounce="paper",
-                 ellipsoid="inscribed", refine=True, max_refinements=6, fine_factor=10,
-                 ipopt_options=None):
+                 ellipsoid="scene", refine=True, max_refinements=6, fine_factor=10,
+                 ipopt_options=None, screen=None, row_scaling=True, dry=False):
         self.scene = load_scene(scene) if isinstance(scene, str) else scene
         self.robot = load_robot("aros") if robot is None else robot
         if preset not in ipopt.PRESETS:
@@ -267,6 +267,11 @@ class TaskPlanner:
         self.preset, self.bounce, self.ellipsoid = preset, bounce, ellipsoid
         self.refine, self.max_refinements, self.fine_factor = refine, max_refinements, fine_factor
         self.ipopt_options = dict(ipopt_options or {})
+        self.screen = screen
+        self.row_scaling = row_scaling
+        self.dry = dry
+        self.built = []
+        """(name, nlp, data, x0, lo, hi, row_mask, g_scaling) of every problem, in solving order."""
         r = self.robot
         self.hands = []  # per side: grasp angle, dHO, closed and open hand vectors
         for side, h in enumerate(self.scene.hands):
@@ -353,7 +358,8 @@ class TaskPlanner:
         )
         lo, hi = P.final_bounds(self.robot, PRESET_SPACER[self.preset])
         nlp = P.final_nlp(d, lo, hi)
-        res = ipopt.solve(nlp, d, x0, lo, hi, self.preset, self.ipopt_options, self._scaling(nlp))
+        self.built.append((name, nlp, d, onp.asarray(x0), lo, hi, None, self._scaling(nlp)))
+        res = self._solve(nlp, d, x0, lo, hi, self._scaling(nlp))
         fam = nlp.family_values(res.g)
         slack = {k: float(v.min()) for k, v in fam.items() if v.size}
         slack["joint_limits"] = float(min(onp.min(res.x - lo), onp.min(hi - res.x)))
@@ -361,7 +367,17 @@ class TaskPlanner:
         errs = self.hand_errors(q, d)
         return ProblemResult(name, "P#a", 14, None, 0, nlp.structure.m, res.objective, res.status,
                              res.message, res.iterations, res.solve_time, res.compile_time,
-                             res.max_violation, slack, res.eval_time, res.x, errs), d, q
+                             res.max_violation, slack, res.eval_time, res.x, errs,
+                             rows_passed=res.rows_passed, solves=res.solves), d, q
+
+    def _solve(self, nlp, d, x0, lo, hi, scaling, **kw):
+        if not self.dry:
+            return ipopt.solve(nlp, d, x0, lo, hi, self.preset, self.ipopt_options, scaling, **kw)
+        # dry run (problem construction only): the initial guess stands for the solution
+        x = onp.clip(onp.asarray(x0, float), lo, hi)
+        f, g = nlp.values(x, d)
+        return ipopt.IpoptResult(x, float(f), onp.asarray(g), -100, "not solved (dry run)", 0, 0.0, 0.0,
+                                 0.0, float("nan"), onp.zeros(nlp.structure.m), {})
 
     def hand_errors(self, q, d: P.FinalData) -> dict:
         """Final hand pose errors of a P#a posture: position (mm) and axis errors (norms)."""
@@ -377,6 +393,8 @@ class TaskPlanner:
         return out
 
     def _scaling(self, nlp):
+        if not self.row_scaling:
+            return None
         g = onp.ones(nlp.structure.m)
         for fam, ranges in nlp.structure.family_slices.items():
             for a, b in ranges:
@@ -384,54 +402,64 @@ class TaskPlanner:
         return g
 
     # ----------------------------------------------------------------- P#b
-    def bounce_data(self, p, ad, q0, qf, free_hands, taus, own_schedule):
+    def bounce_data(self, p, ad, q0, qf, free_hands, taus, own_schedule, num_real=None):
+        """BounceData at sample times `taus` (the first `num_real` are real, the rest padding)."""
         N_t = p["N_t"]
         bd = static_boundary(jnp.asarray(q0), jnp.asarray(qf), jnp.asarray(q0), p["T"], p["t_b"])
         taus = onp.asarray(taus, dtype=float)
-        own_idx, eps_own = (), onp.zeros(0)
+        N = len(taus)
         if own_schedule is not None and ad.own_target_on:
             eps = own_margin(taus, N_t, float(p["zeta_tar"]), own_schedule)
-            own_idx = tuple(int(i) for i in onp.nonzero(~onp.isnan(eps))[0])
-            eps_own = eps[list(own_idx)] if own_idx else onp.zeros(0)
-        N = len(taus)
-        return P.BounceData(
+        else:
+            eps = onp.full(N, onp.nan)
+        own_rows = ~onp.isnan(eps)
+        d = P.BounceData(
             robot=self.robot, boundary=bd, taus=jnp.asarray(taus),
             lam=jnp.full(P.bounce_num_vars(free_hands), float(p["lambda"])), arms=ad,
             eps_obs=jnp.full(N, float(p["zeta_obs"])), eps_tar=jnp.full(N, float(p["zeta_tar"])),
-            psi=jnp.full(N, float(p["gamma"])), eps_own=jnp.asarray(eps_own), own_idx=own_idx,
+            psi=jnp.full(N, float(p["gamma"])), eps_own=jnp.asarray(onp.nan_to_num(eps)),
             free_hands=free_hands, arm_arm=self.scene.arm_arm, bounce=self.bounce,
         )
+        return d, own_rows
 
     def solve_bounce(self, name, p, ad, q0, qf, free_hands, own_schedule, check) -> tuple:
-        """P#b with adaptive refinement: re-solve with the sample times where the fine check failed."""
+        """P#b with adaptive refinement: re-solve with the sample times where the fine check failed.
+
+        Sample counts are padded to a multiple of SAMPLE_BUCKET (padding rows are not model rows),
+        so a refinement re-uses the compiled functions.
+        """
+        from .verify import fine_taus, model_check
+
         N_t = p["N_t"]
         base = onp.arange(1, N_t) / N_t
         extra = []
+        x_start = None
         for attempt in range(self.max_refinements + 1):
-            taus = onp.sort(onp.concatenate([base, onp.asarray(extra, dtype=float)]))
-            d = self.bounce_data(p, ad, q0, qf, free_hands, taus, own_schedule)
+            real = onp.sort(onp.concatenate([base, onp.asarray(extra, dtype=float)]))
+            N = int(math.ceil(len(real) / SAMPLE_BUCKET) * SAMPLE_BUCKET)
+            taus = onp.concatenate([real, onp.full(N - len(real), real[-1])])
+            d, own_rows = self.bounce_data(p, ad, q0, qf, free_hands, taus, own_schedule)
             lo, hi = P.bounce_bounds(d, self.robot)
-            x0 = onp.clip(P.x_from_theta(q0, free_hands), lo, hi)
+            x0 = onp.clip(P.x_from_theta(q0, free_hands) if x_start is None else x_start, lo, hi)
             nlp = P.bounce_nlp(d, lo, hi)
-            res = ipopt.solve(nlp, d, x0, lo, hi, self.preset, self.ipopt_options, self._scaling(nlp))
+            mask = P.bounce_row_mask(nlp, len(real), N, own_rows)
+            self.built.append((name, nlp, d, x0, lo, hi, mask, self._scaling(nlp)))
+            res = self._solve(nlp, d, x0, lo, hi, self._scaling(nlp), row_mask=mask, screen=self.screen)
             bd = P.bounce_boundary(d, res.x)
-            stage_check = dataclasses.replace(check)
-            from .verify import fine_taus, model_check
-
-            fine = fine_taus(N_t, self.fine_factor)
-            worst, where = model_check(self.robot, bd, self.bounce, stage_check, fine, N_t)
-            failing = sorted({float(t) for t in where if not onp.any(onp.isclose(taus, t))})
-            if not self.refine or not failing or not res.success:
+            worst, where = model_check(self.robot, bd, self.bounce, check, fine_taus(N_t, self.fine_factor), N_t)
+            failing = sorted({float(t) for t in where if not onp.any(onp.isclose(real, t))})
+            if self.dry or not self.refine or not failing or not res.success:
                 break
             extra += failing
-        fam = nlp.family_values(res.g)
-        slack = {k: float(v.min()) for k, v in fam.items() if v.size}
-        Q = P.bounce_samples(d, res.x)
+            x_start = res.x
+        fam = nlp.family_values(onp.where(mask, res.g, onp.inf))
+        slack = {k: float(v.min()) for k, v in fam.items() if v.size and onp.isfinite(v.min())}
+        Q = P.bounce_samples(d, res.x)[: len(real)]
         slack["joint_limits"] = float(P.joint_limit_slack(self.robot, Q).min())
         result = ProblemResult(name, "P#b", P.bounce_num_vars(free_hands), N_t, len(extra),
-                               nlp.structure.m, res.objective, res.status, res.message, res.iterations,
+                               int(mask.sum()), res.objective, res.status, res.message, res.iterations,
                                res.solve_time, res.compile_time, res.max_violation, slack, res.eval_time,
-                               res.x)
+                               res.x, rows_passed=res.rows_passed, solves=res.solves)
         return result, bd, sorted(extra)
 
     # ----------------------------------------------------------------- a whole task
@@ -496,7 +524,11 @@ class TaskPlanner:
             q_plan0 = q_start
             if lead is not None:
                 q_lead = solved[lead]
-                exempt = tuple((s, own_names[s], HAND_SPHERES) for s in (0, 1)) if kind == "go-home" else ()
+                if kind == "go-home":
+                    exempt = tuple((s, own_names[s], HAND_SPHERES) for s in (0, 1))
+                else:  # lifting a carried object out of its support (e.g. a hole of the base)
+                    exempt = tuple((s, b.name, 15) for s in (0, 1) for b in world.values()
+                                   if b.name not in own_names and _overlaps(b, world[own_names[s]]))
                 chk = CheckContext(arms=ad, own_schedule=None, boxes=self._boxes(world, carrying),
                                    exempt=exempt, carried_names=tuple(own_names) if carrying else (),
                                    **ctx_base)
@@ -529,7 +561,7 @@ class TaskPlanner:
                 exempt = tuple((s, own_names[s], HAND_SPHERES) for s in (0, 1))
                 if carrying:  # the carried column goes into a hole of the base
                     exempt = tuple((s, b.name, 15) for s in (0, 1) for b in world.values()
-                                   if b.name not in own_names and self._holds_place(b, s))
+                                   if b.name not in own_names and _overlaps(b, self._placed(s)))
                 chk = CheckContext(arms=ad, own_schedule=None, boxes=self._boxes(world, carrying),
                                    exempt=exempt, carried_names=tuple(own_names) if carrying else (),
                                    **ctx_base)
@@ -542,8 +574,7 @@ class TaskPlanner:
                 for s in (0, 1):
                     h = sc.hands[s]
                     g_t, pl_t = sc.targets[h.grasp_target], sc.targets[h.place_target]
-                    world[own_names[s]] = _moved(world[own_names[s]], pl_t.rotation @ g_t.rotation.T,
-                                                 g_t.position, pl_t.position)
+                    world[own_names[s]] = self._placed(s)
         params = {"movements": self.params, "preset": self.preset, "bounce": self.bounce,
                   "ellipsoid": self.ellipsoid, "ipopt_options": ipopt.PRESETS[self.preset],
                   "row_scaling": FAMILY_SCALING, "refine": self.refine}
@@ -553,16 +584,20 @@ class TaskPlanner:
         own = [h.object for h in self.scene.hands]
         return tuple(b for n, b in world.items() if not (carrying and n in own))
 
-    def _holds_place(self, box: Box, side: int) -> bool:
-        """Whether `box` is the support the carried object of `side` is placed into (its place
-        position, projected, lies inside the box's footprint and the object overlaps it)."""
+    def _placed(self, side: int) -> Box:
+        """The object of `side` at its place pose."""
         h = self.scene.hands[side]
         g_t, pl_t = self.scene.targets[h.grasp_target], self.scene.targets[h.place_target]
-        obj = _moved(self.scene.object(h.object), pl_t.rotation @ g_t.rotation.T, g_t.position,
-                     pl_t.position)
-        loc = box.rotation.T @ (obj.position - box.position)
-        reach = onp.abs(box.rotation.T @ obj.rotation) @ (obj.size / 2)
-        return bool(onp.all(onp.abs(loc) <= box.size / 2 + reach))
+        return _moved(self.scene.object(h.object), pl_t.rotation @ g_t.rotation.T, g_t.position,
+                      pl_t.position)
+
+
+def _overlaps(box: Box, obj: Box) -> bool:
+    """Whether two boxes overlap along the support box's axes (a column standing in a hole of a
+    plate overlaps the plate): the carried object's extent is projected on the box's axes."""
+    loc = box.rotation.T @ (obj.position - box.position)
+    extent = onp.abs(box.rotation.T @ obj.rotation) @ (obj.size / 2)
+    return bool(onp.all(onp.abs(loc) < box.size / 2 + extent))
 
 
 def own_margin(taus, N_t: int, zeta: float, schedule: str):
@@ -580,9 +615,10 @@ def own_margin(taus, N_t: int, zeta: float, schedule: str):
 
 
 def plan_task(scene, robot=None, overrides=None, preset="default", bounce="paper",
-              ellipsoid="inscribed", refine=True, verify=True) -> Plan:
+              ellipsoid="scene", refine=True, verify=True, screen=None, **options) -> Plan:
     """Plan a whole task (e.g. "task1", "task2" or a Scene) and verify it independently."""
-    planner = TaskPlanner(scene, robot, overrides, preset, bounce, ellipsoid, refine)
+    planner = TaskPlanner(scene, robot, overrides, preset, bounce, ellipsoid, refine, screen=screen,
+                          **options)
     plan = planner.plan()
     if verify:
         from .verify import verify_plan
