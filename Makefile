@@ -1,4 +1,4 @@
-# make demo: plan the main job; make test: the test suite. Each does every install step itself:
+# make demo: plan Task 2 (the main job); make test: the test suite. Each does every install step itself:
 # Debian's IPOPT (for cyipopt), a virtual environment in .venv, and jaxplan in editable mode.
 PYTHON ?= python3
 VENV ?= .venv
@@ -19,8 +19,7 @@ $(STAMP): pyproject.toml tools/install-system-deps
 
 demo: $(STAMP)
 	$(VENV)/bin/jaxplan fk
-	$(VENV)/bin/jaxplan scene task1 --out $(OUT)/task1_home.glb
-	$(VENV)/bin/jaxplan scene task2 --out $(OUT)/task2_home.glb
+	$(VENV)/bin/jaxplan plan task2 --out $(OUT)/task2
 
 test: $(STAMP)
 	$(PY) -m pytest

@@ -170,8 +170,26 @@ def _final_fn(x, d: FinalData):
     return f, (pos, ori, obs, tar, body, aa)
 
 
-def final_nlp(d: FinalData, lo, hi) -> NLP:
-    """The (cached) NLP of P#a for the structure of `d`."""
+REACH_FAMILIES = ("obstacles", "other_target", "body", "arm_arm")
+REACH_POSITION_SCALE = 100.0  # mm: hand position errors enter the reach objective in units of 10 cm
+
+
+def _reach_fn(x, d: FinalData):
+    """Reaching problem used to find a start for P#a: min Σ_A ‖e_A/100 mm‖² + ‖x_H − x_t‖² +
+    ‖z_H − z_t‖² + 1e-3·Σλ(θ_ref − θ)² subject to the clearance families of P#a (no hand rows)."""
+    f_pa, rows = _final_fn(x, d)
+    q = final_posture(x, d)
+    pts = K.both_arm_points(d.robot, split_posture(q)[0])
+    e = (pts.hand + d.d_ho[:, None] * pts.R_hand[:, :, 2] - d.goal_pos) / REACH_POSITION_SCALE
+    ex, ez = pts.R_hand[:, :, 0] - d.goal_x, pts.R_hand[:, :, 2] - d.goal_z
+    f = jnp.sum(e * e) + jnp.sum(ex * ex) + jnp.sum(ez * ez) + 1e-3 * f_pa
+    return f, rows[2:]
+
+
+def final_nlp(d: FinalData, lo, hi, reach: bool = False) -> NLP:
+    """The (cached) NLP of P#a for the structure of `d` (or of its reaching problem)."""
+    if reach:
+        return cached_nlp(("reach",), [Group(tuple(range(14)), _reach_fn, REACH_FAMILIES)], 14, d, lo, hi)
     return cached_nlp(("final",), [Group(tuple(range(14)), _final_fn, FINAL_FAMILIES)], 14, d, lo, hi)
 
 

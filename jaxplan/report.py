@@ -37,7 +37,7 @@ def paper_table(plan) -> str:
     """One column per problem: N, N_t (+ refinement samples), M, Obj, CPU, ours beside the paper's."""
     paper = PAPER.get(plan.task, {})
     names = [r.name for r in plan.problems]
-    width = 17
+    width = 20
     lines = ["".ljust(10) + "".join(n.rjust(width) for n in names)]
 
     def row(label, ours, theirs):

@@ -73,6 +73,8 @@ class ProblemResult:
     rows_passed: int = 0
     """Rows IPOPT carried after screening (M counts the model's rows)."""
     solves: int = 1
+    fallback: dict | None = None
+    """Set when the first IPOPT solve failed and the reach-then-solve fallback was used."""
 
     @property
     def success(self) -> bool:
@@ -255,7 +257,7 @@ class TaskPlanner:
     """Plans a task of a scene with IPOPT; keeps the world state (object poses) between movements."""
 
     def __init__(self, scene, robot=None, overrides=None, preset="default", bounce="paper",
-                 ellipsoid="scene", refine=True, max_refinements=6, fine_factor=10,
+                 ellipsoid="scene", refine=True, max_refinements=10, fine_factor=10,
                  ipopt_options=None, screen=None, row_scaling=True, dry=False):
         self.scene = load_scene(scene) if isinstance(scene, str) else scene
         self.robot = load_robot("aros") if robot is None else robot
@@ -360,6 +362,19 @@ class TaskPlanner:
         nlp = P.final_nlp(d, lo, hi)
         self.built.append((name, nlp, d, onp.asarray(x0), lo, hi, None, self._scaling(nlp)))
         res = self._solve(nlp, d, x0, lo, hi, self._scaling(nlp))
+        fallback = None
+        if not self.dry and not res.success:
+            # Fallback: reach the goal without the thin hand rows first (a collision-free posture
+            # near the target), then solve P#a from there. Times and iterations add up.
+            reach = P.final_nlp(d, lo, hi, reach=True)
+            r1 = ipopt.solve(reach, d, x0, lo, hi, self.preset, self.ipopt_options, self._scaling(reach))
+            r2 = self._solve(nlp, d, r1.x, lo, hi, self._scaling(nlp))
+            fallback = {"first_status": res.status, "reach_status": r1.status,
+                        "reach_iterations": r1.iterations}
+            for k in ("iterations", "solve_time", "eval_time"):
+                setattr(r2, k, getattr(res, k) + getattr(r1, k) + getattr(r2, k))
+            r2.compile_time = res.compile_time + r1.compile_time
+            res = r2
         fam = nlp.family_values(res.g)
         slack = {k: float(v.min()) for k, v in fam.items() if v.size}
         slack["joint_limits"] = float(min(onp.min(res.x - lo), onp.min(hi - res.x)))
@@ -368,7 +383,7 @@ class TaskPlanner:
         return ProblemResult(name, "P#a", 14, None, 0, nlp.structure.m, res.objective, res.status,
                              res.message, res.iterations, res.solve_time, res.compile_time,
                              res.max_violation, slack, res.eval_time, res.x, errs,
-                             rows_passed=res.rows_passed, solves=res.solves), d, q
+                             rows_passed=res.rows_passed, solves=res.solves, fallback=fallback), d, q
 
     def _solve(self, nlp, d, x0, lo, hi, scaling, **kw):
         if not self.dry:

@@ -1,0 +1,101 @@
+"""Whole tasks planned with IPOPT, checked against the paper and independently verified."""
+
+import json
+
+import numpy as onp
+import pytest
+import trimesh
+
+import jaxplan
+from jaxplan.report import paper_table, save_plan, verification_summary
+from jaxplan.tasks import PAPER, TaskPlanner, UnreachableTarget, plan_task
+
+_PLANS = {}
+
+
+def planned(task, **kw):
+    key = (task, tuple(sorted(kw.items())))
+    if key not in _PLANS:
+        _PLANS[key] = plan_task(task, screen=10.0, **kw)
+    return _PLANS[key]
+
+
+@pytest.mark.parametrize("task", ["task1", "task2"])
+def test_task_is_solved_and_verified(task, tmp_path, robot):
+    plan = planned(task)
+    paper = PAPER[task]
+    assert [r.name for r in plan.problems] == list(paper)
+    for r in plan.problems:
+        assert r.status == 0, (r.name, r.status, r.message, r.min_slack)
+        assert r.N == paper[r.name][0] and r.N_t == paper[r.name][1]
+        assert r.max_violation < 1e-6
+    # the P#a problem that starts from the initial posture: within 10 % of the paper's objective
+    p1a1 = plan.result("P1a1").objective
+    assert abs(p1a1 - paper["P1a1"][3]) <= 0.10 * paper["P1a1"][3], p1a1
+    rep = plan.verification
+    model_failures = [f for f in rep["failures"] if "inside the box" not in f]
+    assert not model_failures, model_failures
+    for st in rep["stages"]:
+        assert st["samples"] >= 10 * 2
+    for j in rep["junctions"]:
+        assert j["position"] < 1e-9 and j["velocity"] < 1e-9
+    for errs in rep["hand_errors"].values():
+        for e in errs.values():
+            assert e["position_mm"] <= 1.0 + 1e-6
+    text = paper_table(plan) + verification_summary(rep)
+    assert "P1a1" in text and ("PASSED" in text or "FAILED" in text)
+    paths = save_plan(plan, robot, jaxplan.load_scene(task), tmp_path)
+    res = json.loads(paths["results"].read_text())
+    assert {p["name"] for p in res["problems"]} == set(paper)
+    z = onp.load(paths["trajectory"])
+    assert z["theta"].shape[1] == 22 and z["t"].shape[0] == z["theta_ddot"].shape[0]
+    assert onp.all(onp.diff(z["t"]) > 0)
+    assert abs(z["t"][-1] - plan.duration) < 1e-9
+    assert onp.allclose(z["theta"][0], robot.q_home) and onp.allclose(z["theta"][-1], robot.q_home)
+    assert paths["hand_speed"].stat().st_size > 1000 and paths["joint_angles"].stat().st_size > 1000
+    assert len(trimesh.load(paths["motion"]).geometry) > 100
+
+
+def test_refinement_catches_violations_between_samples():
+    """Without refinement the fine re-check finds the model violated between the N_t samples of
+    some P#b; with it, the plan passes and the added samples are reported apart from N_t."""
+    plan = planned("task2")
+    assert sum(len(v) for v in plan.refinements.values()) > 0
+    coarse = planned("task2", refine=False)
+    fails = [f for f in coarse.verification["failures"] if "violated" in f]
+    assert fails, "expected the fine check to catch violations between samples"
+    for r in coarse.problems:
+        assert r.added_samples == 0
+
+
+def test_unreachable_target_is_reported_before_solving(task2):
+    import dataclasses
+
+    tgt = task2.targets["GreenColumn_targetLeft"]
+    far = dataclasses.replace(tgt, position=tgt.position + onp.array([-1500.0, 0.0, 0.0]))
+    scene = dataclasses.replace(task2, targets={**task2.targets, tgt.name: far})
+    with pytest.raises(UnreachableTarget, match=r"left arm cannot reach GreenColumn_targetLeft.*mm"):
+        TaskPlanner(scene).plan()
+
+
+@pytest.mark.parametrize("over,msg", [
+    ({"zeta_obs": -1.0}, "zeta_obs = -1.0: expected a number >= 0"),
+    ({"t_b": 1.2}, r"t_b = 1.2: expected a number in the open interval \(0, 1\)"),
+    ({"m2.N_t": 1}, "N_t = 1: expected an integer >= 2"),
+    ({"T": 0.0}, "T = 0.0: expected a number > 0"),
+    ({"speed": 3.0}, "parameter 'speed': unknown"),
+    ({"m9.T": 1.0}, "movement prefix m1..m3"),
+    ({"beta": "big"}, "beta = 'big': expected a finite number"),
+])
+def test_invalid_parameters_are_rejected(over, msg):
+    with pytest.raises(ValueError, match=msg):
+        TaskPlanner("task2", overrides=over)
+
+
+def test_solver_failure_is_a_result_not_an_exception():
+    plan = plan_task("task1", ipopt_options={"max_iter": 2}, refine=False)
+    r = plan.result("P1a1")
+    assert r.status != 0 and not r.success
+    assert r.min_slack["hand_position"] < 0  # which family is violated, and by how much
+    assert not plan.verification["passed"]
+    assert any("P1a1: IPOPT status" in f for f in plan.verification["failures"])
