@@ -248,11 +248,8 @@ def theta_b_from_x(x, theta_0, free_hands: bool):
 
 
 def x_from_theta(theta, free_hands: bool):
-    """P#b variables from a posture (22,): arm joints [and (F1, F3)] of each arm."""
-    theta = onp.asarray(theta)
-    if not free_hands:
-        return onp.concatenate([theta[0:7], theta[11:18]])
-    return onp.concatenate([theta[0:7], theta[[8, 10]], theta[11:18], theta[[19, 21]]])
+    """P#b variables from a posture (22,) (host side): arm joints [and (F1, F3)] of each arm."""
+    return onp.asarray(x_from_theta_jnp(jnp.asarray(theta), free_hands))
 
 
 def _samples_min_jerk(d: BounceData):
@@ -291,6 +288,7 @@ def _bounce_fn(x, d: BounceData):
 
 
 def x_from_theta_jnp(theta, free_hands: bool):
+    """P#b variables from a posture (22,): arm joints [and (F1, F3)] of each arm."""
     if not free_hands:
         return jnp.concatenate([theta[0:7], theta[11:18]])
     return jnp.concatenate([theta[0:7], theta[8:9], theta[10:11], theta[11:18], theta[19:20], theta[21:22]])

@@ -12,16 +12,13 @@ and open again in the retreat after placing. Units: mm, rad, s.
 
 import dataclasses
 import math
-import time
 
-import jax
 import jax.numpy as jnp
 import numpy as onp
 
 from . import ipopt
 from . import kinematics as K
 from . import problems as P
-from .geometry import box_ellipsoid
 from .robot import Robot, SphereRadii, load_robot
 from .scene import Box, Scene, boxes_ellipsoids, load_scene
 from .trajectory import Boundary, evaluate, static_boundary
@@ -212,7 +209,6 @@ def validate_params(p: dict, where: str):
 # --------------------------------------------------------------------------- scene helpers
 
 
-_ellipsoids = boxes_ellipsoids
 
 
 def arm_reach(robot: Robot) -> float:
@@ -333,9 +329,9 @@ class TaskPlanner:
             cp, cR = onp.zeros((2, 3)), onp.tile(onp.eye(3), (2, 1, 1))
             offsets, radius = onp.zeros((2, 0, 3)), onp.zeros(2)
         return P.ArmsData(
-            radii=params_radii, obstacles=_ellipsoids(list(obstacles), kind),
-            other_target=_ellipsoids(list(other) if other_on else [dummy, dummy], kind),
-            own_target=_ellipsoids(list(own) if own_on else [dummy, dummy], kind),
+            radii=params_radii, obstacles=boxes_ellipsoids(list(obstacles), kind),
+            other_target=boxes_ellipsoids(list(other) if other_on else [dummy, dummy], kind),
+            own_target=boxes_ellipsoids(list(own) if own_on else [dummy, dummy], kind),
             carried_p=jnp.asarray(cp), carried_R=jnp.asarray(cR), carried_offsets=jnp.asarray(offsets),
             carried_radius=jnp.asarray(radius), obstacle_rows=rows, other_target_on=other_on,
             own_target_on=own_on,
@@ -496,10 +492,8 @@ class TaskPlanner:
                 obstacles = [b for n, b in world.items() if n not in own_names]
                 other = [world[own_names[1]], world[own_names[0]]]
                 ad = self._arms_data(radii, list(world.values()), obstacles, other=other)
-                hands_pre, hands_final = (self.hands[s]["open"] for s in (0, 1)), None
                 q_hand_pre = onp.stack([self.hands[s]["open"] for s in (0, 1)])
                 q_hand_final = onp.stack([self.hands[s]["closed"] for s in (0, 1)])
-                del hands_pre, hands_final
             elif carrying:
                 for s in (0, 1):
                     tgt = grasp_target[s]
@@ -587,8 +581,6 @@ class TaskPlanner:
                 q = q_fin.copy()
             if carrying:  # objects now stand at their place poses
                 for s in (0, 1):
-                    h = sc.hands[s]
-                    g_t, pl_t = sc.targets[h.grasp_target], sc.targets[h.place_target]
                     world[own_names[s]] = self._placed(s)
         params = {"movements": self.params, "preset": self.preset, "bounce": self.bounce,
                   "ellipsoid": self.ellipsoid, "ipopt_options": ipopt.PRESETS[self.preset],

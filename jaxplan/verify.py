@@ -6,7 +6,6 @@ problems used; the true distance, with trimesh, between every sphere and every r
 world; the continuity of the chained stages; the final hand pose errors of every P#a.
 """
 
-import math
 
 import jax
 import jax.numpy as jnp

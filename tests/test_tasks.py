@@ -43,7 +43,7 @@ def test_task_is_solved_and_verified(task, tmp_path, robot):
         assert j["position"] < 1e-9 and j["velocity"] < 1e-9
     for errs in rep["hand_errors"].values():
         for e in errs.values():
-            assert e["position_mm"] <= 1.0 + 1e-6
+            assert e["position_mm"] ** 2 <= 1.0 + 1e-4  # β = 1 mm², within IPOPT's constr_viol_tol
     text = paper_table(plan) + verification_summary(rep)
     assert "P1a1" in text and ("PASSED" in text or "FAILED" in text)
     paths = save_plan(plan, robot, jaxplan.load_scene(task), tmp_path)
