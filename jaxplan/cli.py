@@ -1,4 +1,4 @@
-"""The `jaxplan` command line: forward kinematics, scene export (and, later, planning)."""
+"""The `jaxplan` command line: forward kinematics, scene export, planning, metrics, sweeps."""
 
 import argparse
 import json
@@ -90,6 +90,53 @@ def _plan(args) -> int:
     return 0 if plan.all_solved else 1
 
 
+def _metrics(args) -> int:
+    import jaxplan
+    from jaxplan.plan_metrics import metrics_text, trajectory_metrics
+
+    from pathlib import Path
+
+    d = Path(args.dir)
+    res, traj = d / "results.json", d / "trajectory.npz"
+    for f in (res, traj):
+        if not f.exists():
+            raise ValueError(f"{d}: no {f.name}; expected the output directory of `jaxplan plan --out DIR`")
+    results = json.loads(res.read_text())
+    if "stages" not in results:
+        raise ValueError(f"{res}: no 'stages' list (written by an older jaxplan); plan it again")
+    z = onp.load(traj)
+    robot = jaxplan.load_robot(args.robot)
+    m = trajectory_metrics(robot, z["t"], z["theta"], results["stages"], args.scope)
+    if args.json:
+        print(json.dumps(m, indent=1))
+        return 0
+    print(f"Human-likeness metrics of {results['task']} ({d}), scope {args.scope!r}; "
+          f"units s, mm, mm/s, rad")
+    print(metrics_text(m), end="")
+    return 0
+
+
+def _sweep(args) -> int:
+    from jaxplan.sweeps import load_config, sweep
+
+    cfg = load_config(args.config)
+    out = args.out or cfg.get("out")
+    if out is None:
+        raise ValueError("sweep: give --out DIR (or out = \"DIR\" in the config)")
+    try:
+        res = sweep(cfg["target"], grid=cfg.get("grid"), cases=cfg.get("cases"), out=out,
+                    scope=cfg.get("scope", "plan"), progress=not args.no_progress,
+                    restart=args.restart, max_cases=args.max_cases, **cfg.get("options", {}))
+    except KeyboardInterrupt:
+        return 130
+    df = res.frame
+    counts = df["status"].value_counts().to_dict() if len(df) else {}
+    print(f"{len(df)} of {res.cases} cases in {res.path} (ran {res.ran} now, {res.skipped} were done): "
+          + ", ".join(f"{k} {v}" for k, v in sorted(counts.items())))
+    print(f"table: {res.csv} and {res.parquet}/")
+    return 0
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="jaxplan", description=__doc__)
     sub = parser.add_subparsers(dest="command", required=True)
@@ -116,6 +163,20 @@ def main(argv=None) -> int:
                    help="P#b row screening threshold (scaled row value); 0 disables")
     p.add_argument("--robot", default="aros")
     p.set_defaults(func=_plan)
+    p = sub.add_parser("metrics", help="human-likeness metrics of a saved plan (jaxplan plan --out DIR)")
+    p.add_argument("dir", help="a directory written by jaxplan plan --out")
+    p.add_argument("--scope", default="plan", choices=["plan", "movement", "task"],
+                   help="segments: each movement's P#b trajectory, whole movements, or the task")
+    p.add_argument("--json", action="store_true", help="print one JSON object")
+    p.add_argument("--robot", default="aros")
+    p.set_defaults(func=_metrics)
+    p = sub.add_parser("sweep", help="run a parameter sweep from a TOML config (resumes if interrupted)")
+    p.add_argument("config", help="sweep config: target, [grid] or [[cases]], [options]")
+    p.add_argument("--out", help="output directory (results.csv, results.parquet/, sweep.json)")
+    p.add_argument("--restart", action="store_true", help="discard the finished cases in --out")
+    p.add_argument("--max-cases", type=int, help="run at most this many new cases, then stop")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.set_defaults(func=_sweep)
     args = parser.parse_args(argv)
     if getattr(args, "screen", None) == 0:
         args.screen = None

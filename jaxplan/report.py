@@ -15,6 +15,7 @@ import jax.numpy as jnp
 import numpy as onp
 
 from . import kinematics as K
+from .plan_metrics import stage_table
 from .tasks import PAPER
 
 
@@ -121,7 +122,7 @@ def save_plan(plan, robot, scene, out_dir, dt: float = 0.01) -> dict:
         "task": plan.task, "machine": machine(), "params": plan.params,
         "problems": [r.to_dict() for r in plan.problems], "paper": PAPER.get(plan.task, {}),
         "refinement_samples": plan.refinements, "verification": plan.verification,
-        "duration_s": plan.duration,
+        "duration_s": plan.duration, "stages": stage_table(plan),
     }
     paths["results"] = out / "results.json"
     paths["results"].write_text(json.dumps(_to_json(results), indent=1))

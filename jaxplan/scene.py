@@ -118,6 +118,29 @@ class Scene:
         return boxes_ellipsoids(boxes, kind)
 
 
+def with_offsets(scene: Scene, offsets: dict) -> Scene:
+    """A copy of the scene with objects or targets moved: offsets {name: (dx, dy, dz) mm, world frame}.
+
+    A name is looked up among the objects first, then the targets. Moving an object does not move
+    its hand target (give both to move a grasped column with its goal).
+    """
+    objects, targets = list(scene.objects), dict(scene.targets)
+    for name, d in offsets.items():
+        d = onp.asarray(d, dtype=float)
+        if d.shape != (3,) or not onp.all(onp.isfinite(d)):
+            raise ValueError(f"offset of {name!r} = {d.tolist()}: expected 3 finite numbers (mm)")
+        idx = [i for i, b in enumerate(objects) if b.name == name]
+        if idx:
+            b = objects[idx[0]]
+            objects[idx[0]] = dataclasses.replace(b, position=b.position + d)
+        elif name in targets:
+            targets[name] = dataclasses.replace(targets[name], position=targets[name].position + d)
+        else:
+            raise ValueError(f"offset of {name!r}: no such object or target in scene {scene.name}; "
+                             f"objects: {list(scene.object_names)}, targets: {sorted(targets)}")
+    return dataclasses.replace(scene, objects=tuple(objects), targets=targets)
+
+
 def boxes_ellipsoids(boxes, kind: str = "scene"):
     """Ellipsoid pytree (K,) of a list of Boxes; K = 0 gives empty leaves."""
     if kind != "scene" and kind not in ELLIPSOID_SIZES:

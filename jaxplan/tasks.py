@@ -103,7 +103,7 @@ class CheckContext:
     arms: P.ArmsData
     eps_obs: float
     eps_tar: float
-    gamma: float
+    psi: float
     arm_arm: bool
     own_schedule: str | None  # "approach", "retreat" or None
     zeta_own: float
@@ -161,12 +161,15 @@ def movement_params(scene: Scene, overrides: dict | None = None) -> list:
     """Per-movement parameter dicts from the scene, with overrides applied.
 
     overrides: {"zeta_obs": 5.0} applies to every movement; {"m2.N_t": 15} to movement 2 only.
-    Names: N_t, beta, delta, zeta_tar, zeta_obs, gamma, lambda, T, t_b, T_approach.
+    Names: N_t, beta, delta, zeta_tar, zeta_obs, gamma, psi, lambda, T, t_b, T_approach.
+    psi (mm), the arm-arm clearance ψ(t_i) along the trajectory, defaults to gamma (the final
+    posture's arm-arm clearance γ).
     """
     out = []
     for i, mv in enumerate(scene.movements):
         p = dict(mv.params)
         p["T_approach"] = 0.5
+        p["psi"] = None
         out.append(p)
     for key, value in (overrides or {}).items():
         target = range(len(out))
@@ -181,6 +184,8 @@ def movement_params(scene: Scene, overrides: dict | None = None) -> list:
         for i in target:
             out[i][name] = value
     for i, p in enumerate(out):
+        if p["psi"] is None:
+            p["psi"] = p["gamma"]
         validate_params(p, f"movement {i + 1}")
     return out
 
@@ -190,11 +195,12 @@ def validate_params(p: dict, where: str):
     def bad(name, rule):
         raise ValueError(f"{where}: parameter {name} = {p[name]!r}: expected {rule}")
 
-    for name in ("beta", "delta", "zeta_tar", "zeta_obs", "gamma", "lambda", "T", "t_b", "T_approach"):
+    for name in ("beta", "delta", "zeta_tar", "zeta_obs", "gamma", "psi", "lambda", "T", "t_b",
+                 "T_approach"):
         v = p[name]
         if not isinstance(v, (int, float)) or isinstance(v, bool) or not math.isfinite(v):
             bad(name, "a finite number")
-    for name in ("zeta_tar", "zeta_obs", "gamma", "lambda"):
+    for name in ("zeta_tar", "zeta_obs", "gamma", "psi", "lambda"):
         if p[name] < 0:
             bad(name, "a number >= 0")
     for name in ("beta", "delta", "T", "T_approach"):
@@ -254,7 +260,7 @@ class TaskPlanner:
 
     def __init__(self, scene, robot=None, overrides=None, preset="default", bounce="paper",
                  ellipsoid="scene", refine=True, max_refinements=10, fine_factor=10,
-                 ipopt_options=None, screen=None, row_scaling=True, dry=False):
+                 ipopt_options=None, screen=None, row_scaling=True, dry=False, movements=None):
         self.scene = load_scene(scene) if isinstance(scene, str) else scene
         self.robot = load_robot("aros") if robot is None else robot
         if preset not in ipopt.PRESETS:
@@ -262,6 +268,12 @@ class TaskPlanner:
         if bounce not in ("paper", "hump"):
             raise ValueError(f"bounce: expected 'paper' or 'hump', got {bounce!r}")
         self.params = movement_params(self.scene, overrides)
+        n = len(self.params)
+        if movements is not None and (isinstance(movements, bool) or not isinstance(movements, int)
+                                      or not 1 <= movements <= n):
+            raise ValueError(f"movements = {movements!r}: expected an integer in 1..{n} (plan the "
+                             f"first k movements of {self.scene.name})")
+        self.movements = n if movements is None else movements
         self.preset, self.bounce, self.ellipsoid = preset, bounce, ellipsoid
         self.refine, self.max_refinements, self.fine_factor = refine, max_refinements, fine_factor
         self.ipopt_options = dict(ipopt_options or {})
@@ -428,7 +440,7 @@ class TaskPlanner:
             robot=self.robot, boundary=bd, taus=jnp.asarray(taus),
             lam=jnp.full(P.bounce_num_vars(free_hands), float(p["lambda"])), arms=ad,
             eps_obs=jnp.full(N, float(p["zeta_obs"])), eps_tar=jnp.full(N, float(p["zeta_tar"])),
-            psi=jnp.full(N, float(p["gamma"])), eps_own=jnp.asarray(onp.nan_to_num(eps)),
+            psi=jnp.full(N, float(p["psi"])), eps_own=jnp.asarray(onp.nan_to_num(eps)),
             free_hands=free_hands, arm_arm=self.scene.arm_arm, bounce=self.bounce,
         )
         return d, own_rows
@@ -484,7 +496,7 @@ class TaskPlanner:
         grasp_rel = [None, None]  # carried object pose in the hand frame
         grasp_target = [sc.targets[h.grasp_target] for h in sc.hands]
 
-        for mi, (mv, p) in enumerate(zip(sc.movements, self.params)):
+        for mi, (mv, p) in enumerate(zip(sc.movements[:self.movements], self.params)):
             radii = _radii(mv.radii)
             kind = mv.name
             carrying = kind == "transport-insert"
@@ -511,7 +523,7 @@ class TaskPlanner:
                 q_hand_pre = q_hand_final = onp.stack([self.hands[s]["open"] for s in (0, 1)])
 
             ctx_base = dict(eps_obs=float(p["zeta_obs"]), eps_tar=float(p["zeta_tar"]),
-                            gamma=float(p["gamma"]), arm_arm=sc.arm_arm, zeta_own=float(p["zeta_tar"]))
+                            psi=float(p["psi"]), arm_arm=sc.arm_arm, zeta_own=float(p["zeta_tar"]))
             # ---- the P#a chain
             finals = list(mv.finals)
             q_start = q.copy()
@@ -584,7 +596,7 @@ class TaskPlanner:
                     world[own_names[s]] = self._placed(s)
         params = {"movements": self.params, "preset": self.preset, "bounce": self.bounce,
                   "ellipsoid": self.ellipsoid, "ipopt_options": ipopt.PRESETS[self.preset],
-                  "row_scaling": FAMILY_SCALING, "refine": self.refine}
+                  "row_scaling": FAMILY_SCALING, "refine": self.refine, "planned_movements": self.movements}
         return Plan(sc.name, problems, stages, params, None, refinements)
 
     def _boxes(self, world, carrying):

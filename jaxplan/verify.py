@@ -53,7 +53,7 @@ def model_families(robot, bd, bounce, ctx, taus, N_t):
     else:
         eps_own = onp.full(n, onp.nan)
     rows, S = _model_rows(robot, jnp.asarray(Q), ctx.arms, jnp.full(n, ctx.eps_obs),
-                          jnp.full(n, ctx.eps_tar), jnp.full(n, ctx.gamma),
+                          jnp.full(n, ctx.eps_tar), jnp.full(n, ctx.psi),
                           jnp.asarray(onp.nan_to_num(eps_own)))
     out = {}
     for name, v in rows.items():

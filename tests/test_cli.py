@@ -40,3 +40,8 @@ def test_scene_export(tmp_path, capsys):
     names = " ".join(loaded.geometry)
     assert "MagentaColumn" in names and "Table" in names and "sphere_1_14" in names
     assert main(["scene", "nowhere", "--out", str(out)]) == 2
+
+
+def test_metrics_of_a_directory_without_a_plan(tmp_path, capsys):
+    assert main(["metrics", str(tmp_path)]) == 2
+    assert "no results.json" in capsys.readouterr().err

@@ -7,6 +7,7 @@ import pytest
 import trimesh
 
 import jaxplan
+from jaxplan.cli import main
 from jaxplan.report import paper_table, save_plan, verification_summary
 from jaxplan.tasks import PAPER, TaskPlanner, UnreachableTarget, plan_task
 
@@ -21,7 +22,7 @@ def planned(task, **kw):
 
 
 @pytest.mark.parametrize("task", ["task1", "task2"])
-def test_task_is_solved_and_verified(task, tmp_path, robot):
+def test_task_is_solved_and_verified(task, tmp_path, robot, capsys):
     plan = planned(task)
     paper = PAPER[task]
     assert [r.name for r in plan.problems] == list(paper)
@@ -56,6 +57,14 @@ def test_task_is_solved_and_verified(task, tmp_path, robot):
     assert onp.allclose(z["theta"][0], robot.q_home) and onp.allclose(z["theta"][-1], robot.q_home)
     assert paths["hand_speed"].stat().st_size > 1000 and paths["joint_angles"].stat().st_size > 1000
     assert len(trimesh.load(paths["motion"]).geometry) > 100
+    # the metric table of the saved plan, one segment per movement
+    assert main(["metrics", str(tmp_path), "--json"]) == 0
+    m = json.loads(capsys.readouterr().out)
+    assert list(m) == [f"m{i + 1}" for i in range(len(jaxplan.load_scene(task).movements))]
+    for seg in m.values():
+        assert 0.0 < seg["right"]["time_to_peak_ratio"] < 1.0 and seg["left"]["peak_speed"] > 0
+    assert main(["metrics", str(tmp_path)]) == 0
+    assert "log_dimensionless_jerk" in capsys.readouterr().out
 
 
 def test_refinement_catches_violations_between_samples():

@@ -1,0 +1,428 @@
+"""Parameter sweeps: many planning cases, one table row each, written to disk as each case finishes.
+
+A sweep runs a target (a task, or its first k movements: "task1:m1") over cases: a full grid of
+parameter values or a list of cases. Case keys are movement parameters (tasks.movement_params
+names, for every movement or one with an "mK." prefix) and scene offsets "offset.NAME.x|y|z" (mm,
+world frame) of an object or a target. The backend solves cases and yields rows; the driver appends
+each row to `DIR/results.csv` (the journal: a case is done when its line is there) and writes it as
+a part file of the Parquet dataset `DIR/results.parquet/`. A rerun with the same spec and directory
+skips the finished cases (resume); a different spec in the same directory is an error.
+"""
+
+import csv
+import dataclasses
+import hashlib
+import itertools
+import json
+import math
+import os
+import sys
+import time
+from pathlib import Path
+
+import numpy as onp
+
+from . import ipopt
+from .plan_metrics import HAND_METRICS, SCOPES, SYNC_METRICS, flatten, plan_metrics
+from .robot import SIDES, load_robot
+from .scene import Scene, load_scene, with_offsets
+from .tasks import TaskPlanner, movement_params
+
+TIME_SUFFIX = "_time_s"
+"""Columns ending in this hold wall times: the only columns that differ between identical runs."""
+PROBLEM_FIELDS = (("status", "int64"), ("objective", "float64"), ("iterations", "int64"),
+                  ("max_violation", "float64"), ("added_samples", "int64"), ("solve_time_s", "float64"))
+CASE_STATUS = ("solved", "verification-failed", "solver-failed", "error")
+SPEC_VERSION = 1
+
+
+class SweepMismatch(ValueError):
+    """The output directory holds a different sweep."""
+
+
+# --------------------------------------------------------------------------- targets and cases
+
+
+@dataclasses.dataclass(frozen=True)
+class Target:
+    """What a case plans: a scene and how many of its movements (all when None)."""
+
+    scene: Scene
+    movements: int | None = None
+
+    @property
+    def label(self) -> str:
+        return self.scene.name + ("" if self.movements is None else f":m{self.movements}")
+
+    @property
+    def problem_names(self) -> list:
+        mvs = self.scene.movements[:self.movements]
+        return [n for i, mv in enumerate(mvs)
+                for n in [f"P{i + 1}a{k + 1}" for k in range(len(mv.finals))] + [f"P{i + 1}b"]]
+
+    @property
+    def movement_count(self) -> int:
+        return len(self.scene.movements) if self.movements is None else self.movements
+
+
+def parse_target(target) -> Target:
+    """A Target from "task2", "task1:m1" (the first movement only), a scene path, a Scene or a Target."""
+    if isinstance(target, Target):
+        return target
+    if isinstance(target, Scene):
+        return Target(target)
+    if not isinstance(target, (str, Path)):
+        raise ValueError(f"target = {target!r}: expected a task name, 'task:mK', a scene path or a Scene")
+    text = str(target)
+    movements = None
+    head, sep, tail = text.rpartition(":")
+    if sep and tail.startswith("m") and tail[1:].isdigit():
+        text, movements = head, int(tail[1:])
+    scene = load_scene(text)
+    n = len(scene.movements)
+    if movements is not None and not 1 <= movements <= n:
+        raise ValueError(f"target {target!r}: movement m{movements} does not exist; {scene.name} "
+                         f"has m1..m{n}")
+    return Target(scene, movements)
+
+
+def grid_cases(grid: dict) -> list:
+    """The full grid of a {name: [values]} dict as a list of cases (the last name varies fastest)."""
+    if not isinstance(grid, dict) or not grid:
+        raise ValueError(f"grid = {grid!r}: expected a non-empty dict of parameter name -> list of values")
+    for name, values in grid.items():
+        if isinstance(values, (str, bytes)) or not hasattr(values, "__len__") or len(values) == 0:
+            raise ValueError(f"grid[{name!r}] = {values!r}: expected a non-empty list of values")
+    names = list(grid)
+    return [dict(zip(names, combo)) for combo in itertools.product(*(list(grid[n]) for n in names))]
+
+
+def _plain(v):
+    if isinstance(v, (onp.integer,)):
+        return int(v)
+    if isinstance(v, (onp.floating,)):
+        return float(v)
+    return v
+
+
+def split_case(target: Target, case: dict):
+    """(scene with the case's offsets, parameter overrides) of a case."""
+    offsets, overrides = {}, {}
+    for key, value in case.items():
+        if key.startswith("offset."):
+            parts = key.split(".")
+            if len(parts) != 3 or parts[2] not in ("x", "y", "z"):
+                raise ValueError(f"case key {key!r}: expected offset.NAME.x, offset.NAME.y or offset.NAME.z")
+            if not isinstance(value, (int, float)) or isinstance(value, bool) or not math.isfinite(value):
+                raise ValueError(f"case key {key!r} = {value!r}: expected a finite number (mm)")
+            d = offsets.setdefault(parts[1], [0.0, 0.0, 0.0])
+            d["xyz".index(parts[2])] += float(value)
+        else:
+            overrides[key] = value
+    scene = with_offsets(target.scene, offsets) if offsets else target.scene
+    return scene, overrides
+
+
+def check_cases(target: Target, cases) -> list:
+    """Validate every case before any solve; returns the cases as plain dicts."""
+    if isinstance(cases, dict) or not hasattr(cases, "__len__") or len(cases) == 0:
+        raise ValueError(f"cases: expected a non-empty list of dicts, got {cases!r}")
+    out = []
+    for i, case in enumerate(cases):
+        if not isinstance(case, dict):
+            raise ValueError(f"case {i} = {case!r}: expected a dict of parameter name -> value")
+        case = {str(k): _plain(v) for k, v in case.items()}
+        try:
+            scene, overrides = split_case(target, case)
+            movement_params(scene, overrides)
+        except (ValueError, KeyError) as err:
+            raise ValueError(f"case {i} {case}: {err}") from None
+        out.append(case)
+    return out
+
+
+# --------------------------------------------------------------------------- rows
+
+
+def columns(target: Target, cases: list, scope: str) -> list:
+    """[(name, arrow type)] of the sweep table of a target and its cases."""
+    cols = [("case", "int64")]
+    names = []
+    for c in cases:
+        names += [k for k in c if k not in names]
+    for n in names:
+        ints = all(isinstance(c.get(n), int) for c in cases if n in c)
+        cols.append((n, "int64" if ints else "float64"))
+    cols += [("status", "string"), ("error", "string"), ("problems_solved", "int64"),
+             ("problems", "int64")]
+    for p in target.problem_names:
+        cols += [(f"{p}.{f}", t) for f, t in PROBLEM_FIELDS]
+    cols += [("verification", "string"), ("verification_failures", "int64"),
+             ("min_true_distance_mm", "float64"), ("plan_time_s", "float64")]
+    segs = ["task"] if scope == "task" else [f"m{i + 1}" for i in range(target.movement_count)]
+    for s in segs:
+        for side in SIDES:
+            cols += [(f"{s}.{side}.{m}", "float64") for m in HAND_METRICS]
+        cols += [(f"{s}.sync.{m}", "float64") for m in SYNC_METRICS]
+    return cols
+
+
+def plan_row(robot, plan, scope: str = "plan") -> dict:
+    """The table fields of a planned (and possibly verified) task: statuses, objectives, metrics."""
+    row = {"problems": len(plan.problems), "problems_solved": sum(r.success for r in plan.problems)}
+    for r in plan.problems:
+        row.update({f"{r.name}.status": int(r.status), f"{r.name}.objective": float(r.objective),
+                    f"{r.name}.iterations": int(r.iterations),
+                    f"{r.name}.max_violation": float(r.max_violation),
+                    f"{r.name}.added_samples": int(r.added_samples),
+                    f"{r.name}.solve_time_s": float(r.solve_time)})
+    rep = plan.verification
+    if rep is not None:
+        row["verification"] = "passed" if rep["passed"] else "failed"
+        row["verification_failures"] = len(rep["failures"])
+        row["min_true_distance_mm"] = min(s["true_min_distance_mm"] for s in rep["stages"])
+    if not plan.all_solved:
+        row["status"] = "solver-failed"
+        return row
+    row["status"] = "verification-failed" if rep is not None and not rep["passed"] else "solved"
+    row.update(flatten(plan_metrics(robot, plan, scope)))
+    return row
+
+
+# --------------------------------------------------------------------------- backends
+
+
+class IpoptBackend:
+    """Solves cases one by one with IPOPT (tasks.TaskPlanner), verifies each plan, computes metrics.
+
+    A case that raises (an unreachable target, say) gives a row with status "error" and the message;
+    an IPOPT failure gives status "solver-failed" with each problem's status. Cases are independent
+    (no warm start from another case), so a resumed sweep gives the rows an uninterrupted one does.
+    """
+
+    name = "ipopt"
+
+    def __init__(self, preset="default", bounce="paper", ellipsoid="scene", refine=True, screen=10.0,
+                 verify=True, robot="aros"):
+        if preset not in ipopt.PRESETS:
+            raise ValueError(f"preset: expected one of {sorted(ipopt.PRESETS)}, got {preset!r}")
+        self.opts = dict(preset=preset, bounce=bounce, ellipsoid=ellipsoid, refine=bool(refine),
+                         screen=screen, verify=bool(verify), robot=str(robot))
+        self.robot = load_robot(robot)
+
+    def options(self) -> dict:
+        return dict(self.opts)
+
+    def run(self, target: Target, cases, scope: str = "plan"):
+        """Yield (index, row) for each (index, case) of `cases`, as each finishes."""
+        from .verify import verify_plan
+
+        o = self.opts
+        for index, case in cases:
+            start = time.perf_counter()
+            try:
+                scene, overrides = split_case(target, case)
+                planner = TaskPlanner(scene, self.robot, overrides, o["preset"], o["bounce"],
+                                      o["ellipsoid"], o["refine"], screen=o["screen"],
+                                      movements=target.movements)
+                plan = planner.plan()
+                if o["verify"]:
+                    plan.verification = verify_plan(self.robot, plan)
+                row = plan_row(self.robot, plan, scope)
+            except KeyboardInterrupt:
+                raise
+            except Exception as err:  # a failed case is a row, never a crash of the sweep
+                row = {"status": "error", "error": f"{type(err).__name__}: {err}"}
+            row["plan_time_s"] = time.perf_counter() - start
+            yield index, row
+
+
+# --------------------------------------------------------------------------- storage
+
+
+def _cell(v):
+    if v is None:
+        return ""
+    if isinstance(v, float):
+        return repr(v)
+    return str(v)
+
+
+class SweepStore:
+    """The on-disk table of a sweep: sweep.json (the spec), results.csv, results.parquet/part-*.parquet."""
+
+    def __init__(self, path, spec: dict, cols: list, restart: bool = False):
+        self.path = Path(path)
+        self.spec, self.cols = spec, cols
+        self.names = [c for c, _ in cols]
+        self.csv = self.path / "results.csv"
+        self.parquet = self.path / "results.parquet"
+        spec_file = self.path / "sweep.json"
+        if restart and self.path.exists():
+            for p in [spec_file, self.csv, *self.parquet.glob("part-*.parquet")]:
+                p.unlink(missing_ok=True)
+        if spec_file.exists():
+            old = json.loads(spec_file.read_text())
+            for key in ("version", "target", "scope", "backend", "options", "cases"):
+                if old.get(key) != spec.get(key):
+                    raise SweepMismatch(
+                        f"{self.path} holds a different sweep: its {key!r} is {old.get(key)!r}, this "
+                        f"sweep's is {spec.get(key)!r}; use another output directory or restart=True")
+        self.path.mkdir(parents=True, exist_ok=True)
+        self.parquet.mkdir(exist_ok=True)
+        if not spec_file.exists():
+            tmp = spec_file.with_suffix(".json.tmp")
+            tmp.write_text(json.dumps(spec, indent=1))
+            os.replace(tmp, spec_file)
+        self.done = self._read_done()
+
+    def _read_done(self) -> set:
+        if not self.csv.exists():
+            with open(self.csv, "w", newline="") as f:
+                csv.writer(f).writerow(self.names)
+            return set()
+        text = self.csv.read_text()
+        if text and not text.endswith("\n"):  # a line cut by a crash: that case is not done
+            text = text[:text.rfind("\n") + 1]
+            self.csv.write_text(text)
+        rows = list(csv.reader(text.splitlines()))
+        if not rows or rows[0] != self.names:
+            raise SweepMismatch(f"{self.csv}: its header is not this sweep's columns")
+        return {int(r[0]) for r in rows[1:] if r}
+
+    def append(self, row: dict):
+        """Write one finished case: its Parquet part (atomically), then its CSV line (flushed)."""
+        import pyarrow as pa
+        import pyarrow.parquet as pq
+
+        unknown = set(row) - set(self.names)
+        if unknown:
+            raise KeyError(f"row of case {row.get('case')}: columns not in the sweep table: {sorted(unknown)}")
+        schema = pa.schema([(n, getattr(pa, t)()) for n, t in self.cols])
+        table = pa.table({n: [row.get(n)] for n in self.names}, schema=schema)
+        part = self.parquet / f"part-{row['case']:06d}.parquet"
+        tmp = part.with_suffix(".tmp")
+        pq.write_table(table, tmp)
+        os.replace(tmp, part)
+        with open(self.csv, "a", newline="") as f:
+            csv.writer(f).writerow([_cell(row.get(n)) for n in self.names])
+            f.flush()
+            os.fsync(f.fileno())
+        self.done.add(int(row["case"]))
+
+    def frame(self):
+        """The table as a pandas DataFrame (from the Parquet parts), sorted by case."""
+        import pandas as pd
+        import pyarrow as pa
+        import pyarrow.parquet as pq
+
+        schema = pa.schema([(n, getattr(pa, t)()) for n, t in self.cols])
+        parts = sorted(self.parquet.glob("part-*.parquet"))
+        done = {int(p.stem.split("-")[1]) for p in parts} & self.done
+        if not parts:
+            return schema.empty_table().to_pandas()
+        tables = [pq.read_table(p, schema=schema) for p in parts if int(p.stem.split("-")[1]) in done]
+        df = pa.concat_tables(tables).to_pandas() if tables else schema.empty_table().to_pandas()
+        return df.sort_values("case").reset_index(drop=True) if len(df) else df
+
+
+@dataclasses.dataclass
+class SweepResult:
+    """A finished (or interrupted) sweep: its directory, its table and how many cases ran now."""
+
+    path: Path
+    frame: object  # pandas.DataFrame, one row per finished case, sorted by case
+    cases: int
+    ran: int
+    skipped: int
+
+    @property
+    def csv(self) -> Path:
+        return self.path / "results.csv"
+
+    @property
+    def parquet(self) -> Path:
+        return self.path / "results.parquet"
+
+
+def _spec_hash(spec: dict) -> str:
+    return hashlib.sha256(json.dumps(spec, sort_keys=True).encode()).hexdigest()[:12]
+
+
+def sweep(target, grid: dict | None = None, cases: list | None = None, out=None, backend=None,
+          scope: str = "plan", progress: bool = True, restart: bool = False, max_cases: int | None = None,
+          **backend_options) -> SweepResult:
+    """Run a parameter sweep; rows are on disk as each case finishes, and a rerun resumes.
+
+    target: "task2", "task1:m1" (first movement only), a scene path or a Scene.
+    grid: {name: [values]} for a full grid, or cases: [{name: value}, ...] (exactly one of them).
+    out: output directory (default out/sweeps/<target>-<hash of the spec>, so rerunning the same
+    call resumes it). backend: an object with name, options() and run(target, [(index, case)],
+    scope) yielding (index, row) (default IpoptBackend(**backend_options)). scope: metric segments,
+    "plan" (each movement's P#b trajectory), "movement" or "task". max_cases: stop after running
+    this many new cases (the rest resume later). Ctrl-C stops after writing the finished cases.
+    """
+    t = parse_target(target)
+    if (grid is None) == (cases is None):
+        raise ValueError("sweep: give exactly one of grid (a full grid) or cases (a list of cases)")
+    if scope not in SCOPES:
+        raise ValueError(f"scope = {scope!r}: expected one of {SCOPES}")
+    case_list = check_cases(t, grid_cases(grid) if grid is not None else list(cases))
+    if backend is None:
+        backend = IpoptBackend(**backend_options)
+    elif backend_options:
+        raise ValueError(f"sweep: options {sorted(backend_options)} go to the backend's constructor")
+    cols = columns(t, case_list, scope)
+    spec = {"version": SPEC_VERSION, "target": t.label, "scene_file": str(t.scene.path),
+            "scope": scope, "backend": backend.name, "options": backend.options(), "cases": case_list}
+    spec = json.loads(json.dumps(spec))  # the spec as it reads back from sweep.json
+    path = Path(out) if out is not None else Path("out") / "sweeps" / f"{t.label.replace(':', '-')}-{_spec_hash(spec)}"
+    store = SweepStore(path, spec, cols, restart=restart)
+    todo = [(i, c) for i, c in enumerate(case_list) if i not in store.done]
+    skipped = len(case_list) - len(todo)
+    if max_cases is not None:
+        todo = todo[:max_cases]
+    bar = None
+    if progress:
+        from tqdm.auto import tqdm
+
+        bar = tqdm(total=len(case_list), initial=skipped, unit="case", desc=t.label, dynamic_ncols=True)
+    ran = 0
+    try:
+        for index, row in backend.run(t, todo, scope):
+            full = {"case": index, **case_list[index], **row}
+            store.append(full)
+            ran += 1
+            if bar is not None:
+                bar.set_postfix_str(f"case {index}: {full['status']}")
+                bar.update(1)
+    except KeyboardInterrupt:
+        print(f"\nsweep interrupted: {len(store.done)} of {len(case_list)} cases are in {path}; run "
+              f"the same sweep again to resume", file=sys.stderr)
+        raise
+    finally:
+        if bar is not None:
+            bar.close()
+    return SweepResult(path, store.frame(), len(case_list), ran, skipped)
+
+
+def load_config(path) -> dict:
+    """A sweep config (TOML): target, [grid] or [[cases]], optional out, scope and [options]."""
+    import tomllib
+
+    path = Path(path)
+    try:
+        cfg = tomllib.loads(path.read_text())
+    except FileNotFoundError:
+        raise ValueError(f"sweep config {path}: no such file") from None
+    except tomllib.TOMLDecodeError as err:
+        raise ValueError(f"sweep config {path}: not valid TOML ({err})") from None
+    allowed = {"target", "grid", "cases", "out", "scope", "options"}
+    unknown = set(cfg) - allowed
+    if unknown:
+        raise ValueError(f"sweep config {path}: unknown keys {sorted(unknown)}; expected {sorted(allowed)}")
+    if "target" not in cfg:
+        raise ValueError(f"sweep config {path}: missing 'target' (e.g. target = \"task1:m1\")")
+    if ("grid" in cfg) == ("cases" in cfg):
+        raise ValueError(f"sweep config {path}: give exactly one of [grid] or [[cases]]")
+    return cfg

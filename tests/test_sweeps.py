@@ -1,0 +1,112 @@
+"""Sweeps: cases from grids, validation before solving, rows on disk as cases finish, resume."""
+
+import pandas as pd
+import pytest
+
+from jaxplan.cli import main
+from jaxplan.sweeps import (TIME_SUFFIX, IpoptBackend, SweepMismatch, grid_cases, parse_target,
+                            sweep)
+
+# Task 1's first movement (reach-to-grasp); the middle case moves the right hand's grasp target
+# 3 m away, which no arm reaches: a case that cannot be solved
+CASES = [{"T": 1.2}, {"T": 1.5, "offset.GreenColumn_targetRight.x": 3000.0}, {"T": 1.8}]
+
+
+def test_grid_is_the_full_product_last_name_fastest():
+    cases = grid_cases({"t_b": [0.3, 0.5], "T": [1.0, 1.5, 2.0]})
+    assert len(cases) == 6
+    assert cases[:2] == [{"t_b": 0.3, "T": 1.0}, {"t_b": 0.3, "T": 1.5}]
+    assert cases[-1] == {"t_b": 0.5, "T": 2.0}
+
+
+@pytest.mark.parametrize("kwargs,msg", [
+    (dict(grid={"zeta_obs": [5.0, -1.0]}), "zeta_obs = -1.0: expected a number >= 0"),
+    (dict(grid={"nope": [1.0]}), "'nope': unknown"),
+    (dict(grid={"m1.t_b": [1.5]}), "t_b = 1.5: expected a number in the open interval"),
+    (dict(grid={"N_t": [1]}), "N_t = 1: expected an integer >= 2"),
+    (dict(grid={"offset.Nowhere.x": [1.0]}), "'Nowhere': no such object or target"),
+    (dict(grid={"offset.BlueColumn.w": [1.0]}), "offset.NAME.x"),
+    (dict(grid={"t_b": []}), "non-empty list"),
+    (dict(grid={"t_b": [0.5]}, cases=[{}]), "exactly one of grid"),
+    (dict(cases=[{"T": 1.0}], scope="hand"), "scope"),
+])
+def test_bad_sweeps_are_rejected_before_solving(tmp_path, kwargs, msg):
+    with pytest.raises(ValueError, match=msg):
+        sweep("task2:m1", out=tmp_path / "s", progress=False, **kwargs)
+    assert not (tmp_path / "s").exists()
+
+
+def test_bad_targets():
+    with pytest.raises(ValueError, match="m9 does not exist"):
+        parse_target("task2:m9")
+    with pytest.raises(ValueError, match="task7"):
+        parse_target("task7")
+    assert parse_target("task1:m2").problem_names == ["P1a1", "P1a2", "P1b", "P2a1", "P2a2", "P2b"]
+
+
+class Interrupting:
+    """A backend that raises KeyboardInterrupt (Ctrl-C) after `after` finished cases."""
+
+    def __init__(self, inner, after):
+        self.inner, self.after, self.name = inner, after, inner.name
+
+    def options(self):
+        return self.inner.options()
+
+    def run(self, target, cases, scope):
+        for n, item in enumerate(self.inner.run(target, cases, scope)):
+            yield item
+            if n + 1 == self.after:
+                raise KeyboardInterrupt
+
+
+def _deterministic(df):
+    return df[[c for c in df.columns if not c.endswith(TIME_SUFFIX)]]
+
+
+def test_interrupted_sweep_resumes_to_the_same_table(tmp_path):
+    whole = sweep("task1:m1", cases=CASES, out=tmp_path / "whole", progress=False)
+    df = whole.frame
+    assert list(df.case) == [0, 1, 2] and whole.ran == 3
+    assert list(df.status) == ["solved", "error", "solved"]
+    assert "UnreachableTarget" in df.error[1] and "right arm" in df.error[1]
+    assert pd.isna(df["P1b.objective"][1]) and df["P1b.status"][0] == 0
+    assert df["verification"][0] == "passed" and df["min_true_distance_mm"][0] > 0
+    assert 0.0 < df["m1.right.time_to_peak_ratio"][2] < 1.0
+    assert pd.isna(df["offset.GreenColumn_targetRight.x"][0])
+
+    backend = Interrupting(IpoptBackend(), after=1)
+    with pytest.raises(KeyboardInterrupt):
+        sweep("task1:m1", cases=CASES, out=tmp_path / "cut", backend=backend, progress=False)
+    lines = (tmp_path / "cut" / "results.csv").read_text().splitlines()
+    assert len(lines) == 2  # header and the one finished case
+    resumed = sweep("task1:m1", cases=CASES, out=tmp_path / "cut", progress=False)
+    assert (resumed.ran, resumed.skipped) == (2, 1)
+    pd.testing.assert_frame_equal(_deterministic(resumed.frame), _deterministic(df))
+    # the CSV journal holds the same rows too (timing columns apart)
+    read = [pd.read_csv(p / "results.csv") for p in (tmp_path / "whole", tmp_path / "cut")]
+    pd.testing.assert_frame_equal(_deterministic(read[0]), _deterministic(read[1]))
+
+    # a line cut by a crash is not a finished case; the rest is kept; nothing is redone
+    with open(tmp_path / "whole" / "results.csv", "a") as f:
+        f.write("3,1.9,,solv")
+    again = sweep("task1:m1", cases=CASES, out=tmp_path / "whole", progress=False)
+    assert (again.ran, again.skipped) == (0, 3)
+    assert (tmp_path / "whole" / "results.csv").read_text().endswith("\n")
+    # the same directory with another sweep is an error naming what differs
+    with pytest.raises(SweepMismatch, match="'cases'"):
+        sweep("task1:m1", cases=CASES[:1], out=tmp_path / "whole", progress=False)
+
+
+def test_sweep_cli(tmp_path, capsys):
+    cfg = tmp_path / "sweep.toml"
+    cfg.write_text('target = "task1:m1"\n[grid]\nT = [1.5]\n"m1.t_b" = [0.4]\n[options]\nverify = false\n')
+    assert main(["sweep", str(cfg), "--out", str(tmp_path / "out"), "--no-progress"]) == 0
+    out = capsys.readouterr().out
+    assert "1 of 1 cases" in out and "solved 1" in out
+    df = pd.read_parquet(tmp_path / "out" / "results.parquet")
+    assert df["m1.t_b"][0] == 0.4 and df["verification"].isna().all()
+    bad = tmp_path / "bad.toml"
+    bad.write_text('target = "task1"\n')
+    assert main(["sweep", str(bad), "--out", str(tmp_path / "o2")]) == 2
+    assert "exactly one of [grid] or [[cases]]" in capsys.readouterr().err
