@@ -84,8 +84,8 @@ class _Callbacks:
     def _derivs(self, x):
         if self._xd is None or not onp.array_equal(x, self._xd):
             t0 = time.perf_counter()
-            _, grad, _, jv = self.nlp._first(x, self.data)
-            self._d = (onp.asarray(grad), onp.asarray(jv)[self._nz])
+            _, grad, _, blocks = self.nlp._first(x, self.data)
+            self._d = (onp.asarray(grad), self.nlp.jac_values(blocks)[self._nz])
             self.eval_time += time.perf_counter() - t0
             self._xd = onp.array(x, copy=True)
         return self._d
@@ -112,7 +112,8 @@ class _Callbacks:
     def hessian(self, x, lagrange, obj_factor):
         t0 = time.perf_counter()
         self._lam[self.rows] = lagrange
-        h = onp.asarray(self.nlp._hess(x, self._lam, jnp.asarray(obj_factor, dtype=jnp.float64), self.data))
+        h = self.nlp.hess_values(self.nlp._hess(x, self._lam, jnp.asarray(obj_factor, dtype=jnp.float64),
+                                                self.data))
         self.eval_time += time.perf_counter() - t0
         return h
 
@@ -122,12 +123,13 @@ class _Callbacks:
 
 
 def warm_up(nlp, data, x0) -> float:
-    """Compile the evaluators for this structure (no-op when already compiled); seconds spent."""
-    t0 = time.perf_counter()
+    """Compile the evaluators for this structure (no-op when already compiled); seconds spent,
+    with the NLP's structure detection (which compiles `_first` and `_hess`) on its first use."""
+    t0 = time.perf_counter() - nlp.unreported_compile_time
+    nlp.unreported_compile_time = 0.0
     _, g = nlp.values(x0, data)
-    _, _, _, jv = nlp.first(x0, data)
-    h = nlp.hessian(x0, onp.zeros(nlp.structure.m), 1.0, data)
-    g.block_until_ready(), jv.block_until_ready(), h.block_until_ready()
+    nlp.first(x0, data), nlp.hessian(x0, onp.zeros(nlp.structure.m), 1.0, data)  # host arrays: done
+    g.block_until_ready()
     return time.perf_counter() - t0
 
 

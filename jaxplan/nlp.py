@@ -12,6 +12,7 @@ group's (cols_k × cols_k) lower triangle, the entries nonzero at a probe point 
 """
 
 import dataclasses
+import time
 from typing import Callable
 
 import jax
@@ -69,7 +70,11 @@ class NLP:
         self._first = jax.jit(self._first_impl)
         self._hess = jax.jit(self._hess_impl)
         self._values = jax.jit(self._values_impl)
+        t0 = time.perf_counter()
         self.structure = self._structure(data, probe_points)
+        self.unreported_compile_time = time.perf_counter() - t0
+        """Seconds the structure detection spent (it compiles `_first` and `_hess`); the first
+        solve reports them as compile time."""
 
     # ------------------------------------------------------------------ pure evaluators
     def _group_rows(self, k, z, data):
@@ -94,16 +99,17 @@ class NLP:
         return f, g, df, dg.T  # dg.T: (rows, |cols|)
 
     def _first_impl(self, x, data):
-        """f, ∇f (n,), g (m,), and the Jacobian's structural nonzeros, computed together."""
+        """f, ∇f (n,), g (m,), and each group's dense Jacobian block (rows, |cols|), computed
+        together; `jac_values` picks the structural nonzeros on the host."""
         self.traces["first"] += 1
-        f_tot, grad, gs, jv = 0.0, jnp.zeros(self.n, dtype=x.dtype), [], []
+        f_tot, grad, gs, blocks = 0.0, jnp.zeros(self.n, dtype=x.dtype), [], []
         for k, grp in enumerate(self.groups):
             f, g, df, dg = self._group_dense(k, x, data)
             f_tot = f_tot + f
             grad = grad.at[jnp.asarray(grp.cols)].add(df)
             gs.append(g)
-            jv.append(dg[self._keep[k]])
-        return f_tot, grad, jnp.concatenate(gs), jnp.concatenate(jv)
+            blocks.append(dg)
+        return f_tot, grad, jnp.concatenate(gs), blocks
 
     def _group_hessian(self, k, x, lam_k, sigma, data):
         def lagr(z):
@@ -113,15 +119,21 @@ class NLP:
         return jax.hessian(lagr)(x[jnp.asarray(self.groups[k].cols)])
 
     def _hess_impl(self, x, lam, sigma, data):
-        """Lower-triangle values of σ∇²f + Σλᵢ∇²gᵢ in the order of (hess_rows, hess_cols)."""
+        """Each group's dense block of σ∇²f + Σλᵢ∇²gᵢ (|cols|, |cols|); `hess_values` sums them into
+        the lower triangle on the host."""
         self.traces["hessian"] += 1
-        out = jnp.zeros(len(self.structure.hess_rows), dtype=x.dtype)
-        for k in range(len(self.groups)):
-            a, b = self._row_range[k]
-            H = self._group_hessian(k, x, lam[a:b], sigma, data)
-            li, lj = self._hess_local[k]
-            out = out.at[self._hess_pos[k]].add(H[li, lj])
-        return out
+        return [self._group_hessian(k, x, lam[a:b], sigma, data)
+                for k, (a, b) in enumerate(self._row_range)]
+
+    # ------------------------------------------------------------------ dense blocks -> sparse (host)
+    def jac_values(self, blocks) -> onp.ndarray:
+        """Jacobian values in (jac_rows, jac_cols) order from the dense group blocks of `_first`."""
+        return onp.concatenate([onp.asarray(b)[r, c] for b, (r, c) in zip(blocks, self._keep)])
+
+    def hess_values(self, blocks) -> onp.ndarray:
+        """Lower-triangle Hessian values in (hess_rows, hess_cols) order from `_hess`'s blocks."""
+        vals = onp.concatenate([onp.asarray(H).ravel()[flat] for H, flat in zip(blocks, self._hess_flat)])
+        return onp.bincount(self._hess_pos, weights=vals, minlength=len(self.structure.hess_rows))
 
     # ------------------------------------------------------------------ structure (host)
     def _structure(self, data, probe_points) -> Structure:
@@ -138,42 +150,40 @@ class NLP:
             sizes.append(size)
             row += size
         self._group_sizes = sizes
-        # structural nonzeros of each group block, from dense blocks at the probe points
+        self._row_range = [(sum(sizes[:k]), sum(sizes[:k + 1])) for k in range(len(sizes))]
+        # structural nonzeros of each group block: nonzero at a probe point (the evaluators' own
+        # compiled code computes the dense blocks, so detection costs no extra compilation)
         masks = [onp.zeros((s, len(g.cols)), bool) for s, g in zip(sizes, self.groups)]
-        block = jax.jit(
-            lambda x, d: [self._group_dense(k, x, d)[3] for k in range(len(self.groups))]
-        )
         for x in probe_points:
-            for k, dg in enumerate(block(jnp.asarray(x), data)):
+            for k, dg in enumerate(self._first(jnp.asarray(x, dtype=jnp.float64), canonical(data))[3]):
                 masks[k] |= onp.asarray(dg) != 0.0
         self._keep, jr, jc = [], [], []
         row = 0
         for k, grp in enumerate(self.groups):
             r, c = onp.nonzero(masks[k])
-            self._keep.append((jnp.asarray(r), jnp.asarray(c)))
+            self._keep.append((r, c))
             jr.append(r + row), jc.append(onp.asarray(grp.cols)[c])
             row += sizes[k]
-        self._row_range = [(sum(sizes[:k]), sum(sizes[:k + 1])) for k in range(len(sizes))]
         # Hessian of the Lagrangian: lower-triangle entries of each group's (cols x cols) block that
         # are nonzero at a probe point for random multipliers; their union over the groups.
         rng = onp.random.default_rng(1)
-        hblock = jax.jit(lambda x, lam, d: [
-            self._group_hessian(k, x, lam[a:b], 1.0, d) for k, (a, b) in enumerate(self._row_range)])
         hmask = [onp.zeros((len(g.cols), len(g.cols)), bool) for g in self.groups]
         for x in probe_points:
             lam = rng.uniform(0.5, 1.5, size=sum(sizes))
-            for k, H in enumerate(hblock(jnp.asarray(x), jnp.asarray(lam), data)):
+            for k, H in enumerate(self._hess(jnp.asarray(x, dtype=jnp.float64),
+                                             jnp.asarray(lam, dtype=jnp.float64),
+                                             jnp.asarray(1.0, dtype=jnp.float64), canonical(data))):
                 hmask[k] |= onp.asarray(H) != 0.0
         pairs = {}
-        self._hess_local, self._hess_pos = [], []
+        self._hess_flat, pos_all = [], []
         for k, grp in enumerate(self.groups):
             cols = onp.asarray(grp.cols)
             li, lj = onp.nonzero(onp.tril(hmask[k] | hmask[k].T))
             gi, gj = cols[li], cols[lj]
             lo, hi = onp.maximum(gi, gj), onp.minimum(gi, gj)
-            pos = [pairs.setdefault((int(a), int(b)), len(pairs)) for a, b in zip(lo, hi)]
-            self._hess_local.append((jnp.asarray(li), jnp.asarray(lj)))
-            self._hess_pos.append(jnp.asarray(pos, dtype=int))
+            pos_all += [pairs.setdefault((int(a), int(b)), len(pairs)) for a, b in zip(lo, hi)]
+            self._hess_flat.append(li * len(cols) + lj)
+        self._hess_pos = onp.asarray(pos_all, dtype=int)
         hp = onp.array(list(pairs.keys()), dtype=int).reshape(-1, 2)
         return Structure(
             n=self.n, m=int(sum(sizes)), family_slices=fam,
@@ -185,11 +195,14 @@ class NLP:
     # ------------------------------------------------------------------ public evaluators
     def first(self, x, data):
         """(f, ∇f, g, Jacobian values in (jac_rows, jac_cols) order) at x."""
-        return self._first(jnp.asarray(x, dtype=jnp.float64), canonical(data))
+        f, grad, g, blocks = self._first(jnp.asarray(x, dtype=jnp.float64), canonical(data))
+        return f, grad, g, self.jac_values(blocks)
 
     def hessian(self, x, lam, sigma, data):
-        return self._hess(jnp.asarray(x, dtype=jnp.float64), jnp.asarray(lam, dtype=jnp.float64),
-                          jnp.asarray(sigma, dtype=jnp.float64), canonical(data))
+        """Lower-triangle values of σ∇²f + Σλᵢ∇²gᵢ in (hess_rows, hess_cols) order at x."""
+        return self.hess_values(self._hess(jnp.asarray(x, dtype=jnp.float64),
+                                           jnp.asarray(lam, dtype=jnp.float64),
+                                           jnp.asarray(sigma, dtype=jnp.float64), canonical(data)))
 
     def values(self, x, data):
         """(f, g) at x."""

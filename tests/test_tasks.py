@@ -72,7 +72,7 @@ def test_refinement_catches_violations_between_samples():
     some P#b; with it, the plan passes and the added samples are reported apart from N_t."""
     plan = planned("task2")
     assert sum(len(v) for v in plan.refinements.values()) > 0
-    coarse = planned("task2", refine=False)
+    coarse = planned("task2", refine=False, movements=1)  # its P1b needs the refinement
     fails = [f for f in coarse.verification["failures"] if "violated" in f]
     assert fails, "expected the fine check to catch violations between samples"
     for r in coarse.problems:
@@ -104,7 +104,7 @@ def test_invalid_parameters_are_rejected(over, msg):
 
 
 def test_solver_failure_is_a_result_not_an_exception():
-    plan = plan_task("task1", ipopt_options={"max_iter": 2}, refine=False)
+    plan = plan_task("task1", ipopt_options={"max_iter": 2}, refine=False, movements=1)
     r = plan.result("P1a1")
     assert r.status != 0 and not r.success
     assert r.min_slack["hand_position"] < 0  # which family is violated, and by how much
