@@ -312,7 +312,6 @@ class SweepStore:
 
     def frame(self):
         """The table as a pandas DataFrame (from the Parquet parts), sorted by case."""
-        import pandas as pd
         import pyarrow as pa
         import pyarrow.parquet as pq
 
@@ -376,7 +375,8 @@ def sweep(target, grid: dict | None = None, cases: list | None = None, out=None,
     spec = {"version": SPEC_VERSION, "target": t.label, "scene_file": str(t.scene.path),
             "scope": scope, "backend": backend.name, "options": backend.options(), "cases": case_list}
     spec = json.loads(json.dumps(spec))  # the spec as it reads back from sweep.json
-    path = Path(out) if out is not None else Path("out") / "sweeps" / f"{t.label.replace(':', '-')}-{_spec_hash(spec)}"
+    default = Path("out") / "sweeps" / f"{t.label.replace(':', '-')}-{_spec_hash(spec)}"
+    path = Path(out) if out is not None else default
     store = SweepStore(path, spec, cols, restart=restart)
     todo = [(i, c) for i, c in enumerate(case_list) if i not in store.done]
     skipped = len(case_list) - len(todo)
