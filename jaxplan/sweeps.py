@@ -290,6 +290,13 @@ class SweepStore:
             raise SweepMismatch(f"{self.csv}: its header is not this sweep's columns")
         return {int(r[0]) for r in rows[1:] if r}
 
+    @property
+    def schema(self):
+        """The Arrow schema of the table (column types fixed before the first case)."""
+        import pyarrow as pa
+
+        return pa.schema([(n, getattr(pa, t)()) for n, t in self.cols])
+
     def append(self, row: dict):
         """Write one finished case: its Parquet part (atomically), then its CSV line (flushed)."""
         import pyarrow as pa
@@ -298,8 +305,7 @@ class SweepStore:
         unknown = set(row) - set(self.names)
         if unknown:
             raise KeyError(f"row of case {row.get('case')}: columns not in the sweep table: {sorted(unknown)}")
-        schema = pa.schema([(n, getattr(pa, t)()) for n, t in self.cols])
-        table = pa.table({n: [row.get(n)] for n in self.names}, schema=schema)
+        table = pa.table({n: [row.get(n)] for n in self.names}, schema=self.schema)
         part = self.parquet / f"part-{row['case']:06d}.parquet"
         tmp = part.with_suffix(".tmp")
         pq.write_table(table, tmp)
@@ -311,18 +317,16 @@ class SweepStore:
         self.done.add(int(row["case"]))
 
     def frame(self):
-        """The table as a pandas DataFrame (from the Parquet parts), sorted by case."""
+        """The table of the finished cases as a pandas DataFrame (from the Parquet parts), by case."""
         import pyarrow as pa
         import pyarrow.parquet as pq
 
-        schema = pa.schema([(n, getattr(pa, t)()) for n, t in self.cols])
-        parts = sorted(self.parquet.glob("part-*.parquet"))
-        done = {int(p.stem.split("-")[1]) for p in parts} & self.done
-        if not parts:
+        schema = self.schema
+        tables = [pq.read_table(p, schema=schema) for p in sorted(self.parquet.glob("part-*.parquet"))
+                  if int(p.stem.split("-")[1]) in self.done]
+        if not tables:
             return schema.empty_table().to_pandas()
-        tables = [pq.read_table(p, schema=schema) for p in parts if int(p.stem.split("-")[1]) in done]
-        df = pa.concat_tables(tables).to_pandas() if tables else schema.empty_table().to_pandas()
-        return df.sort_values("case").reset_index(drop=True) if len(df) else df
+        return pa.concat_tables(tables).to_pandas().sort_values("case").reset_index(drop=True)
 
 
 @dataclasses.dataclass
