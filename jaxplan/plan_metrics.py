@@ -55,8 +55,12 @@ def hand_positions(robot, theta) -> onp.ndarray:
     return onp.asarray(_hands(robot, jnp.asarray(theta)))
 
 
-_movement = jax.jit(M.movement_metrics)
-_sync = jax.jit(M.synchrony_metrics)
+@jax.jit
+def _both_hands(ts, Ps):
+    """movement_metrics of each hand and their synchrony, in one compiled call."""
+    speeds = [M.speed_from_positions(ts, Ps[:, k]) for k in (0, 1)]
+    return ([M.movement_metrics(ts, Ps[:, k]) for k in (0, 1)],
+            M.synchrony_metrics(ts, speeds[0], speeds[1]))
 
 
 def segment_metrics(t, P, t0: float, t1: float) -> dict:
@@ -70,11 +74,9 @@ def segment_metrics(t, P, t0: float, t1: float) -> dict:
     if sel.sum() < 8:
         raise ValueError(f"segment [{t0}, {t1}] s: {int(sel.sum())} samples, expected >= 8")
     ts, Ps = jnp.asarray(t[sel]), jnp.asarray(onp.asarray(P)[sel])
-    out = {}
-    for k, side in enumerate(SIDES):
-        out[side] = {n: float(v) for n, v in _movement(ts, Ps[:, k]).items()}
-    speeds = [M.speed_from_positions(ts, Ps[:, k]) for k in (0, 1)]
-    out["sync"] = {n: float(v) for n, v in _sync(ts, speeds[0], speeds[1]).items()}
+    hands, sync = _both_hands(ts, Ps)
+    out = {side: {n: float(v) for n, v in h.items()} for side, h in zip(SIDES, hands)}
+    out["sync"] = {n: float(v) for n, v in sync.items()}
     return out
 
 

@@ -26,7 +26,7 @@ from . import ipopt
 from .plan_metrics import HAND_METRICS, SCOPES, SYNC_METRICS, flatten, plan_metrics
 from .robot import SIDES, load_robot
 from .scene import Scene, load_scene, with_offsets
-from .tasks import TaskPlanner, movement_params
+from .tasks import TaskPlanner, movement_params, problem_names
 
 TIME_SUFFIX = "_time_s"
 """Columns ending in this hold wall times: the only columns that differ between identical runs."""
@@ -56,9 +56,7 @@ class Target:
 
     @property
     def problem_names(self) -> list:
-        mvs = self.scene.movements[:self.movements]
-        return [n for i, mv in enumerate(mvs)
-                for n in [f"P{i + 1}a{k + 1}" for k in range(len(mv.finals))] + [f"P{i + 1}b"]]
+        return problem_names(self.scene, self.movements)
 
     @property
     def movement_count(self) -> int:

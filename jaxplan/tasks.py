@@ -190,6 +190,22 @@ def movement_params(scene: Scene, overrides: dict | None = None) -> list:
     return out
 
 
+def final_name(movement: int, k: int) -> str:
+    """The paper's name of the k-th P#a (0-based) of a movement (0-based): P1a1, P2a3, ..."""
+    return f"P{movement + 1}a{k + 1}"
+
+
+def bounce_name(movement: int) -> str:
+    """The paper's name of a movement's (0-based) P#b: P1b, P2b, ..."""
+    return f"P{movement + 1}b"
+
+
+def problem_names(scene: Scene, movements: int | None = None) -> list:
+    """The problems of the first `movements` movements (all when None), in solving order."""
+    return [name for i, mv in enumerate(scene.movements[:movements])
+            for name in [final_name(i, k) for k in range(len(mv.finals))] + [bounce_name(i)]]
+
+
 def validate_params(p: dict, where: str):
     """Reject invalid parameter values with a message naming the field, the value and the rule."""
     def bad(name, rule):
@@ -534,7 +550,7 @@ class TaskPlanner:
                 qh = q_hand_final if stage in ("grasp", "place", "post_grasp") else q_hand_pre
                 if kind == "go-home":
                     qh = q_hand_pre
-                res, d, qf = self.solve_final(f"P{mi + 1}a{k + 1}", stage, p, ad, q_ref, qh, x_prev)
+                res, d, qf = self.solve_final(final_name(mi, k), stage, p, ad, q_ref, qh, x_prev)
                 problems.append(res)
                 solved[stage] = qf
                 q_ref, x_prev = qf, res.x
@@ -569,7 +585,7 @@ class TaskPlanner:
             chk = CheckContext(arms=ad_b, own_schedule=own_schedule, boxes=self._boxes(world, carrying),
                                exempt=(),
                                carried_names=tuple(own_names) if carrying else (), **ctx_base)
-            res, bd, extra = self.solve_bounce(f"P{mi + 1}b", p, ad_b, q_plan0, q_plan_end,
+            res, bd, extra = self.solve_bounce(bounce_name(mi), p, ad_b, q_plan0, q_plan_end,
                                                free_hands=not carrying, own_schedule=own_schedule,
                                                check=chk)
             problems.append(res)
