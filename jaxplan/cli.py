@@ -80,7 +80,7 @@ def _plan(args) -> int:
     scene = jaxplan.load_scene(args.task)
     plan = plan_task(scene, robot, overrides=_parse_set(args.set), preset=args.preset,
                      bounce=args.bounce, ellipsoid=args.ellipsoid, refine=not args.no_refine,
-                     screen=args.screen)
+                     screen=args.screen, start=args.start, known_optimum=not args.no_known_optimum)
     print(paper_table(plan))
     print()
     print(verification_summary(plan.verification))
@@ -161,6 +161,10 @@ def main(argv=None) -> int:
     p.add_argument("--no-refine", action="store_true", help="no adaptive refinement of P#b samples")
     p.add_argument("--screen", type=float, default=10.0,
                    help="P#b row screening threshold (scaled row value); 0 disables")
+    p.add_argument("--start", default="ik", choices=["ik", "previous"],
+                   help="P#a initial guess: hand-pose IK (default) or the previous posture (as HUMP)")
+    p.add_argument("--no-known-optimum", action="store_true",
+                   help="solve every P#b with IPOPT, even when θ_b = θ_0 satisfies every row")
     p.add_argument("--robot", default="aros")
     p.set_defaults(func=_plan)
     p = sub.add_parser("metrics", help="human-likeness metrics of a saved plan (jaxplan plan --out DIR)")

@@ -20,6 +20,14 @@ PRESETS = {
              "mu_init": 0.1, "mu_strategy": "monotone", "linear_solver": "mumps", "max_iter": 3000},
 }
 
+WARM_START = {
+    "default": {"mu_init": 1e-3, "bound_push": 1e-6, "bound_frac": 1e-6},
+    "hump": {},
+}
+"""Options added to a preset when the start is already near a solution (IPOPT's warm-start advice:
+a small initial barrier parameter, and the start not pushed away from the bounds). The `hump`
+preset keeps the original planner's options unchanged."""
+
 STATUS_OK = (0, 1)  # Solve_Succeeded, Solved_To_Acceptable_Level
 
 
@@ -131,6 +139,33 @@ def warm_up(nlp, data, x0) -> float:
     nlp.first(x0, data), nlp.hessian(x0, onp.zeros(nlp.structure.m), 1.0, data)  # host arrays: done
     g.block_until_ready()
     return time.perf_counter() - t0
+
+
+KNOWN_OPTIMUM = "Solve_Succeeded: the start is feasible and a known global minimum (IPOPT not run)"
+
+
+def known_optimum(nlp, data, x, x_lb, x_ub, preset: str = "default", options=None, row_mask=None):
+    """The result of a solve at x, when the caller knows x minimizes f without the constraints (e.g.
+    f = Σλ(x − x̄)² at x̄): if x is inside the bounds and every row of `row_mask` holds (g ≥ 0), x is
+    the global minimum and this returns it as solved (status 0, no iterations); else None."""
+    from .nlp import canonical
+
+    data = canonical(data)
+    x = onp.asarray(x, dtype=onp.float64)
+    compile_time = warm_up(nlp, data, x)
+    t0 = time.perf_counter()
+    f, g = nlp.values(x, data)
+    g = onp.asarray(g)
+    mask = onp.ones(len(g), bool) if row_mask is None else onp.asarray(row_mask, bool)
+    ok = bool(onp.all(g[mask] >= 0.0) and onp.all(x >= x_lb) and onp.all(x <= x_ub))
+    t = time.perf_counter() - t0
+    if not ok:
+        return None
+    return IpoptResult(
+        x=x.copy(), objective=float(f), g=g, status=0, message=KNOWN_OPTIMUM, iterations=0,
+        solve_time=t, eval_time=t, compile_time=compile_time, max_violation=0.0,
+        mult_g=onp.zeros(len(g)), options=_options(preset, options), rows_passed=0, solves=0,
+    )
 
 
 def solve(nlp, data, x0, x_lb, x_ub, preset: str = "default", options=None,

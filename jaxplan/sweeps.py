@@ -26,7 +26,7 @@ from . import ipopt
 from .plan_metrics import HAND_METRICS, SCOPES, SYNC_METRICS, flatten, plan_metrics
 from .robot import SIDES, load_robot
 from .scene import Scene, load_scene, with_offsets
-from .tasks import TaskPlanner, movement_params, problem_names
+from .tasks import START_METHODS, TaskPlanner, movement_params, problem_names
 
 TIME_SUFFIX = "_time_s"
 """Columns ending in this hold wall times: the only columns that differ between identical runs."""
@@ -201,11 +201,14 @@ class IpoptBackend:
     name = "ipopt"
 
     def __init__(self, preset="default", bounce="paper", ellipsoid="scene", refine=True, screen=10.0,
-                 verify=True, robot="aros"):
+                 verify=True, robot="aros", start="ik", known_optimum=True):
         if preset not in ipopt.PRESETS:
             raise ValueError(f"preset: expected one of {sorted(ipopt.PRESETS)}, got {preset!r}")
+        if start not in START_METHODS:
+            raise ValueError(f"start: expected one of {START_METHODS}, got {start!r}")
         self.opts = dict(preset=preset, bounce=bounce, ellipsoid=ellipsoid, refine=bool(refine),
-                         screen=screen, verify=bool(verify), robot=str(robot))
+                         screen=screen, verify=bool(verify), robot=str(robot), start=start,
+                         known_optimum=bool(known_optimum))
         self.robot = load_robot(robot)
 
     def options(self) -> dict:
@@ -222,7 +225,8 @@ class IpoptBackend:
                 scene, overrides = split_case(target, case)
                 planner = TaskPlanner(scene, self.robot, overrides, o["preset"], o["bounce"],
                                       o["ellipsoid"], o["refine"], screen=o["screen"],
-                                      movements=target.movements)
+                                      movements=target.movements, start=o["start"],
+                                      known_optimum=o["known_optimum"])
                 plan = planner.plan()
                 if o["verify"]:
                     plan.verification = verify_plan(self.robot, plan)

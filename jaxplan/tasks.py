@@ -12,6 +12,10 @@ and open again in the retreat after placing. Units: mm, rad, s.
 
 import dataclasses
 import math
+import time
+import typing
+
+import jax
 
 import jax.numpy as jnp
 import numpy as onp
@@ -19,7 +23,7 @@ import numpy as onp
 from . import ipopt
 from . import kinematics as K
 from . import problems as P
-from .robot import Robot, SphereRadii, load_robot
+from .robot import Robot, SphereRadii, arm_slice, load_robot
 from .scene import Box, Scene, boxes_ellipsoids, load_scene
 from .trajectory import Boundary, evaluate, static_boundary
 
@@ -28,6 +32,10 @@ FAMILY_SCALING = {"hand_position": 1e-4, "arm_arm": 1e-5}
 SAMPLE_BUCKET = 4  # P#b sample counts are padded to a multiple of this (refinement re-uses compiles)
 HAND_SPHERES = 4  # spheres 5..15 (hand points and fingers) may touch the object they grasp
 PRESET_SPACER = {"default": 0.0, "hump": math.radians(1.0)}
+START_METHODS = ("ik", "previous")
+"""P#a initial guess: "ik" (hand-pose IK from the previous posture, then IPOPT warm-started from
+it when it puts both hands on their goals) or "previous" (the previous posture, as HUMP)."""
+IK_TOL = 1e-3  # residual norm of a converged IK start (ik.hand_residuals units)
 OWN_TARGET_SCHEDULE = (0.8, 0.95, 0.10)  # ε_own: ζ until 80 % of samples, ζ/100 until 95 %; last 10 % free
 PAPER = {  # the paper's Tables 2-3: problem -> (N, N_t, M, Obj, CPU s)
     "task1": {"P1a1": (14, None, 226, 17.997, 0.87), "P1a2": (14, None, 226, 0.61, 0.43),
@@ -72,6 +80,8 @@ class ProblemResult:
     solves: int = 1
     fallback: dict | None = None
     """Set when the first IPOPT solve failed and the reach-then-solve fallback was used."""
+    start: dict | None = None
+    """How the initial guess was found (P#a: the hand-pose IK start; its time is in solve_time)."""
 
     @property
     def success(self) -> bool:
@@ -81,6 +91,35 @@ class ProblemResult:
         out = {k: v for k, v in dataclasses.asdict(self).items() if k != "x"}
         out["x"] = onp.asarray(self.x).tolist()
         return out
+
+
+class Built(typing.NamedTuple):
+    """An IPOPT problem as the planner posed it (to solve again, e.g. in benchmarks and tests)."""
+
+    name: str
+    kind: str
+    """"P#a" or "P#b"."""
+    nlp: object
+    data: object
+    x0: onp.ndarray
+    """The planner's initial guess (P#a: the previous posture, before the IK start)."""
+    lo: onp.ndarray
+    hi: onp.ndarray
+    row_mask: onp.ndarray | None
+    g_scaling: onp.ndarray | None
+
+
+def _timed(fn, *args):
+    """(fn(*args) ready, seconds, compile seconds): a call that compiled is run again for the time."""
+    n = fn._cache_size()
+    t0 = time.perf_counter()
+    out = jax.block_until_ready(fn(*args))
+    t = time.perf_counter() - t0
+    if fn._cache_size() == n:
+        return out, t, 0.0
+    t0 = time.perf_counter()
+    out = jax.block_until_ready(fn(*args))
+    return out, time.perf_counter() - t0, t
 
 
 @dataclasses.dataclass
@@ -276,7 +315,8 @@ class TaskPlanner:
 
     def __init__(self, scene, robot=None, overrides=None, preset="default", bounce="paper",
                  ellipsoid="scene", refine=True, max_refinements=10, fine_factor=10,
-                 ipopt_options=None, screen=None, row_scaling=True, dry=False, movements=None):
+                 ipopt_options=None, screen=10.0, row_scaling=True, dry=False, movements=None,
+                 start="ik", known_optimum=True):
         self.scene = load_scene(scene) if isinstance(scene, str) else scene
         self.robot = load_robot("aros") if robot is None else robot
         if preset not in ipopt.PRESETS:
@@ -290,6 +330,11 @@ class TaskPlanner:
             raise ValueError(f"movements = {movements!r}: expected an integer in 1..{n} (plan the "
                              f"first k movements of {self.scene.name})")
         self.movements = n if movements is None else movements
+        if start not in START_METHODS:
+            raise ValueError(f"start: expected one of {START_METHODS}, got {start!r}")
+        self.start = start
+        self.known_optimum = known_optimum
+        """P#b: when θ_b = θ_0 satisfies every row, return it (the global minimum) without IPOPT."""
         self.preset, self.bounce, self.ellipsoid = preset, bounce, ellipsoid
         self.refine, self.max_refinements, self.fine_factor = refine, max_refinements, fine_factor
         self.ipopt_options = dict(ipopt_options or {})
@@ -297,7 +342,7 @@ class TaskPlanner:
         self.row_scaling = row_scaling
         self.dry = dry
         self.built = []
-        """(name, nlp, data, x0, lo, hi, row_mask, g_scaling) of every problem, in solving order."""
+        """`Built` of every IPOPT problem, in solving order (a refined P#b once per solve)."""
         r = self.robot
         self.hands = []  # per side: grasp angle, dHO, closed and open hand vectors
         for side, h in enumerate(self.scene.hands):
@@ -384,21 +429,9 @@ class TaskPlanner:
         )
         lo, hi = P.final_bounds(self.robot, PRESET_SPACER[self.preset])
         nlp = P.final_nlp(d, lo, hi)
-        self.built.append((name, nlp, d, onp.asarray(x0), lo, hi, None, self._scaling(nlp)))
-        res = self._solve(nlp, d, x0, lo, hi, self._scaling(nlp))
-        fallback = None
-        if not self.dry and not res.success:
-            # Fallback: reach the goal without the thin hand rows first (a collision-free posture
-            # near the target), then solve P#a from there. Times and iterations add up.
-            reach = P.final_nlp(d, lo, hi, reach=True)
-            r1 = ipopt.solve(reach, d, x0, lo, hi, self.preset, self.ipopt_options, self._scaling(reach))
-            r2 = self._solve(nlp, d, r1.x, lo, hi, self._scaling(nlp))
-            fallback = {"first_status": res.status, "reach_status": r1.status,
-                        "reach_iterations": r1.iterations}
-            for k in ("iterations", "solve_time", "eval_time"):
-                setattr(r2, k, getattr(res, k) + getattr(r1, k) + getattr(r2, k))
-            r2.compile_time = res.compile_time + r1.compile_time
-            res = r2
+        b = Built(name, "P#a", nlp, d, onp.asarray(x0, float), lo, hi, None, self._scaling(nlp))
+        self.built.append(b)
+        res, start, fallback = self.solve_built(b)
         fam = nlp.family_values(res.g)
         slack = {k: float(v.min()) for k, v in fam.items() if v.size}
         slack["joint_limits"] = float(min(onp.min(res.x - lo), onp.min(hi - res.x)))
@@ -407,11 +440,77 @@ class TaskPlanner:
         return ProblemResult(name, "P#a", 14, None, 0, nlp.structure.m, res.objective, res.status,
                              res.message, res.iterations, res.solve_time, res.compile_time,
                              res.max_violation, slack, res.eval_time, res.x, errs,
-                             rows_passed=res.rows_passed, solves=res.solves, fallback=fallback), d, q
+                             rows_passed=res.rows_passed, solves=res.solves, fallback=fallback,
+                             start=start), d, q
 
-    def _solve(self, nlp, d, x0, lo, hi, scaling, **kw):
+    def solve_built(self, b: "Built"):
+        """Solve a problem as the planner does: (IpoptResult, start info, fallback info or None).
+
+        P#a: the hand-pose IK start (`start="ik"`) and IPOPT warm-started from it when it converged,
+        else IPOPT from x0; if that fails, the reach-then-solve fallback. P#b: θ_b = θ_0 when it
+        satisfies every row (`known_optimum`), else IPOPT (warm options: x0 is θ_0 or a solution).
+        Times of the IK start and of the fallback are included in the result's solve_time.
+        """
+        nlp, d, lo, hi, scaling = b.nlp, b.data, b.lo, b.hi, b.g_scaling
+        if self.dry:
+            return self._solve(nlp, d, b.x0, lo, hi, scaling), {"method": "dry"}, None
+        if b.kind == "P#b":
+            if self.known_optimum:
+                # Σλ(θ_b − θ_0)² is 0 only at θ_b = θ_0: if that satisfies every row, it is the optimum
+                res = ipopt.known_optimum(nlp, d, P.x_from_theta(d.boundary.theta_0, d.free_hands), lo, hi,
+                                          self.preset, self.ipopt_options, b.row_mask)
+                if res is not None:
+                    return res, {"method": "known_optimum"}, None
+            res = self._solve(nlp, d, b.x0, lo, hi, scaling, warm=ipopt.WARM_START[self.preset],
+                              row_mask=b.row_mask, screen=self.screen)
+            return res, {"method": "previous"}, None
+        x_start, warm, start = b.x0, {}, {"method": "previous"}
+        if self.start == "ik":
+            x_ik, start = self.ik_start(d, b.x0, lo, hi)
+            if start["converged"]:
+                x_start, warm = x_ik, ipopt.WARM_START[self.preset]
+        res = self._solve(nlp, d, x_start, lo, hi, scaling, warm=warm)
+        res.solve_time += start.get("time_s", 0.0)
+        res.compile_time += start.get("compile_time_s", 0.0)
+        if res.success:
+            return res, start, None
+        # Fallback: reach the goal without the thin hand rows first (a collision-free posture near
+        # the target), then solve P#a from there. Times and iterations add up.
+        reach = P.final_nlp(d, lo, hi, reach=True)
+        r1 = ipopt.solve(reach, d, b.x0, lo, hi, self.preset, self.ipopt_options, self._scaling(reach))
+        r2 = self._solve(nlp, d, r1.x, lo, hi, scaling)
+        fallback = {"first_status": res.status, "reach_status": r1.status, "reach_iterations": r1.iterations}
+        for k in ("iterations", "solve_time", "eval_time"):
+            setattr(r2, k, getattr(res, k) + getattr(r1, k) + getattr(r2, k))
+        r2.compile_time = res.compile_time + r1.compile_time
+        return r2, start, fallback
+
+    def ik_start(self, d: P.FinalData, x0, lo, hi):
+        """Hand-pose IK from x0 (then from several starts when that one does not converge):
+        (x (14,), info with the residuals, whether they are below IK_TOL, and the time spent)."""
+        from . import ik
+
+        qref = onp.stack([onp.asarray(d.q_ref)[arm_slice(s)] for s in (0, 1)])
+        args = (d.robot, jnp.asarray(onp.reshape(x0, (2, 7))), jnp.asarray(qref), d.goal_pos, d.goal_x,
+                d.goal_z, d.d_ho, jnp.asarray(onp.reshape(lo, (2, 7))), jnp.asarray(onp.reshape(hi, (2, 7))))
+        info = {"method": "ik", "starts": 1, "time_s": 0.0, "compile_time_s": 0.0}
+        for fn in (ik.hand_pose_ik_jit, ik.multi_start_ik_jit):
+            (q, res), t, tc = _timed(fn, *args)
+            info["time_s"] += t
+            info["compile_time_s"] += tc
+            res = onp.asarray(res)
+            if onp.all(res < IK_TOL):
+                break
+            info["starts"] = 2 + ik.MULTI_START_RANDOM
+        info["residuals"] = res.tolist()
+        info["converged"] = bool(onp.all(res < IK_TOL))
+        return onp.asarray(q).ravel(), info
+
+    def _solve(self, nlp, d, x0, lo, hi, scaling, warm=None, **kw):
+        """IPOPT with the planner's preset and options (`warm` options under the user's)."""
         if not self.dry:
-            return ipopt.solve(nlp, d, x0, lo, hi, self.preset, self.ipopt_options, scaling, **kw)
+            return ipopt.solve(nlp, d, x0, lo, hi, self.preset, {**(warm or {}), **self.ipopt_options},
+                               scaling, **kw)
         # dry run (problem construction only): the initial guess stands for the solution
         x = onp.clip(onp.asarray(x0, float), lo, hi)
         f, g = nlp.values(x, d)
@@ -473,6 +572,7 @@ class TaskPlanner:
         base = onp.arange(1, N_t) / N_t
         extra = []
         x_start = None
+        spent = dict(iterations=0, solve_time=0.0, eval_time=0.0, compile_time=0.0, solves=0)
         for attempt in range(self.max_refinements + 1):
             real = onp.sort(onp.concatenate([base, onp.asarray(extra, dtype=float)]))
             N = int(math.ceil(len(real) / SAMPLE_BUCKET) * SAMPLE_BUCKET)
@@ -482,8 +582,11 @@ class TaskPlanner:
             x0 = onp.clip(P.x_from_theta(q0, free_hands) if x_start is None else x_start, lo, hi)
             nlp = P.bounce_nlp(d, lo, hi)
             mask = P.bounce_row_mask(nlp, len(real), N, own_rows)
-            self.built.append((name, nlp, d, x0, lo, hi, mask, self._scaling(nlp)))
-            res = self._solve(nlp, d, x0, lo, hi, self._scaling(nlp), row_mask=mask, screen=self.screen)
+            b = Built(name, "P#b", nlp, d, x0, lo, hi, mask, self._scaling(nlp))
+            self.built.append(b)
+            res, start, _ = self.solve_built(b)
+            for k in ("iterations", "solve_time", "eval_time", "compile_time", "solves"):
+                spent[k] += getattr(res, k)
             bd = P.bounce_boundary(d, res.x)
             worst, where = model_check(self.robot, bd, self.bounce, check, fine_taus(N_t, self.fine_factor), N_t)
             failing = sorted({float(t) for t in where if not onp.any(onp.isclose(real, t))})
@@ -496,9 +599,10 @@ class TaskPlanner:
         Q = P.bounce_samples(d, res.x)[: len(real)]
         slack["joint_limits"] = float(P.joint_limit_slack(self.robot, Q).min())
         result = ProblemResult(name, "P#b", P.bounce_num_vars(free_hands), N_t, len(extra),
-                               int(mask.sum()), res.objective, res.status, res.message, res.iterations,
-                               res.solve_time, res.compile_time, res.max_violation, slack, res.eval_time,
-                               res.x, rows_passed=res.rows_passed, solves=res.solves)
+                               int(mask.sum()), res.objective, res.status, res.message, spent["iterations"],
+                               spent["solve_time"], spent["compile_time"], res.max_violation, slack,
+                               spent["eval_time"], res.x, rows_passed=res.rows_passed, solves=spent["solves"],
+                               start=start)
         return result, bd, sorted(extra)
 
     # ----------------------------------------------------------------- a whole task
@@ -650,7 +754,7 @@ def own_margin(taus, N_t: int, zeta: float, schedule: str):
 
 
 def plan_task(scene, robot=None, overrides=None, preset="default", bounce="paper",
-              ellipsoid="scene", refine=True, verify=True, screen=None, **options) -> Plan:
+              ellipsoid="scene", refine=True, verify=True, screen=10.0, **options) -> Plan:
     """Plan a whole task (e.g. "task1", "task2" or a Scene) and verify it independently."""
     planner = TaskPlanner(scene, robot, overrides, preset, bounce, ellipsoid, refine, screen=screen,
                           **options)

@@ -28,7 +28,8 @@ CASES = [("task1", n) for n in ("P1a1", "P1a2", "P1b", "P2a1", "P2a2", "P2b", "P
 
 @pytest.mark.parametrize("task,name", CASES)
 def test_derivatives_match_finite_differences(task, name):
-    _, nlp, d, x0, lo, hi, mask, _ = built(task)[name]
+    b = built(task)[name]
+    nlp, d, x0, lo, hi = b.nlp, b.data, b.x0, b.lo, b.hi
     rng = onp.random.default_rng(abs(hash(name)) % 1000)
     # a point between the initial guess and a random point inside the bounds
     x = onp.clip(x0 + 0.3 * (lo + (hi - lo) * rng.random(nlp.n) - x0), lo, hi)
@@ -63,7 +64,7 @@ def test_derivatives_match_finite_differences(task, name):
 def test_no_retrace_when_values_change():
     """New numbers (targets, obstacle poses, tolerances, margins, T, t_b) reuse the compiled code."""
     b = built("task2")
-    _, nlp, d, x0, lo, hi, _, _ = b["P1a2"]
+    nlp, d, x0, lo, hi = b["P1a2"][1:6]
     nlp.first(x0, d), nlp.values(x0, d), nlp.hessian(x0, onp.zeros(nlp.structure.m), 1.0, d)
     before = dict(nlp.traces)
     obstacles = dataclasses.replace(d.arms.obstacles, center=d.arms.obstacles.center + 7.0)
@@ -73,7 +74,7 @@ def test_no_retrace_when_values_change():
     assert P.final_nlp(d2, lo, hi) is nlp
     res = ipopt.solve(nlp, d2, x0, lo, hi, options={"max_iter": 5})
     assert res.iterations > 0
-    _, nlp_b, db, xb, lob, hib, _, _ = b["P1b"]
+    nlp_b, db, xb, lob, hib = b["P1b"][1:6]
     nlp_b.first(xb, db), nlp_b.values(xb, db), nlp_b.hessian(xb, onp.zeros(nlp_b.structure.m), 1.0, db)
     before_b = dict(nlp_b.traces)
     bd = dataclasses.replace(db.boundary, T=db.boundary.T * 1.5, t_b=jnp.asarray(0.4))

@@ -1,0 +1,78 @@
+"""The hand-pose IK start of P#a and the known-optimum shortcut of P#b."""
+
+import jax.numpy as jnp
+import numpy as onp
+
+from jaxplan import ik, ipopt
+from jaxplan import kinematics as K
+from jaxplan.nlp import NLP, Group
+from jaxplan.robot import arm_slice, load_robot
+
+
+def _arm_bounds(robot):
+    lo = onp.stack([onp.asarray(robot.q_min)[arm_slice(s)] for s in (0, 1)])
+    hi = onp.stack([onp.asarray(robot.q_max)[arm_slice(s)] for s in (0, 1)])
+    return lo, hi
+
+
+def test_ik_reaches_poses_of_random_postures():
+    """Goals taken from random postures (both arms) are reached from home; FK checks it apart."""
+    robot = load_robot("aros")
+    lo, hi = _arm_bounds(robot)
+    rng = onp.random.default_rng(3)
+    home = onp.asarray(robot.q_home)
+    q_home = onp.stack([home[arm_slice(s)] for s in (0, 1)])
+    d_ho = jnp.asarray([60.0, 45.0])
+    for _ in range(3):
+        q_goal = onp.clip(q_home + rng.uniform(-0.5, 0.5, (2, 7)), lo + 0.1, hi - 0.1)
+        pts = K.both_arm_points(robot, jnp.asarray(q_goal))
+        z = onp.asarray(pts.R_hand[:, :, 2])
+        goal = onp.asarray(pts.hand) + onp.asarray(d_ho)[:, None] * z
+        gx = onp.asarray(pts.R_hand[:, :, 0])
+        q, res = ik.multi_start_ik_jit(robot, jnp.asarray(q_home), jnp.asarray(q_home), jnp.asarray(goal),
+                                       jnp.asarray(gx), jnp.asarray(z), d_ho, jnp.asarray(lo), jnp.asarray(hi))
+        q = onp.asarray(q)
+        assert onp.all(onp.asarray(res) < 1e-3)
+        assert onp.all(q >= lo) and onp.all(q <= hi)
+        full = home.copy()
+        full[arm_slice(0)], full[arm_slice(1)] = q[0], q[1]
+        for side, p in enumerate(K.posture_points(robot, full)):
+            R = onp.asarray(p.R_hand)
+            assert onp.linalg.norm(onp.asarray(p.hand) + float(d_ho[side]) * R[:, 2] - goal[side]) < 0.01
+            assert onp.linalg.norm(R[:, 0] - gx[side]) < 1e-3 and onp.linalg.norm(R[:, 2] - z[side]) < 1e-3
+
+
+def test_ik_stays_near_the_reference_when_the_goal_is_at_it():
+    """A goal already met at θ_ref: the IK returns θ_ref (the pull towards θ_ref picks it)."""
+    robot = load_robot("aros")
+    lo, hi = _arm_bounds(robot)
+    home = onp.asarray(robot.q_home)
+    q_ref = onp.stack([home[arm_slice(s)] for s in (0, 1)]) + 0.05
+    pts = K.both_arm_points(robot, jnp.asarray(q_ref))
+    d_ho = jnp.asarray([50.0, 50.0])
+    goal = pts.hand + d_ho[:, None] * pts.R_hand[:, :, 2]
+    q, res = ik.hand_pose_ik_jit(robot, jnp.asarray(q_ref - 0.2), jnp.asarray(q_ref), goal,
+                                 pts.R_hand[:, :, 0], pts.R_hand[:, :, 2], d_ho, jnp.asarray(lo), jnp.asarray(hi))
+    assert onp.all(onp.asarray(res) < 1e-3)
+    assert onp.abs(onp.asarray(q) - q_ref).max() < 0.02
+
+
+def _toy(lower):
+    """min (x − 1)² s.t. x − lower >= 0 (one variable)."""
+    def fn(x, data):
+        return jnp.sum((x - 1.0) ** 2), (x - lower,)
+
+    return NLP(1, [Group((0,), fn, ("c",))], jnp.zeros(0), [onp.array([0.5]), onp.array([2.0])])
+
+
+def test_known_optimum_only_when_feasible():
+    res = ipopt.known_optimum(_toy(0.0), jnp.zeros(0), onp.array([1.0]), onp.array([-5.0]), onp.array([5.0]))
+    assert res is not None and res.status == 0 and res.iterations == 0 and res.objective == 0.0
+    assert res.message == ipopt.KNOWN_OPTIMUM
+    # the row x >= 2 is violated at the unconstrained minimum: no shortcut; IPOPT finds x = 2
+    nlp = _toy(2.0)
+    assert ipopt.known_optimum(nlp, jnp.zeros(0), onp.array([1.0]), onp.array([-5.0]), onp.array([5.0])) is None
+    sol = ipopt.solve(nlp, jnp.zeros(0), onp.array([1.0]), onp.array([-5.0]), onp.array([5.0]))
+    assert sol.status == 0 and abs(sol.x[0] - 2.0) < 1e-6
+    # outside the bounds: no shortcut
+    assert ipopt.known_optimum(_toy(0.0), jnp.zeros(0), onp.array([1.0]), onp.array([2.0]), onp.array([5.0])) is None
