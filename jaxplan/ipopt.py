@@ -20,13 +20,9 @@ PRESETS = {
              "mu_init": 0.1, "mu_strategy": "monotone", "linear_solver": "mumps", "max_iter": 3000},
 }
 
-WARM_START = {
-    "default": {"mu_init": 1e-3, "bound_push": 1e-6, "bound_frac": 1e-6},
-    "hump": {},
-}
-"""Options added to a preset when the start is already near a solution (IPOPT's warm-start advice:
-a small initial barrier parameter, and the start not pushed away from the bounds). The `hump`
-preset keeps the original planner's options unchanged."""
+WARM_START = {"mu_init": 1e-3, "bound_push": 1e-6, "bound_frac": 1e-6}
+"""Options added to either preset when the start is already near a solution (IPOPT's warm-start
+advice: a small initial barrier parameter, and the start not pushed away from the bounds)."""
 
 STATUS_OK = (0, 1)  # Solve_Succeeded, Solved_To_Acceptable_Level
 
@@ -169,16 +165,16 @@ def known_optimum(nlp, data, x, x_lb, x_ub, preset: str = "default", options=Non
 
 
 def solve(nlp, data, x0, x_lb, x_ub, preset: str = "default", options=None,
-          g_scaling=None, row_mask=None, screen=None) -> IpoptResult:
+          g_scaling=None, row_mask=None, screen=None, screen_scaling=None) -> IpoptResult:
     """Solve min f s.t. g(x) >= 0 (rows in `row_mask`), x_lb <= x <= x_ub from x0 with IPOPT.
 
     g_scaling: optional (m,) row scaling factors (IPOPT's user scaling; the problem is unchanged).
     row_mask: (m,) rows of the model (default all); the others are computed but never passed.
-    screen: optional threshold on scaled row values, s_i·g_i(x). IPOPT then carries only the rows
-      below it at x0; at the solution every model row is evaluated, and if one that was left out
-      is below screen/2 (or violated), the rows below `screen` there are added and IPOPT solves
-      again from x0. The result is a solution of the full problem: every left-out row is
-      inactive, with zero multiplier.
+    screen: optional threshold on screening-scaled row values, c_i·g_i(x) (c = `screen_scaling`,
+      default the row scaling). IPOPT then carries only the rows below it at x0; at the solution
+      every model row is evaluated, and if one that was left out is below screen/2 (or violated),
+      the rows below `screen` there are added and IPOPT solves again from that solution. The result
+      is a solution of the full problem: every left-out row is inactive, with zero multiplier.
     """
     if preset not in PRESETS:
         raise ValueError(f"preset: expected one of {sorted(PRESETS)}, got {preset!r}")
@@ -191,9 +187,10 @@ def solve(nlp, data, x0, x_lb, x_ub, preset: str = "default", options=None,
     x = x_start = onp.clip(onp.asarray(x0, dtype=onp.float64), x_lb, x_ub)
     compile_time = warm_up(nlp, data, x)
     passed = mask.copy()
+    cs = scale if screen_scaling is None else onp.asarray(screen_scaling, float)
     if screen is not None:
         _, g0 = nlp.values(x, data)
-        passed &= onp.asarray(g0) * scale < screen
+        passed &= onp.asarray(g0) * cs < screen
     total = dict(iterations=0, solve_time=0.0, eval_time=0.0, solves=0)
     while True:
         rows = onp.nonzero(passed)[0]
@@ -207,9 +204,10 @@ def solve(nlp, data, x0, x_lb, x_ub, preset: str = "default", options=None,
         if screen is None:
             break
         left = mask & ~passed
-        if not onp.any(left & (g * scale < 0.5 * screen)) or total["solves"] >= 10:
+        if not onp.any(left & (g * cs < 0.5 * screen)) or total["solves"] >= 10:
             break
-        passed |= mask & (g * scale < screen)
+        passed |= mask & (g * cs < screen)
+        x_start = x
     gm = g[mask]
     viol = max(0.0, float(-gm.min()) if gm.size else 0.0, float(onp.max(x_lb - x)), float(onp.max(x - x_ub)))
     msg = info["status_msg"]

@@ -29,6 +29,10 @@ from .trajectory import Boundary, evaluate, static_boundary
 
 # Row scaling handed to IPOPT (the problem is unchanged): mm² rows in units of about (100 mm)².
 FAMILY_SCALING = {"hand_position": 1e-4, "arm_arm": 1e-5}
+SCREEN_SCALING = {"hand_position": 1e-4, "arm_arm": 1e-4}
+"""Row screening compares c·g with the threshold; arm–arm rows ‖p_L − p_R‖² − R² (mm²) are
+divided by about R² = (r_L + r_R + γ)² ≈ (100 mm)², so that, like the ellipsoid rows, c·g + 1 is a
+squared distance in units of the clearance."""
 SAMPLE_BUCKET = 4  # P#b sample counts are padded to a multiple of this (refinement re-uses compiles)
 HAND_SPHERES = 4  # spheres 5..15 (hand points and fingers) may touch the object they grasp
 PRESET_SPACER = {"default": 0.0, "hump": math.radians(1.0)}
@@ -461,15 +465,20 @@ class TaskPlanner:
                                           self.preset, self.ipopt_options, b.row_mask)
                 if res is not None:
                     return res, {"method": "known_optimum"}, None
-            res = self._solve(nlp, d, b.x0, lo, hi, scaling, warm=ipopt.WARM_START[self.preset],
+            res = self._solve(nlp, d, b.x0, lo, hi, scaling, warm=ipopt.WARM_START,
                               row_mask=b.row_mask, screen=self.screen)
             return res, {"method": "previous"}, None
         x_start, warm, start = b.x0, {}, {"method": "previous"}
         if self.start == "ik":
             x_ik, start = self.ik_start(d, b.x0, lo, hi)
             if start["converged"]:
-                x_start, warm = x_ik, ipopt.WARM_START[self.preset]
-        res = self._solve(nlp, d, x_start, lo, hi, scaling, warm=warm)
+                x_start, warm = x_ik, ipopt.WARM_START
+        # Near the solution (a converged IK start), IPOPT carries only the rows within reach of
+        # activity; not with the L-BFGS Hessian (hump), which then fails Task 1's P2a1 (3000
+        # iterations with its 8 nearest rows, 43 with all 118; measured).
+        exact = ipopt.PRESETS[self.preset]["hessian_approximation"] == "exact"
+        screen = self.screen if start.get("converged") and exact else None
+        res = self._solve(nlp, d, x_start, lo, hi, scaling, warm=warm, screen=screen)
         res.solve_time += start.get("time_s", 0.0)
         res.compile_time += start.get("compile_time_s", 0.0)
         if res.success:
@@ -506,17 +515,6 @@ class TaskPlanner:
         info["converged"] = bool(onp.all(res < IK_TOL))
         return onp.asarray(q).ravel(), info
 
-    def _solve(self, nlp, d, x0, lo, hi, scaling, warm=None, **kw):
-        """IPOPT with the planner's preset and options (`warm` options under the user's)."""
-        if not self.dry:
-            return ipopt.solve(nlp, d, x0, lo, hi, self.preset, {**(warm or {}), **self.ipopt_options},
-                               scaling, **kw)
-        # dry run (problem construction only): the initial guess stands for the solution
-        x = onp.clip(onp.asarray(x0, float), lo, hi)
-        f, g = nlp.values(x, d)
-        return ipopt.IpoptResult(x, float(f), onp.asarray(g), -100, "not solved (dry run)", 0, 0.0, 0.0,
-                                 0.0, float("nan"), onp.zeros(nlp.structure.m), {})
-
     def hand_errors(self, q, d: P.FinalData) -> dict:
         """Final hand pose errors of a P#a posture: position (mm) and axis errors (norms)."""
         pts = K.posture_points(self.robot, q)
@@ -531,13 +529,18 @@ class TaskPlanner:
         return out
 
     def _scaling(self, nlp):
-        if not self.row_scaling:
-            return None
-        g = onp.ones(nlp.structure.m)
-        for fam, ranges in nlp.structure.family_slices.items():
-            for a, b in ranges:
-                g[a:b] = FAMILY_SCALING.get(fam, 1.0)
-        return g
+        return _family_vector(nlp, FAMILY_SCALING) if self.row_scaling else None
+
+    def _solve(self, nlp, d, x0, lo, hi, scaling, warm=None, **kw):
+        """IPOPT with the planner's preset and options (`warm` options under the user's)."""
+        if not self.dry:
+            return ipopt.solve(nlp, d, x0, lo, hi, self.preset, {**(warm or {}), **self.ipopt_options},
+                               scaling, screen_scaling=_family_vector(nlp, SCREEN_SCALING), **kw)
+        # dry run (problem construction only): the initial guess stands for the solution
+        x = onp.clip(onp.asarray(x0, float), lo, hi)
+        f, g = nlp.values(x, d)
+        return ipopt.IpoptResult(x, float(f), onp.asarray(g), -100, "not solved (dry run)", 0, 0.0, 0.0,
+                                 0.0, float("nan"), onp.zeros(nlp.structure.m), {})
 
     # ----------------------------------------------------------------- P#b
     def bounce_data(self, p, ad, q0, qf, free_hands, taus, own_schedule, num_real=None):
@@ -729,6 +732,15 @@ class TaskPlanner:
         g_t, pl_t = self.scene.targets[h.grasp_target], self.scene.targets[h.place_target]
         return _moved(self.scene.object(h.object), pl_t.rotation @ g_t.rotation.T, g_t.position,
                       pl_t.position)
+
+
+def _family_vector(nlp, values: dict) -> onp.ndarray:
+    """(m,) per-row factors from a family -> factor table (1 for families not in it)."""
+    g = onp.ones(nlp.structure.m)
+    for fam, ranges in nlp.structure.family_slices.items():
+        for a, b in ranges:
+            g[a:b] = values.get(fam, 1.0)
+    return g
 
 
 def _overlaps(box: Box, obj: Box) -> bool:
