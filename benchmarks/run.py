@@ -42,7 +42,7 @@ def main(argv=None):
     print(f"machine: {machine()}")
     print(f"IPOPT preset {args.preset!r}: {ipopt.PRESETS[args.preset]}; P#b row screening {args.screen}")
     print(f"{'task':<6} {'problem':<7} {'N':>3} {'M':>5} {'rows':>5} {'status':>6} {'iter':>5} "
-          f"{'median ms':>10} {'min ms':>8} {'eval ms':>8} {'compile s':>9} {'paper s':>8}  start")
+          f"{'median ms':>10} {'min ms':>8} {'eval ms':>8} {'compile s':>9} {'paper s':>8} {'objective':>10}  start")
     for task in args.tasks:
         t0 = time.perf_counter()
         pl = TaskPlanner(task, preset=args.preset, screen=args.screen or None, start=args.start,
@@ -61,7 +61,8 @@ def main(argv=None):
                 evals.append(res.eval_time * 1e3)
             print(f"{task:<6} {r.name:<7} {r.N:>3} {r.M:>5} {res.rows_passed:>5} {res.status:>6} "
                   f"{res.iterations:>5} {statistics.median(times):>10.1f} {min(times):>8.1f} "
-                  f"{statistics.median(evals):>8.1f} {r.compile_time:>9.2f} {PAPER[task][r.name][4]:>8.2f}  "
+                  f"{statistics.median(evals):>8.1f} {r.compile_time:>9.2f} {PAPER[task][r.name][4]:>8.2f} "
+                  f"{res.objective:>10.4g}  "
                   f"{_start(start)}")
         print(f"{task}: whole plan (compiles, solves, refinement, verification) {wall:.1f} s")
 

@@ -64,7 +64,7 @@ def test_derivatives_match_finite_differences(task, name):
 def test_no_retrace_when_values_change():
     """New numbers (targets, obstacle poses, tolerances, margins, T, t_b) reuse the compiled code."""
     b = built("task2")
-    nlp, d, x0, lo, hi = b["P1a2"][1:6]
+    nlp, d, x0, lo, hi = b["P1a2"][2:7]
     nlp.first(x0, d), nlp.values(x0, d), nlp.hessian(x0, onp.zeros(nlp.structure.m), 1.0, d)
     before = dict(nlp.traces)
     obstacles = dataclasses.replace(d.arms.obstacles, center=d.arms.obstacles.center + 7.0)
@@ -74,7 +74,7 @@ def test_no_retrace_when_values_change():
     assert P.final_nlp(d2, lo, hi) is nlp
     res = ipopt.solve(nlp, d2, x0, lo, hi, options={"max_iter": 5})
     assert res.iterations > 0
-    nlp_b, db, xb, lob, hib = b["P1b"][1:6]
+    nlp_b, db, xb, lob, hib = b["P1b"][2:7]
     nlp_b.first(xb, db), nlp_b.values(xb, db), nlp_b.hessian(xb, onp.zeros(nlp_b.structure.m), 1.0, db)
     before_b = dict(nlp_b.traces)
     bd = dataclasses.replace(db.boundary, T=db.boundary.T * 1.5, t_b=jnp.asarray(0.4))

@@ -110,3 +110,22 @@ def test_solver_failure_is_a_result_not_an_exception():
     assert r.min_slack["hand_position"] < 0  # which family is violated, and by how much
     assert not plan.verification["passed"]
     assert any("P1a1: IPOPT status" in f for f in plan.verification["failures"])
+
+
+def test_ik_start_and_known_optimum_change_only_how_solves_begin():
+    """The IK start (P#a) and the known-optimum check (P#b) reach the optima that IPOPT reaches
+    from the previous posture and from θ_b = θ_0 (Task 1's first movement)."""
+    fast = planned("task1")
+    for r in fast.problems:
+        if r.kind == "P#a":
+            assert r.start["method"] == "ik" and r.start["converged"], r.start
+        elif r.start["method"] == "known_optimum":
+            assert r.objective == 0.0 and r.iterations == 0 and r.status == 0
+    assert fast.result("P1b").start["method"] == "known_optimum"
+    slow = planned("task1", movements=1, start="previous", known_optimum=False)
+    for name in ("P1a1", "P1a2"):
+        a, b = fast.result(name), slow.result(name)
+        assert b.start["method"] == "previous"
+        assert abs(a.objective - b.objective) <= 1e-4 * max(1.0, abs(b.objective)), (name, a.objective, b.objective)
+    b = slow.result("P1b")
+    assert b.iterations > 0 and b.status == 0 and b.objective < 1e-9
