@@ -64,7 +64,7 @@ def main(argv=None):
                   f"{statistics.median(evals):>8.1f} {r.compile_time:>9.2f} {PAPER[task][r.name][4]:>8.2f} "
                   f"{res.objective:>10.4g}  "
                   f"{_start(start)}")
-        print(f"{task}: whole plan (compiles, solves, refinement, verification) {wall:.1f} s")
+        print(f"{task}: whole plan (compiles, solves, refinement; no verification) {wall:.1f} s")
 
 
 if __name__ == "__main__":
