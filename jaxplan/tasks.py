@@ -16,7 +16,6 @@ import time
 import typing
 
 import jax
-
 import jax.numpy as jnp
 import numpy as onp
 
@@ -114,7 +113,8 @@ class Built(typing.NamedTuple):
 
 
 def _timed(fn, *args):
-    """(fn(*args) ready, seconds, compile seconds): a call that compiled is run again for the time."""
+    """(fn(*args) ready, seconds, compile seconds) for a jitted fn: a call that compiled (its cache
+    grew) is run again for the time."""
     n = fn._cache_size()
     t0 = time.perf_counter()
     out = jax.block_until_ready(fn(*args))
