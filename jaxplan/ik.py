@@ -15,6 +15,7 @@ from . import kinematics as K
 
 POSITION_SCALE = 10.0  # mm: a 1 mm position error weighs like a 0.1 axis error
 MULTI_START_RANDOM = 6  # random starts of `multi_start_ik` (besides the given start and θ_ref)
+CONVERGED = 1e-3  # residual norm (`hand_residuals` units) below which an IK solution counts as converged
 
 
 def hand_residuals(robot, q_arms, goal_pos, goal_x, goal_z, d_ho):
@@ -62,7 +63,7 @@ def hand_pose_ik(robot, q_start, q_ref, goal_pos, goal_x, goal_z, d_ho, lo, hi, 
 
 def multi_start_ik(robot, q_start, q_ref, goal_pos, goal_x, goal_z, d_ho, lo, hi,
                    num_random: int = MULTI_START_RANDOM,
-                   steps: int = 60, weight=1e-3, tol=1e-3, seed=0):
+                   steps: int = 60, weight=1e-3, tol=CONVERGED, seed=0):
     """`hand_pose_ik` from q_start, q_ref and `num_random` uniform draws in [lo, hi] (batched); per arm
     the solution with a residual below `tol` nearest θ_ref, else the one with the least residual.
     Returns (θ (2, 7), residual norms (2,))."""

@@ -38,7 +38,6 @@ PRESET_SPACER = {"default": 0.0, "hump": math.radians(1.0)}
 START_METHODS = ("ik", "previous")
 """P#a initial guess: "ik" (hand-pose IK from the previous posture, then IPOPT warm-started from
 it when it puts both hands on their goals) or "previous" (the previous posture, as HUMP)."""
-IK_TOL = 1e-3  # residual norm of a converged IK start (ik.hand_residuals units)
 OWN_TARGET_SCHEDULE = (0.8, 0.95, 0.10)  # ε_own: ζ until 80 % of samples, ζ/100 until 95 %; last 10 % free
 PAPER = {  # the paper's Tables 2-3: problem -> (N, N_t, M, Obj, CPU s)
     "task1": {"P1a1": (14, None, 226, 17.997, 0.87), "P1a2": (14, None, 226, 0.61, 0.43),
@@ -496,7 +495,7 @@ class TaskPlanner:
 
     def ik_start(self, d: P.FinalData, x0, lo, hi):
         """Hand-pose IK from x0 (then from several starts when that one does not converge):
-        (x (14,), info with the residuals, whether they are below IK_TOL, and the time spent)."""
+        (x (14,), info with the residuals, whether they are below ik.CONVERGED, and the time spent)."""
         from . import ik
 
         qref = onp.stack([onp.asarray(d.q_ref)[arm_slice(s)] for s in (0, 1)])
@@ -508,11 +507,11 @@ class TaskPlanner:
             info["time_s"] += t
             info["compile_time_s"] += tc
             res = onp.asarray(res)
-            if onp.all(res < IK_TOL):
+            if onp.all(res < ik.CONVERGED):
                 break
             info["starts"] = 2 + ik.MULTI_START_RANDOM
         info["residuals"] = res.tolist()
-        info["converged"] = bool(onp.all(res < IK_TOL))
+        info["converged"] = bool(onp.all(res < ik.CONVERGED))
         return onp.asarray(q).ravel(), info
 
     def hand_errors(self, q, d: P.FinalData) -> dict:
