@@ -4,9 +4,10 @@ Each task is planned once (which compiles every problem structure); then each pr
 again `--repeats` times the way the planner solves it (`TaskPlanner.solve_built`: the P#a IK start,
 the P#b known-optimum check, IPOPT), and the median wall time (JAX compile excluded) is reported
 beside the paper's CPU column. "start": how the solve began (ik = IK from the previous posture,
-ik×8 = multi-start IK, known = θ_b = θ_0 feasible, so IPOPT was not run, previous = IPOPT from x0).
+ik×8 = multi-start IK, known = θ_b = θ_0 feasible, so IPOPT was not run, ldp×k = IPOPT from k
+least-distance QP steps, previous = IPOPT from x0).
 Usage: python benchmarks/run.py [--repeats 5] [--preset default|hump] [--tasks task1 task2]
-       [--start ik|previous] [--no-known-optimum]
+       [--start ik|previous] [--no-known-optimum] [--no-least-distance]
 """
 
 import argparse
@@ -26,6 +27,8 @@ def _start(info) -> str:
     m = info.get("method")
     if m == "ik":
         return ("ik" if info["starts"] == 1 else f"ik×{info['starts']}") + ("" if info["converged"] else " (no)")
+    if m == "least_distance":
+        return f"ldp×{info['steps']}"
     return {"known_optimum": "known"}.get(m, m)
 
 
@@ -38,6 +41,8 @@ def main(argv=None):
     ap.add_argument("--start", default="ik", help="P#a initial guess: ik or previous")
     ap.add_argument("--no-known-optimum", action="store_true",
                     help="solve every P#b with IPOPT, even when θ_b = θ_0 is feasible")
+    ap.add_argument("--no-least-distance", action="store_true",
+                    help="start P#b's IPOPT from θ_0, not from least-distance QP steps")
     args = ap.parse_args(argv)
     print(f"machine: {machine()}")
     print(f"IPOPT preset {args.preset!r}: {ipopt.PRESETS[args.preset]}; P#b row screening {args.screen}")
@@ -46,7 +51,7 @@ def main(argv=None):
     for task in args.tasks:
         t0 = time.perf_counter()
         pl = TaskPlanner(task, preset=args.preset, screen=args.screen or None, start=args.start,
-                         known_optimum=not args.no_known_optimum)
+                         known_optimum=not args.no_known_optimum, least_distance=not args.no_least_distance)
         plan = pl.plan()
         wall = time.perf_counter() - t0
         last = {}

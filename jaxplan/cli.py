@@ -80,7 +80,8 @@ def _plan(args) -> int:
     scene = jaxplan.load_scene(args.task)
     plan = plan_task(scene, robot, overrides=_parse_set(args.set), preset=args.preset,
                      bounce=args.bounce, ellipsoid=args.ellipsoid, refine=not args.no_refine,
-                     screen=args.screen, start=args.start, known_optimum=not args.no_known_optimum)
+                     screen=args.screen, start=args.start, known_optimum=not args.no_known_optimum,
+                     least_distance=not args.no_least_distance)
     print(paper_table(plan))
     print()
     print(verification_summary(plan.verification))
@@ -165,6 +166,8 @@ def main(argv=None) -> int:
                    help="P#a initial guess: hand-pose IK (default) or the previous posture (as HUMP)")
     p.add_argument("--no-known-optimum", action="store_true",
                    help="solve every P#b with IPOPT, even when θ_b = θ_0 satisfies every row")
+    p.add_argument("--no-least-distance", action="store_true",
+                   help="start P#b's IPOPT from θ_0 (as HUMP), not from least-distance QP steps")
     p.add_argument("--robot", default="aros")
     p.set_defaults(func=_plan)
     p = sub.add_parser("metrics", help="human-likeness metrics of a saved plan (jaxplan plan --out DIR)")

@@ -24,6 +24,13 @@ WARM_START = {"mu_init": 1e-3, "bound_push": 1e-6, "bound_frac": 1e-6}
 """Options added to either preset when the start is already near a solution (IPOPT's warm-start
 advice: a small initial barrier parameter, and the start not pushed away from the bounds)."""
 
+PRIMAL_DUAL_START = {"warm_start_init_point": "yes", "mu_init": 1e-9, "warm_start_bound_push": 1e-9,
+                     "warm_start_bound_frac": 1e-9, "warm_start_slack_bound_push": 1e-9,
+                     "warm_start_slack_bound_frac": 1e-9, "warm_start_mult_bound_push": 1e-9}
+"""Options added under the caller's when IPOPT starts from a primal–dual estimate (the least-distance
+steps' point and multipliers): start there, not pushed into the interior, with a barrier parameter
+at the level of the tolerance."""
+
 STATUS_OK = (0, 1)  # Solve_Succeeded, Solved_To_Acceptable_Level
 
 
@@ -46,10 +53,13 @@ class IpoptResult:
     """max(0, -g_i, x_lb - x, x - x_ub): the largest violation of any row or bound."""
     mult_g: onp.ndarray
     options: dict
+    """The options IPOPT ran with (of the last solve)."""
     rows_passed: int = 0
     """Rows IPOPT carried in the last solve (after screening)."""
     solves: int = 1
     """IPOPT solves (more than one when screening added rows)."""
+    ldp_steps: int = 0
+    """Least-distance QP steps taken before IPOPT (all solves; `solve(distance=...)`)."""
 
     @property
     def success(self) -> bool:
@@ -165,7 +175,8 @@ def known_optimum(nlp, data, x, x_lb, x_ub, preset: str = "default", options=Non
 
 
 def solve(nlp, data, x0, x_lb, x_ub, preset: str = "default", options=None,
-          g_scaling=None, row_mask=None, screen=None, screen_scaling=None) -> IpoptResult:
+          g_scaling=None, row_mask=None, screen=None, screen_scaling=None, distance=None,
+          warm=None) -> IpoptResult:
     """Solve min f s.t. g(x) >= 0 (rows in `row_mask`), x_lb <= x <= x_ub from x0 with IPOPT.
 
     g_scaling: optional (m,) row scaling factors (IPOPT's user scaling; the problem is unchanged).
@@ -175,6 +186,12 @@ def solve(nlp, data, x0, x_lb, x_ub, preset: str = "default", options=None,
       every model row is evaluated, and if one that was left out is below screen/2 (or violated),
       the rows below `screen` there are added and IPOPT solves again from that solution. The result
       is a solution of the full problem: every left-out row is inactive, with zero multiplier.
+    distance: optional (w (n,), x̄ (n,)) when f(x) = Σ w (x − x̄)²: each solve then begins with
+      least-distance QP steps on the carried rows (`least_distance.sequential_ldp`) and IPOPT starts
+      from their point and multipliers (PRIMAL_DUAL_START under `options`). Their time is part of
+      solve_time and eval_time. When the first linearized QP is infeasible (a start far from
+      feasible), IPOPT starts from x0.
+    warm: options added under `options` when IPOPT starts from x0 (e.g. WARM_START).
     """
     if preset not in PRESETS:
         raise ValueError(f"preset: expected one of {sorted(PRESETS)}, got {preset!r}")
@@ -191,13 +208,20 @@ def solve(nlp, data, x0, x_lb, x_ub, preset: str = "default", options=None,
     if screen is not None:
         _, g0 = nlp.values(x, data)
         passed &= onp.asarray(g0) * cs < screen
-    total = dict(iterations=0, solve_time=0.0, eval_time=0.0, solves=0)
+    total = dict(iterations=0, solve_time=0.0, eval_time=0.0, solves=0, ldp_steps=0)
     while True:
         rows = onp.nonzero(passed)[0]
-        x, info, cb, t = _solve_rows(nlp, data, x_start, x_lb, x_ub, preset, options, scale, rows)
+        start, t_ldp = None, 0.0
+        if distance is not None:
+            t0 = time.perf_counter()
+            start = _ldp_start(nlp, data, x_start, x_lb, x_ub, distance, rows, cs)
+            t_ldp = time.perf_counter() - t0
+            total["ldp_steps"] += start.steps
+        x, info, cb, t, used = _solve_rows(nlp, data, x_start, x_lb, x_ub, preset, options, scale, rows, start,
+                                           warm)
         total["iterations"] += cb.iterations
-        total["solve_time"] += t
-        total["eval_time"] += cb.eval_time
+        total["solve_time"] += t + t_ldp
+        total["eval_time"] += cb.eval_time + t_ldp
         total["solves"] += 1
         f, g = nlp.values(x, data)
         g = onp.asarray(g)
@@ -217,17 +241,37 @@ def solve(nlp, data, x0, x_lb, x_ub, preset: str = "default", options=None,
         x=onp.asarray(x), objective=float(f), g=g, status=int(info["status"]),
         message=msg.decode() if isinstance(msg, bytes) else str(msg),
         iterations=total["iterations"], solve_time=total["solve_time"], eval_time=total["eval_time"],
-        compile_time=compile_time, max_violation=viol, mult_g=mult, options=_options(preset, options),
-        rows_passed=int(len(rows)), solves=total["solves"],
+        compile_time=compile_time, max_violation=viol, mult_g=mult, options=used,
+        rows_passed=int(len(rows)), solves=total["solves"], ldp_steps=total["ldp_steps"],
     )
+
+
+def _ldp_start(nlp, data, x, x_lb, x_ub, distance, rows, row_scale):
+    """Least-distance steps from x on `rows` (their Jacobian dense, from the sparse values)."""
+    from .least_distance import sequential_ldp
+
+    st = nlp.structure
+    J = onp.zeros((st.m, nlp.n))
+
+    def linearize(z):
+        _, _, g, jv = nlp.first(z, data)
+        J[st.jac_rows, st.jac_cols] = jv
+        return onp.asarray(g)[rows], J[rows]
+
+    w, xbar = (onp.asarray(a, float) for a in distance)
+    return sequential_ldp(linearize, x, w, xbar, onp.asarray(x_lb, float), onp.asarray(x_ub, float),
+                          row_scale[rows])
 
 
 def _options(preset, options):
     return {**PRESETS[preset], "print_level": 0, "sb": "yes", **(options or {})}
 
 
-def _solve_rows(nlp, data, x0, x_lb, x_ub, preset, options, scale, rows):
-    opts = _options(preset, options)
+def _solve_rows(nlp, data, x0, x_lb, x_ub, preset, options, scale, rows, start=None, warm=None):
+    """One IPOPT solve on `rows`, from x0 (with the `warm` options) or from a least-distance
+    start's primal–dual point."""
+    primal_dual = start is not None and start.step is not None
+    opts = _options(preset, {**(PRIMAL_DUAL_START if primal_dual else warm or {}), **(options or {})})
     cb = _Callbacks(nlp, data, rows)
     prob = cyipopt.Problem(
         n=nlp.n, m=len(rows), problem_obj=cb, lb=onp.asarray(x_lb, float), ub=onp.asarray(x_ub, float),
@@ -239,5 +283,9 @@ def _solve_rows(nlp, data, x0, x_lb, x_ub, preset, options, scale, rows):
     for k, v in opts.items():
         prob.add_option(k, v)
     t0 = time.perf_counter()
-    x, info = prob.solve(x0)
-    return onp.asarray(x), info, cb, time.perf_counter() - t0
+    if primal_dual:  # IPOPT's multipliers of g >= 0 rows are <= 0 (its Lagrangian is f + λᵀg)
+        s = start.step
+        x, info = prob.solve(start.x, lagrange=-s.mult_g, zl=s.mult_lo, zu=s.mult_hi)
+    else:
+        x, info = prob.solve(x0)
+    return onp.asarray(x), info, cb, time.perf_counter() - t0, opts

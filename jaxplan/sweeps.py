@@ -201,14 +201,14 @@ class IpoptBackend:
     name = "ipopt"
 
     def __init__(self, preset="default", bounce="paper", ellipsoid="scene", refine=True, screen=10.0,
-                 verify=True, robot="aros", start="ik", known_optimum=True):
+                 verify=True, robot="aros", start="ik", known_optimum=True, least_distance=True):
         if preset not in ipopt.PRESETS:
             raise ValueError(f"preset: expected one of {sorted(ipopt.PRESETS)}, got {preset!r}")
         if start not in START_METHODS:
             raise ValueError(f"start: expected one of {START_METHODS}, got {start!r}")
         self.opts = dict(preset=preset, bounce=bounce, ellipsoid=ellipsoid, refine=bool(refine),
                          screen=screen, verify=bool(verify), robot=str(robot), start=start,
-                         known_optimum=bool(known_optimum))
+                         known_optimum=bool(known_optimum), least_distance=bool(least_distance))
         self.robot = load_robot(robot)
 
     def options(self) -> dict:
@@ -226,7 +226,8 @@ class IpoptBackend:
                 planner = TaskPlanner(scene, self.robot, overrides, o["preset"], o["bounce"],
                                       o["ellipsoid"], o["refine"], screen=o["screen"],
                                       movements=target.movements, start=o["start"],
-                                      known_optimum=o["known_optimum"])
+                                      known_optimum=o["known_optimum"],
+                                      least_distance=o["least_distance"])
                 plan = planner.plan()
                 if o["verify"]:
                     plan.verification = verify_plan(self.robot, plan)

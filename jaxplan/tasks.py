@@ -319,7 +319,7 @@ class TaskPlanner:
     def __init__(self, scene, robot=None, overrides=None, preset="default", bounce="paper",
                  ellipsoid="scene", refine=True, max_refinements=10, fine_factor=10,
                  ipopt_options=None, screen=10.0, row_scaling=True, dry=False, movements=None,
-                 start="ik", known_optimum=True):
+                 start="ik", known_optimum=True, least_distance=True):
         self.scene = load_scene(scene) if isinstance(scene, str) else scene
         self.robot = load_robot("aros") if robot is None else robot
         if preset not in ipopt.PRESETS:
@@ -338,6 +338,8 @@ class TaskPlanner:
         self.start = start
         self.known_optimum = known_optimum
         """P#b: when θ_b = θ_0 satisfies every row, return it (the global minimum) without IPOPT."""
+        self.least_distance = least_distance
+        """P#b: IPOPT starts from least-distance QP steps (its objective is a distance to θ_0)."""
         self.preset, self.bounce, self.ellipsoid = preset, bounce, ellipsoid
         self.refine, self.max_refinements, self.fine_factor = refine, max_refinements, fine_factor
         self.ipopt_options = dict(ipopt_options or {})
@@ -451,7 +453,8 @@ class TaskPlanner:
 
         P#a: the hand-pose IK start (`start="ik"`) and IPOPT warm-started from it when it converged,
         else IPOPT from x0; if that fails, the reach-then-solve fallback. P#b: θ_b = θ_0 when it
-        satisfies every row (`known_optimum`), else IPOPT (warm options: x0 is θ_0 or a solution).
+        satisfies every row (`known_optimum`), else IPOPT, from the point and multipliers of
+        least-distance QP steps (`least_distance`) or from x0 (θ_0 or a solution) with warm options.
         Times of the IK start and of the fallback are included in the result's solve_time.
         """
         nlp, d, lo, hi, scaling = b.nlp, b.data, b.lo, b.hi, b.g_scaling
@@ -464,6 +467,13 @@ class TaskPlanner:
                                           self.preset, self.ipopt_options, b.row_mask)
                 if res is not None:
                     return res, {"method": "known_optimum"}, None
+            if self.least_distance:  # f = Σλ(x − x(θ_0))²
+                distance = (onp.asarray(d.lam), P.x_from_theta(d.boundary.theta_0, d.free_hands))
+                res = self._solve(nlp, d, b.x0, lo, hi, scaling, warm=ipopt.WARM_START, row_mask=b.row_mask,
+                                  screen=self.screen, distance=distance)
+                if res.ldp_steps:
+                    return res, {"method": "least_distance", "steps": res.ldp_steps}, None
+                return res, {"method": "previous", "least_distance": "the linearized rows are inconsistent"}, None
             res = self._solve(nlp, d, b.x0, lo, hi, scaling, warm=ipopt.WARM_START,
                               row_mask=b.row_mask, screen=self.screen)
             return res, {"method": "previous"}, None
@@ -533,8 +543,8 @@ class TaskPlanner:
     def _solve(self, nlp, d, x0, lo, hi, scaling, warm=None, **kw):
         """IPOPT with the planner's preset and options (`warm` options under the user's)."""
         if not self.dry:
-            return ipopt.solve(nlp, d, x0, lo, hi, self.preset, {**(warm or {}), **self.ipopt_options},
-                               scaling, screen_scaling=_family_vector(nlp, SCREEN_SCALING), **kw)
+            return ipopt.solve(nlp, d, x0, lo, hi, self.preset, self.ipopt_options, scaling, warm=warm,
+                               screen_scaling=_family_vector(nlp, SCREEN_SCALING), **kw)
         # dry run (problem construction only): the initial guess stands for the solution
         x = onp.clip(onp.asarray(x0, float), lo, hi)
         f, g = nlp.values(x, d)

@@ -122,10 +122,23 @@ def test_ik_start_and_known_optimum_change_only_how_solves_begin():
         elif r.start["method"] == "known_optimum":
             assert r.objective == 0.0 and r.iterations == 0 and r.status == 0
     assert fast.result("P1b").start["method"] == "known_optimum"
-    slow = planned("task1", movements=1, start="previous", known_optimum=False)
+    slow = planned("task1", movements=1, start="previous", known_optimum=False, least_distance=False)
     for name in ("P1a1", "P1a2"):
         a, b = fast.result(name), slow.result(name)
         assert b.start["method"] == "previous"
         assert abs(a.objective - b.objective) <= 1e-4 * max(1.0, abs(b.objective)), (name, a.objective, b.objective)
     b = slow.result("P1b")
     assert b.iterations > 0 and b.status == 0 and b.objective < 1e-9
+
+
+def test_least_distance_start_reaches_the_optimum_of_the_plain_start():
+    """Task 2's P1b (θ_b = θ_0 violates rows): IPOPT from the least-distance steps' primal–dual
+    point ends where IPOPT from θ_0 ends, in fewer iterations."""
+    fast = planned("task2").result("P1b")
+    slow = planned("task2", movements=1, least_distance=False).result("P1b")
+    assert fast.start["method"] == "least_distance" and fast.start["steps"] >= 1
+    assert slow.start["method"] == "previous"
+    assert fast.status == 0 and slow.status == 0 and fast.objective > 0
+    assert abs(fast.objective - slow.objective) <= 1e-3 * slow.objective, (fast.objective, slow.objective)
+    assert fast.iterations < slow.iterations
+    assert fast.min_slack["obstacles"] >= -1e-6 and fast.min_slack["arm_arm"] >= -1e-4

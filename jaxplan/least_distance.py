@@ -1,0 +1,87 @@
+"""A primal–dual start for least-distance programs, min Σ w (x − x̄)² s.t. g(x) ≥ 0, lo ≤ x ≤ hi.
+
+Sequential linearization (Gauss–Newton SQP): at x_k solve the least-distance QP
+  min Σ w (x − x̄)²  s.t.  g(x_k) + J(x_k)(x − x_k) ≥ 0,  lo ≤ x ≤ hi
+exactly, by Lawson & Hanson's LDP reduction to non-negative least squares (scipy.optimize.nnls),
+which also gives the QP's multipliers. Near a solution whose rows are nearly linear (P#b: θ_b close
+to θ_0) a few steps land next to the optimum with its active set and multipliers, from which an
+interior-point solver needs few iterations. Host side (numpy); knows nothing about robots.
+"""
+
+import dataclasses
+
+import numpy as onp
+from scipy.optimize import nnls
+
+
+@dataclasses.dataclass
+class LdpStep:
+    """Solution of one linearized least-distance QP."""
+
+    x: onp.ndarray
+    mult_g: onp.ndarray
+    """(m,) ≥ 0: multipliers of the rows g + J dx ≥ 0 for the objective Σ w (x − x̄)²."""
+    mult_lo: onp.ndarray
+    mult_hi: onp.ndarray
+
+
+def ldp_step(g, J, x, w, xbar, lo, hi, row_scale=None):
+    """The linearized least-distance QP at x (see the module docstring); None when infeasible.
+
+    g (m,), J (m, n) dense, x, w > 0, xbar, lo, hi (n,); row_scale (m,) > 0 rescales the rows for
+    conditioning (the solution and the returned multipliers are those of the unscaled rows).
+    """
+    g, J = onp.asarray(g, float), onp.asarray(J, float)
+    m, n = J.shape
+    c = onp.ones(m) if row_scale is None else onp.asarray(row_scale, float)
+    eye = onp.eye(n)
+    # rows A x' >= b: c(g + J(x' − x)) >= 0, x' >= lo, −x' >= −hi
+    A = onp.vstack([c[:, None] * J, eye, -eye])
+    b = onp.concatenate([c * (J @ x - g), lo, -hi])
+    s = 1.0 / onp.sqrt(w)  # x' = x̄ + s·y: min ‖y‖² s.t. G y >= h
+    G = A * s[None, :]
+    h = b - A @ xbar
+    E = onp.vstack([G.T, h[None, :]])
+    f = onp.zeros(n + 1)
+    f[n] = 1.0
+    u, _ = nnls(E, f, maxiter=50 * (m + 2 * n))
+    r = E @ u - f
+    if not onp.isfinite(r).all() or -r[n] < 1e-12:
+        return None  # the linearized rows are inconsistent
+    y = -r[:n] / r[n]
+    mu = 2.0 * u / (-r[n])  # for Σ w (x − x̄)² = ‖y‖² (LDP's own multipliers are for ½‖y‖²)
+    return LdpStep(x=xbar + s * y, mult_g=c * mu[:m], mult_lo=mu[m:m + n], mult_hi=mu[m + n:])
+
+
+@dataclasses.dataclass
+class LdpStart:
+    """Outcome of `sequential_ldp`: the last iterate and its QP multipliers (None: no QP step)."""
+
+    x: onp.ndarray
+    step: LdpStep | None
+    steps: int
+    last_move: float
+    """max |x_k − x_{k−1}| of the last step taken."""
+
+
+def sequential_ldp(linearize, x, w, xbar, lo, hi, row_scale=None, max_steps: int = 10,
+                   tol: float = 1e-6) -> LdpStart:
+    """Least-distance QP steps from x until a step moves x by less than tol·(1 + max|x|) or
+    `max_steps` were taken. `linearize(x)` -> (g (m,), J (m, n) dense). A step that moves farther
+    than the one before it (the linearization is no longer contracting) is not taken."""
+    x = onp.asarray(x, float)
+    best, moved, k = None, onp.inf, 0
+    for k in range(1, max_steps + 1):
+        g, J = linearize(x)
+        s = ldp_step(g, J, x, w, xbar, lo, hi, row_scale)
+        if s is None:
+            k -= 1
+            break
+        move = float(onp.max(onp.abs(s.x - x)))
+        if best is not None and move > moved:
+            k -= 1
+            break
+        x, best, moved = onp.clip(s.x, lo, hi), s, move
+        if move <= tol * (1.0 + float(onp.max(onp.abs(x)))):
+            break
+    return LdpStart(x=x, step=best, steps=k, last_move=moved if best is not None else float("nan"))

@@ -1,0 +1,78 @@
+"""Least-distance QP steps: the QP's KKT conditions, infeasibility, convergence on a curved row,
+and IPOPT started from their primal–dual point."""
+
+import jax.numpy as jnp
+import numpy as onp
+import pytest
+
+from jaxplan import ipopt
+from jaxplan.least_distance import ldp_step, sequential_ldp
+from jaxplan.nlp import NLP, Group
+
+
+@pytest.mark.parametrize("seed", range(6))
+def test_ldp_step_satisfies_the_kkt_conditions_of_its_qp(seed):
+    rng = onp.random.default_rng(seed)
+    n, m = 5, 12
+    J = rng.normal(size=(m, n))
+    x = rng.normal(size=n)
+    x_f = rng.uniform(-1.0, 1.0, n)  # a feasible point: rows g + J(x' − x) >= 0 hold at x' = x_f
+    g = onp.abs(rng.normal(size=m)) - J @ (x_f - x)
+    assert g.min() < 0  # some rows are violated at x
+    w = rng.uniform(0.5, 3.0, n)
+    xbar = rng.normal(size=n)
+    lo, hi = -2.0 * onp.ones(n), 2.0 * onp.ones(n)
+    s = ldp_step(g, J, x, w, xbar, lo, hi, row_scale=rng.uniform(0.1, 10.0, m))
+    assert s is not None
+    rows = g + J @ (s.x - x)
+    assert rows.min() >= -1e-9 and onp.all(s.x >= lo - 1e-12) and onp.all(s.x <= hi + 1e-12)
+    assert s.mult_g.min() >= 0 and s.mult_lo.min() >= 0 and s.mult_hi.min() >= 0
+    # stationarity of Σw(x − x̄)² − μᵀ(g + J dx) − μ_loᵀ(x − lo) − μ_hiᵀ(hi − x)
+    grad = 2.0 * w * (s.x - xbar) - J.T @ s.mult_g - s.mult_lo + s.mult_hi
+    assert onp.abs(grad).max() < 1e-8
+    assert onp.abs(s.mult_g * rows).max() < 1e-8  # complementarity
+    assert onp.abs(s.mult_lo * (s.x - lo)).max() < 1e-8 and onp.abs(s.mult_hi * (hi - s.x)).max() < 1e-8
+
+
+def test_ldp_step_reports_inconsistent_rows():
+    # x >= 1 and x <= 0
+    J = onp.array([[1.0], [-1.0]])
+    assert ldp_step(onp.array([-1.0, 0.0]), J, onp.zeros(1), onp.ones(1), onp.zeros(1),
+                    onp.array([-5.0]), onp.array([5.0])) is None
+
+
+def _outside_circle():
+    """min Σ (x − x̄)² s.t. ‖x‖² − 1 >= 0, x̄ = data (inside the circle): solution x̄/‖x̄‖."""
+    def fn(x, xbar):
+        return jnp.sum((x - xbar) ** 2), (jnp.atleast_1d(jnp.dot(x, x) - 1.0),)
+
+    return NLP(2, [Group((0, 1), fn, ("c",))], jnp.zeros(2), [onp.array([0.3, 0.1]), onp.array([-0.5, 0.7])])
+
+
+def test_sequential_ldp_converges_on_a_curved_row_and_ipopt_starts_there():
+    nlp, xbar = _outside_circle(), onp.array([0.5, 0.2])
+    lo, hi = -3.0 * onp.ones(2), 3.0 * onp.ones(2)
+
+    def linearize(z):
+        return onp.array([z @ z - 1.0]), 2.0 * z[None, :]
+
+    start = sequential_ldp(linearize, xbar, onp.ones(2), xbar, lo, hi)
+    exact = xbar / onp.linalg.norm(xbar)
+    assert 1 < start.steps < 10 and onp.abs(start.x - exact).max() < 1e-5
+    assert abs(start.step.mult_g[0] - (1.0 - onp.linalg.norm(xbar))) < 1e-4  # 2(x − x̄) = μ·2x
+    plain = ipopt.solve(nlp, jnp.asarray(xbar), xbar, lo, hi)
+    fast = ipopt.solve(nlp, jnp.asarray(xbar), xbar, lo, hi, distance=(onp.ones(2), xbar))
+    assert plain.status == 0 and fast.status == 0 and fast.ldp_steps == start.steps
+    assert onp.abs(fast.x - exact).max() < 1e-7 and onp.abs(plain.x - exact).max() < 1e-7
+    assert fast.iterations <= 2 < plain.iterations
+    assert fast.options["warm_start_init_point"] == "yes"
+
+
+def test_an_infeasible_linearization_falls_back_to_the_plain_start():
+    # from the centre of the circle the linearized row reads −1 >= 0: no QP step, IPOPT from x0
+    nlp, xbar = _outside_circle(), onp.zeros(2)
+    lo, hi = -3.0 * onp.ones(2), 3.0 * onp.ones(2)
+    res = ipopt.solve(nlp, jnp.asarray(xbar), onp.array([1e-3, 0.0]), lo, hi, distance=(onp.ones(2), xbar),
+                      warm=ipopt.WARM_START)
+    assert res.status == 0 and abs(onp.linalg.norm(res.x) - 1.0) < 1e-7
+    assert res.options["mu_init"] == ipopt.WARM_START["mu_init"] and "warm_start_init_point" not in res.options
