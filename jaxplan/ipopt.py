@@ -189,8 +189,8 @@ def solve(nlp, data, x0, x_lb, x_ub, preset: str = "default", options=None,
     distance: optional (w (n,), x̄ (n,)) when f(x) = Σ w (x − x̄)²: each solve then begins with
       least-distance QP steps on the carried rows (`least_distance.sequential_ldp`) and IPOPT starts
       from their point and multipliers (PRIMAL_DUAL_START under `options`). Their time is part of
-      solve_time and eval_time. When the first linearized QP is infeasible (a start far from
-      feasible), IPOPT starts from x0.
+      solve_time and eval_time. When the first linearized QP is inconsistent (a start far from
+      feasible), IPOPT starts from x0 with the `warm` options.
     warm: options added under `options` when IPOPT starts from x0 (e.g. WARM_START).
     """
     if preset not in PRESETS:

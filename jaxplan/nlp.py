@@ -8,7 +8,8 @@ group's function sees nothing but its own variables, its rows cannot depend on o
 (rows_k × cols_k) contains the Jacobian's structure by construction. Inside each block, entries that
 are zero at several random points are structural zeros (the functions are analytic, with no
 branches on x) and are dropped. The Hessian of the Lagrangian σ∇²f + Σλᵢ∇²gᵢ keeps, in each
-group's (cols_k × cols_k) lower triangle, the entries nonzero at a probe point for random multipliers. Nothing here knows about robots.
+group's (cols_k × cols_k) lower triangle, the entries nonzero at a probe point for random
+multipliers. Nothing here knows about robots.
 """
 
 import dataclasses

@@ -764,14 +764,14 @@ def own_margin(taus, N_t: int, zeta: float, schedule: str):
     """ε_own at sample times τ (NaN where the samples carry no own-target rows).
 
     approach: ζ for l ≤ 0.8(N_t + 1), ζ/100 for l < 0.95(N_t + 1), 0 after, no rows for
-    l > N_t − ⌊0.1 N_t⌋ (HUMP's 1-based sample index l = τ·N_t + 1); retreat mirrors it in time.
+    l > N_t − ⌊0.1 N_t⌋ (HUMP's 1-based sample index l = τ·N_t + 1, `i` here); retreat mirrors it in time.
     """
     taus = onp.asarray(taus, dtype=float)
     tt = taus if schedule == "approach" else 1.0 - taus
-    l = tt * N_t + 1.0
+    i = tt * N_t + 1.0
     a, b, blank = OWN_TARGET_SCHEDULE
-    eps = onp.where(l <= a * (N_t + 1), zeta, onp.where(l < b * (N_t + 1), zeta / 100.0, 0.0))
-    return onp.where(l <= N_t - math.floor(blank * N_t) + 1e-9, eps, onp.nan)
+    eps = onp.where(i <= a * (N_t + 1), zeta, onp.where(i < b * (N_t + 1), zeta / 100.0, 0.0))
+    return onp.where(i <= N_t - math.floor(blank * N_t) + 1e-9, eps, onp.nan)
 
 
 def plan_task(scene, robot=None, overrides=None, preset="default", bounce="paper",

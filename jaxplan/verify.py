@@ -150,7 +150,8 @@ def verify_plan(robot, plan, factor: int = 10) -> dict:
         jumps.append({"t": b.t0, "position": float(onp.abs(pa - pb).max()),
                       "velocity": float(onp.abs(va - vb).max()),
                       "acceleration": float(onp.abs(aa - ab).max())})
-        if abs(a.t0 + float(a.boundary.T) - b.t0) > 1e-9 or jumps[-1]["position"] > 1e-9 or jumps[-1]["velocity"] > 1e-9:
+        if (abs(a.t0 + float(a.boundary.T) - b.t0) > 1e-9 or jumps[-1]["position"] > 1e-9
+                or jumps[-1]["velocity"] > 1e-9):
             failures.append(f"stages at t = {b.t0:.3f} s do not chain (position or velocity jump)")
     hand = {r.name: r.hand_errors for r in plan.problems if r.hand_errors}
     for r in plan.problems:
