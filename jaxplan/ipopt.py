@@ -26,10 +26,11 @@ advice: a small initial barrier parameter, and the start not pushed away from th
 
 PRIMAL_DUAL_START = {"warm_start_init_point": "yes", "mu_init": 1e-9, "warm_start_bound_push": 1e-9,
                      "warm_start_bound_frac": 1e-9, "warm_start_slack_bound_push": 1e-9,
-                     "warm_start_slack_bound_frac": 1e-9, "warm_start_mult_bound_push": 1e-9}
+                     "warm_start_slack_bound_frac": 1e-9, "warm_start_mult_bound_push": 1e-12}
 """Options added under the caller's when IPOPT starts from a primal–dual estimate (the least-distance
 steps' point and multipliers): start there, not pushed into the interior, with a barrier parameter
-at the level of the tolerance."""
+at the level of the tolerance, and the zero multipliers of inactive rows kept near 0 (with 1e-9
+instead of 1e-12, Task 2's P1b and P2b took one more IPOPT iteration; measured)."""
 
 STATUS_OK = (0, 1)  # Solve_Succeeded, Solved_To_Acceptable_Level
 
@@ -250,12 +251,8 @@ def _ldp_start(nlp, data, x, x_lb, x_ub, distance, rows, row_scale):
     """Least-distance steps from x on `rows` (their Jacobian dense, from the sparse values)."""
     from .least_distance import sequential_ldp
 
-    st = nlp.structure
-    J = onp.zeros((st.m, nlp.n))
-
     def linearize(z):
-        _, _, g, jv = nlp.first(z, data)
-        J[st.jac_rows, st.jac_cols] = jv
+        _, _, g, J = nlp.first_dense(z, data)
         return onp.asarray(g)[rows], J[rows]
 
     w, xbar = (onp.asarray(a, float) for a in distance)

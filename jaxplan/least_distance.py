@@ -65,7 +65,7 @@ class LdpStart:
 
 
 def sequential_ldp(linearize, x, w, xbar, lo, hi, row_scale=None, max_steps: int = 10,
-                   tol: float = 1e-6) -> LdpStart:
+                   tol: float = 1e-9) -> LdpStart:
     """Least-distance QP steps from x until a step moves x by less than tol·(1 + max|x|) or
     `max_steps` were taken. `linearize(x)` -> (g (m,), J (m, n) dense). A step that moves farther
     than the one before it (the linearization is no longer contracting) is not taken."""

@@ -199,6 +199,14 @@ class NLP:
         f, grad, g, blocks = self._first(jnp.asarray(x, dtype=jnp.float64), canonical(data))
         return f, grad, g, self.jac_values(blocks)
 
+    def first_dense(self, x, data):
+        """(f, ∇f, g, the Jacobian as a dense (m, n) host array) at x, from the group blocks."""
+        f, grad, g, blocks = self._first(jnp.asarray(x, dtype=jnp.float64), canonical(data))
+        J = onp.zeros((self.structure.m, self.n))
+        for (a, b), grp, blk in zip(self._row_range, self.groups, blocks):
+            J[a:b, onp.asarray(grp.cols)] = onp.asarray(blk)
+        return f, grad, g, J
+
     def hessian(self, x, lam, sigma, data):
         """Lower-triangle values of σ∇²f + Σλᵢ∇²gᵢ in (hess_rows, hess_cols) order at x."""
         return self.hess_values(self._hess(jnp.asarray(x, dtype=jnp.float64),

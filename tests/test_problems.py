@@ -43,6 +43,8 @@ def test_derivatives_match_finite_differences(task, name):
         if rows.size:
             err = relative_error(J[rows], Jfd[rows])
             assert err <= 1e-6, f"{task} {name} {fam}: relative error {err:.3g}"
+    # the dense Jacobian of the least-distance steps is the same matrix
+    assert onp.abs(nlp.first_dense(x, d)[3] - J).max() <= 1e-12 * max(1.0, onp.abs(J).max())
     # structure coverage: nothing outside the declared sparsity
     outside = onp.ones_like(J, bool)
     outside[nlp.structure.jac_rows, nlp.structure.jac_cols] = False
