@@ -2,10 +2,10 @@
 
 Each task is planned once (which compiles every problem structure); then each problem is solved
 again `--repeats` times the way the planner solves it (`TaskPlanner.solve_built`: the P#a IK start,
-the P#b known-optimum check, IPOPT), and the median wall time (JAX compile excluded) is reported
-beside the paper's CPU column. "start": how the solve began (ik = IK from the previous posture,
-ik×8 = multi-start IK, known = θ_b = θ_0 feasible, so IPOPT was not run, ldp×k = IPOPT from k
-least-distance QP steps, previous = IPOPT from x0).
+the P#b known-optimum check and least-distance steps, IPOPT), and the median wall time (JAX
+compile excluded) is reported beside the paper's CPU column. "start": how the solve began (ik = IK
+from the previous posture, ik×8 = multi-start IK, known = θ_b = θ_0 feasible, so IPOPT was not run,
+ldp×k = IPOPT from k least-distance QP steps, previous = IPOPT from x0).
 Usage: python benchmarks/run.py [--repeats 5] [--preset default|hump] [--tasks task1 task2]
        [--start ik|previous] [--no-known-optimum] [--no-least-distance]
 """

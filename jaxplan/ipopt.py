@@ -248,7 +248,7 @@ def solve(nlp, data, x0, x_lb, x_ub, preset: str = "default", options=None,
 
 
 def _ldp_start(nlp, data, x, x_lb, x_ub, distance, rows, row_scale):
-    """Least-distance steps from x on `rows` (their Jacobian dense, from the sparse values)."""
+    """Least-distance steps from x on `rows` (their Jacobian dense, from the group blocks)."""
     from .least_distance import sequential_ldp
 
     def linearize(z):

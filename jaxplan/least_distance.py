@@ -32,12 +32,14 @@ def ldp_step(g, J, x, w, xbar, lo, hi, row_scale=None):
     conditioning (the solution and the returned multipliers are those of the unscaled rows).
     """
     g, J = onp.asarray(g, float), onp.asarray(J, float)
+    lo, hi = onp.asarray(lo, float), onp.asarray(hi, float)
     m, n = J.shape
     c = onp.ones(m) if row_scale is None else onp.asarray(row_scale, float)
     eye = onp.eye(n)
-    # rows A x' >= b: c(g + J(x' − x)) >= 0, x' >= lo, −x' >= −hi
-    A = onp.vstack([c[:, None] * J, eye, -eye])
-    b = onp.concatenate([c * (J @ x - g), lo, -hi])
+    has_lo, has_hi = onp.isfinite(lo), onp.isfinite(hi)
+    # rows A x' >= b: c(g + J(x' − x)) >= 0, x' >= lo, −x' >= −hi (finite bounds only)
+    A = onp.vstack([c[:, None] * J, eye[has_lo], -eye[has_hi]])
+    b = onp.concatenate([c * (J @ x - g), lo[has_lo], -hi[has_hi]])
     s = 1.0 / onp.sqrt(w)  # x' = x̄ + s·y: min ‖y‖² s.t. G y >= h
     G = A * s[None, :]
     h = b - A @ xbar
@@ -50,7 +52,10 @@ def ldp_step(g, J, x, w, xbar, lo, hi, row_scale=None):
         return None  # the linearized rows are inconsistent
     y = -r[:n] / r[n]
     mu = 2.0 * u / (-r[n])  # for Σ w (x − x̄)² = ‖y‖² (LDP's own multipliers are for ½‖y‖²)
-    return LdpStep(x=xbar + s * y, mult_g=c * mu[:m], mult_lo=mu[m:m + n], mult_hi=mu[m + n:])
+    mult_lo, mult_hi = onp.zeros(n), onp.zeros(n)
+    k = m + int(has_lo.sum())
+    mult_lo[has_lo], mult_hi[has_hi] = mu[m:k], mu[k:]
+    return LdpStep(x=xbar + s * y, mult_g=c * mu[:m], mult_lo=mult_lo, mult_hi=mult_hi)
 
 
 @dataclasses.dataclass
@@ -60,8 +65,6 @@ class LdpStart:
     x: onp.ndarray
     step: LdpStep | None
     steps: int
-    last_move: float
-    """max |x_k − x_{k−1}| of the last step taken."""
 
 
 def sequential_ldp(linearize, x, w, xbar, lo, hi, row_scale=None, max_steps: int = 10,
@@ -84,4 +87,4 @@ def sequential_ldp(linearize, x, w, xbar, lo, hi, row_scale=None, max_steps: int
         x, best, moved = onp.clip(s.x, lo, hi), s, move
         if move <= tol * (1.0 + float(onp.max(onp.abs(x)))):
             break
-    return LdpStart(x=x, step=best, steps=k, last_move=moved if best is not None else float("nan"))
+    return LdpStart(x=x, step=best, steps=k)

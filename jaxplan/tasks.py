@@ -467,16 +467,17 @@ class TaskPlanner:
                                           self.preset, self.ipopt_options, b.row_mask)
                 if res is not None:
                     return res, {"method": "known_optimum"}, None
-            if self.least_distance:  # f = Σλ(x − x(θ_0))²
+            distance = None  # f = Σλ(x − x(θ_0))²
+            if self.least_distance:
                 distance = (onp.asarray(d.lam), P.x_from_theta(d.boundary.theta_0, d.free_hands))
-                res = self._solve(nlp, d, b.x0, lo, hi, scaling, warm=ipopt.WARM_START, row_mask=b.row_mask,
-                                  screen=self.screen, distance=distance)
-                if res.ldp_steps:
-                    return res, {"method": "least_distance", "steps": res.ldp_steps}, None
-                return res, {"method": "previous", "least_distance": "the linearized rows are inconsistent"}, None
-            res = self._solve(nlp, d, b.x0, lo, hi, scaling, warm=ipopt.WARM_START,
-                              row_mask=b.row_mask, screen=self.screen)
-            return res, {"method": "previous"}, None
+            res = self._solve(nlp, d, b.x0, lo, hi, scaling, warm=ipopt.WARM_START, row_mask=b.row_mask,
+                              screen=self.screen, distance=distance)
+            if res.ldp_steps:
+                return res, {"method": "least_distance", "steps": res.ldp_steps}, None
+            start = {"method": "previous"}
+            if distance is not None:
+                start["least_distance"] = "the linearized rows are inconsistent"
+            return res, start, None
         x_start, warm, start = b.x0, {}, {"method": "previous"}
         if self.start == "ik":
             x_ik, start = self.ik_start(d, b.x0, lo, hi)
@@ -764,7 +765,8 @@ def own_margin(taus, N_t: int, zeta: float, schedule: str):
     """ε_own at sample times τ (NaN where the samples carry no own-target rows).
 
     approach: ζ for l ≤ 0.8(N_t + 1), ζ/100 for l < 0.95(N_t + 1), 0 after, no rows for
-    l > N_t − ⌊0.1 N_t⌋ (HUMP's 1-based sample index l = τ·N_t + 1, `i` here); retreat mirrors it in time.
+    l > N_t − ⌊0.1 N_t⌋ (HUMP's 1-based sample index l = τ·N_t + 1, `i` here); retreat mirrors it
+    in time.
     """
     taus = onp.asarray(taus, dtype=float)
     tt = taus if schedule == "approach" else 1.0 - taus

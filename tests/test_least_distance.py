@@ -22,6 +22,8 @@ def test_ldp_step_satisfies_the_kkt_conditions_of_its_qp(seed):
     w = rng.uniform(0.5, 3.0, n)
     xbar = rng.normal(size=n)
     lo, hi = -2.0 * onp.ones(n), 2.0 * onp.ones(n)
+    if seed % 2:  # some variables without a lower or an upper bound
+        lo[0], hi[1] = -onp.inf, onp.inf
     s = ldp_step(g, J, x, w, xbar, lo, hi, row_scale=rng.uniform(0.1, 10.0, m))
     assert s is not None
     rows = g + J @ (s.x - x)
@@ -31,7 +33,10 @@ def test_ldp_step_satisfies_the_kkt_conditions_of_its_qp(seed):
     grad = 2.0 * w * (s.x - xbar) - J.T @ s.mult_g - s.mult_lo + s.mult_hi
     assert onp.abs(grad).max() < 1e-8
     assert onp.abs(s.mult_g * rows).max() < 1e-8  # complementarity
-    assert onp.abs(s.mult_lo * (s.x - lo)).max() < 1e-8 and onp.abs(s.mult_hi * (hi - s.x)).max() < 1e-8
+    fl, fh = onp.isfinite(lo), onp.isfinite(hi)
+    assert onp.all(s.mult_lo[~fl] == 0) and onp.all(s.mult_hi[~fh] == 0)
+    assert onp.abs(s.mult_lo[fl] * (s.x - lo)[fl]).max() < 1e-8
+    assert onp.abs(s.mult_hi[fh] * (hi - s.x)[fh]).max() < 1e-8
 
 
 def test_ldp_step_reports_inconsistent_rows():
