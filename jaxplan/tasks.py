@@ -461,15 +461,13 @@ class TaskPlanner:
         if self.dry:
             return self._solve(nlp, d, b.x0, lo, hi, scaling), {"method": "dry"}, None
         if b.kind == "P#b":
+            x_bar = P.x_from_theta(d.boundary.theta_0, d.free_hands)  # f = Σλ(x − x̄)²
             if self.known_optimum:
-                # Σλ(θ_b − θ_0)² is 0 only at θ_b = θ_0: if that satisfies every row, it is the optimum
-                res = ipopt.known_optimum(nlp, d, P.x_from_theta(d.boundary.theta_0, d.free_hands), lo, hi,
-                                          self.preset, self.ipopt_options, b.row_mask)
+                # f is 0 only at θ_b = θ_0: if that satisfies every row, it is the optimum
+                res = ipopt.known_optimum(nlp, d, x_bar, lo, hi, self.preset, self.ipopt_options, b.row_mask)
                 if res is not None:
                     return res, {"method": "known_optimum"}, None
-            distance = None  # f = Σλ(x − x(θ_0))²
-            if self.least_distance:
-                distance = (onp.asarray(d.lam), P.x_from_theta(d.boundary.theta_0, d.free_hands))
+            distance = (onp.asarray(d.lam), x_bar) if self.least_distance else None
             res = self._solve(nlp, d, b.x0, lo, hi, scaling, warm=ipopt.WARM_START, row_mask=b.row_mask,
                               screen=self.screen, distance=distance)
             if res.ldp_steps:
