@@ -1,5 +1,6 @@
 """Reading and validating the human-editable TOML data files (robot descriptions, scenes)."""
 
+import difflib
 import math
 import tomllib
 from pathlib import Path
@@ -11,9 +12,15 @@ class DataFileError(ValueError):
     """A data file is missing a field, or a field has a wrong type, shape or value."""
 
 
+MAX_MAGNITUDE = 1e5
+"""Largest |value| of any number in a data file unless a field says otherwise (100 m in mm)."""
+
+
 def read_toml(path: Path) -> dict:
-    """Parse a TOML file; syntax errors name the file."""
+    """Parse a TOML file; a missing file, a directory, bad UTF-8 and syntax errors name the file."""
     path = Path(path)
+    if path.is_dir():
+        raise DataFileError(f"{path}: is a directory; expected a TOML file")
     if not path.is_file():
         raise DataFileError(f"{path}: no such file")
     try:
@@ -21,6 +28,16 @@ def read_toml(path: Path) -> dict:
             return tomllib.load(fh)
     except tomllib.TOMLDecodeError as err:
         raise DataFileError(f"{path}: not valid TOML: {err}") from err
+    except UnicodeDecodeError as err:
+        raise DataFileError(f"{path}: not UTF-8 text ({err.reason} at byte {err.start})") from err
+    except OSError as err:
+        raise DataFileError(f"{path}: cannot be read ({err.strerror})") from err
+
+
+def _has_bool(value) -> bool:
+    if isinstance(value, bool):
+        return True
+    return isinstance(value, (list, tuple)) and any(_has_bool(v) for v in value)
 
 
 class Fields:
@@ -28,6 +45,20 @@ class Fields:
 
     def __init__(self, table: dict, path: Path, prefix: str = ""):
         self.table, self.path, self.prefix = table, Path(path), prefix
+        self.used, self.children = set(), []
+
+    def finish(self, optional=()):
+        """Refuse keys that were never read (here and in every sub-table read), naming the nearest
+        known key; `optional` lists keys that may be present without being read."""
+        known = self.used | set(optional)
+        for key in self.table:
+            if key not in known:
+                near = difflib.get_close_matches(key, sorted(known), n=1)
+                hint = f"; did you mean '{self._name(near[0])}'?" if near else ""
+                raise DataFileError(f"{self.path}: unknown field '{self._name(key)}'{hint} "
+                                    f"(known here: {sorted(known)})")
+        for child in self.children:
+            child.finish()
 
     def _name(self, key: str) -> str:
         return f"{self.prefix}{key}"
@@ -43,20 +74,27 @@ class Fields:
     def raw(self, key: str):
         if key not in self.table:
             raise DataFileError(f"{self.path}: missing field '{self._name(key)}'")
+        self.used.add(key)
         return self.table[key]
 
     def sub(self, key: str) -> "Fields":
         value = self.raw(key)
         if not isinstance(value, dict):
             self.fail(key, value, "a table")
-        return Fields(value, self.path, f"{self._name(key)}.")
+        child = Fields(value, self.path, f"{self._name(key)}.")
+        self.children.append(child)
+        return child
 
-    def subs(self, key: str) -> list["Fields"]:
+    def subs(self, key: str, nonempty: bool = False) -> list["Fields"]:
         """An array of tables, e.g. `[[objects]]`."""
         value = self.raw(key)
         if not isinstance(value, list) or not all(isinstance(v, dict) for v in value):
             self.fail(key, value, "an array of tables")
-        return [Fields(v, self.path, f"{self._name(key)}[{i}].") for i, v in enumerate(value)]
+        if nonempty and not value:
+            self.fail(key, value, "at least one table")
+        out = [Fields(v, self.path, f"{self._name(key)}[{i}].") for i, v in enumerate(value)]
+        self.children += out
+        return out
 
     def string(self, key: str, choices=None) -> str:
         value = self.raw(key)
@@ -74,23 +112,28 @@ class Fields:
             self.fail(key, value, f"an integer in [{low}, {high}]")
         return value
 
-    def number(self, key: str, positive=False, nonnegative=False) -> float:
+    def number(self, key: str, positive=False, nonnegative=False, bound=MAX_MAGNITUDE) -> float:
         value = self.raw(key)
         if not isinstance(value, (int, float)) or isinstance(value, bool):
             self.fail(key, value, "a number")
         value = float(value)
         if not math.isfinite(value):
             self.fail(key, value, "a finite number")
+        if abs(value) > bound:
+            self.fail(key, value, f"a number of magnitude <= {bound:g}")
         if positive and value <= 0:
             self.fail(key, value, "a number > 0")
         if nonnegative and value < 0:
             self.fail(key, value, "a number >= 0")
         return value
 
-    def array(self, key: str, shape: tuple, positive=False, nonnegative=False) -> onp.ndarray:
-        """A numeric array of the given shape (-1 = any length), finite."""
+    def array(self, key: str, shape: tuple, positive=False, nonnegative=False,
+              bound=MAX_MAGNITUDE) -> onp.ndarray:
+        """A numeric array of the given shape (-1 = any length), finite, |entries| <= bound."""
         value = self.raw(key)
         expected = "x".join("N" if s == -1 else str(s) for s in shape)
+        if _has_bool(value) or isinstance(value, str):
+            self.fail(key, value, f"a {expected} array of numbers (not booleans or text)")
         try:
             arr = onp.asarray(value, dtype=onp.float64)
         except (TypeError, ValueError):
@@ -99,6 +142,8 @@ class Fields:
             self.fail(key, value, f"a {expected} array of numbers (got shape {arr.shape})")
         if not onp.all(onp.isfinite(arr)):
             self.fail(key, value, "finite numbers only")
+        if onp.any(onp.abs(arr) > bound):
+            self.fail(key, value, f"numbers of magnitude <= {bound:g}")
         if positive and onp.any(arr <= 0):
             self.fail(key, value, "numbers > 0")
         if nonnegative and onp.any(arr < 0):

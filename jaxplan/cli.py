@@ -3,6 +3,8 @@
 import argparse
 import json
 import sys
+import zipfile
+from pathlib import Path
 
 import numpy as onp
 
@@ -71,15 +73,30 @@ def _parse_set(items):
     return out
 
 
+def check_output_dir(path) -> Path:
+    """Create the output directory and check that a file can be written there, before any work."""
+    out = Path(path)
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+        probe = out / ".jaxplan-write-test"
+        probe.write_bytes(b"")
+        probe.unlink()
+    except OSError as err:
+        raise ValueError(f"--out {out}: cannot write there ({err.strerror or err})") from None
+    return out
+
+
 def _plan(args) -> int:
     import jaxplan
     from jaxplan.report import paper_table, save_plan, verification_summary
     from jaxplan.tasks import plan_task
 
+    if args.out:
+        check_output_dir(args.out)
     robot = jaxplan.load_robot(args.robot)
     scene = jaxplan.load_scene(args.task)
     plan = plan_task(scene, robot, overrides=_parse_set(args.set), preset=args.preset,
-                     bounce=args.bounce, ellipsoid=args.ellipsoid, refine=not args.no_refine,
+                     bounce=args.bounce, collision=args.collision, refine=not args.no_refine,
                      screen=args.screen, start=args.start, known_optimum=not args.no_known_optimum,
                      least_distance=not args.no_least_distance)
     print(paper_table(plan))
@@ -88,24 +105,29 @@ def _plan(args) -> int:
     if args.out:
         paths = save_plan(plan, robot, scene, args.out)
         print("\nwrote " + ", ".join(str(p) for p in paths.values()))
-    return 0 if plan.all_solved else 1
+    return 0 if plan.all_solved and plan.verification["passed"] else 1
 
 
 def _metrics(args) -> int:
     import jaxplan
     from jaxplan.plan_metrics import metrics_text, trajectory_metrics
 
-    from pathlib import Path
-
     d = Path(args.dir)
     res, traj = d / "results.json", d / "trajectory.npz"
     for f in (res, traj):
         if not f.exists():
             raise ValueError(f"{d}: no {f.name}; expected the output directory of `jaxplan plan --out DIR`")
-    results = json.loads(res.read_text())
-    if "stages" not in results:
-        raise ValueError(f"{res}: no 'stages' list (written by an older jaxplan); plan it again")
-    z = onp.load(traj)
+    try:
+        results = json.loads(res.read_text())
+    except (ValueError, UnicodeDecodeError) as err:
+        raise ValueError(f"{res}: not a results file of `jaxplan plan` ({err})") from None
+    if not isinstance(results, dict) or "stages" not in results:
+        raise ValueError(f"{res}: no 'stages' list (written by an older jaxplan?); plan it again")
+    try:
+        with onp.load(traj) as npz:
+            z = {k: npz[k] for k in ("t", "theta")}
+    except (ValueError, OSError, EOFError, KeyError, zipfile.BadZipFile) as err:
+        raise ValueError(f"{traj}: not a readable trajectory of `jaxplan plan` ({err})") from None
     robot = jaxplan.load_robot(args.robot)
     m = trajectory_metrics(robot, z["t"], z["theta"], results["stages"], args.scope)
     if args.json:
@@ -129,6 +151,7 @@ def _sweep(args) -> int:
                     scope=cfg.get("scope", "plan"), progress=not args.no_progress,
                     restart=args.restart, max_cases=args.max_cases, **cfg.get("options", {}))
     except KeyboardInterrupt:
+        print("jaxplan sweep: interrupted; run it again to resume", file=sys.stderr)
         return 130
     df = res.frame
     counts = df["status"].value_counts().to_dict() if len(df) else {}
@@ -158,7 +181,9 @@ def main(argv=None) -> int:
                    help="override a parameter for every movement (zeta_obs=5) or one (m2.N_t=15)")
     p.add_argument("--preset", default="default", choices=["default", "hump"], help="IPOPT options")
     p.add_argument("--bounce", default="paper", choices=["paper", "hump"])
-    p.add_argument("--ellipsoid", default="scene", choices=["scene", "inscribed", "enclosing"])
+    p.add_argument("--collision", default="box", choices=["box", "inscribed", "enclosing"],
+                   help="boxes by their exact distance (default) or by the paper's inscribed ellipsoids "
+                        "(reproduces its tables; leaves box corners uncovered) or enclosing ones")
     p.add_argument("--no-refine", action="store_true", help="no adaptive refinement of P#b samples")
     p.add_argument("--screen", type=float, default=10.0,
                    help="P#b row screening threshold (scaled row value); 0 disables")
@@ -189,8 +214,15 @@ def main(argv=None) -> int:
         args.screen = None
     try:
         return args.func(args)
+    except KeyboardInterrupt:
+        print(f"jaxplan {args.command}: interrupted", file=sys.stderr)
+        return 130
     except (ValueError, KeyError) as err:
         print(f"jaxplan {args.command}: {err}", file=sys.stderr)
+        return 2
+    except OSError as err:  # a file or directory the command could not read or write
+        where = f"{err.filename}: " if err.filename else ""
+        print(f"jaxplan {args.command}: {where}{err.strerror or err}", file=sys.stderr)
         return 2
 
 

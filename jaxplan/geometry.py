@@ -1,4 +1,4 @@
-"""Collision geometry: scene boxes as ellipsoids, and the clearance functions of the model.
+"""Collision geometry: scene boxes (exact distances or ellipsoids) and the clearance functions.
 
 Pure JAX. Units: mm, rad. Each clearance is >= 0 when the constraint holds (reference §2.2–§2.5).
 """
@@ -9,9 +9,19 @@ import jax.numpy as jnp
 
 from ._pytree import pytree_dataclass
 
+COLLISION_MODELS = ("box", "inscribed", "enclosing")
+"""How a box enters the model: `box` its exact distance (the default: no leaks), `inscribed` the
+reference's ellipsoid of semi-axes = half sizes (reproduces the paper, leaves corners uncovered),
+`enclosing` sqrt(3) times the inflated semi-axes (contains the inflated box)."""
 ELLIPSOID_SIZES = {"inscribed": 1.0, "enclosing": math.sqrt(3.0)}
-"""Scale of the ellipsoid semi-axes: `inscribed` = half box sizes (the reference), `enclosing` =
-sqrt(3) times the half sizes, so that the (sphere-inflated) ellipsoid contains the (inflated) box."""
+"""Scale of the ellipsoid semi-axes of the two ellipsoid models."""
+
+
+def check_collision(model: str) -> str:
+    """`model` if it is one of COLLISION_MODELS, else a ValueError naming it."""
+    if model not in COLLISION_MODELS:
+        raise ValueError(f"collision: expected one of {list(COLLISION_MODELS)}, got {model!r}")
+    return model
 
 
 def rpy_matrix(rpy):
@@ -33,39 +43,74 @@ def rpy_matrix(rpy):
 
 
 @pytree_dataclass
-class Ellipsoid:
-    """Ellipsoids, batched along leading axes: centre (..., 3) mm, rotation (..., 3, 3) (axes as
-    columns), semi-axes (..., 3) mm (the box half sizes), scale (...,) of the semi-axes."""
+class Boxes:
+    """Oriented boxes, batched along leading axes: centre (..., 3) mm, rotation (..., 3, 3) (axes as
+    columns), half sizes (..., 3) mm, and the ellipsoid scale (...,) that the ellipsoid models use."""
 
     center: jnp.ndarray
     rotation: jnp.ndarray
-    semi_axes: jnp.ndarray
+    half_size: jnp.ndarray
     scale: jnp.ndarray
 
 
-def box_ellipsoid(center, rotation, size, kind: str = "inscribed") -> Ellipsoid:
-    """The ellipsoid of a box (centre mm, rotation, full sizes mm) of the given kind (ELLIPSOID_SIZES)."""
-    if kind not in ELLIPSOID_SIZES:
-        raise ValueError(f"ellipsoid: expected one of {sorted(ELLIPSOID_SIZES)}, got {kind!r}")
+def make_boxes(center, rotation, size, model: str = "box") -> Boxes:
+    """Boxes (centres mm, rotations, full sizes mm) for a collision model (COLLISION_MODELS)."""
+    check_collision(model)
     center = jnp.asarray(center)
-    return Ellipsoid(
+    return Boxes(
         center=center,
         rotation=jnp.asarray(rotation),
-        semi_axes=0.5 * jnp.asarray(size),
-        scale=jnp.full(center.shape[:-1], ELLIPSOID_SIZES[kind]),
+        half_size=0.5 * jnp.asarray(size),
+        scale=jnp.full(center.shape[:-1], ELLIPSOID_SIZES.get(model, 1.0)),
     )
 
 
-def sphere_ellipsoid_clearance(sphere, ellipsoid: Ellipsoid, eps=0.0):
+def _local(point, box: Boxes):
+    """Rᵀ(p − c): a point (3,) in the box frame, mm."""
+    return jnp.sum(box.rotation * (point - box.center)[:, None], axis=0)
+
+
+def sphere_ellipsoid_clearance(sphere, box: Boxes, eps=0.0):
     """Σ_k [ R_{:,k}ᵀ(p − c) / (s·(a_k + r + ε_k)) ]² − 1 ≥ 0 outside (reference §2.2).
 
-    sphere (4,) = centre (mm), radius (mm); ellipsoid unbatched; eps scalar or (3,) mm, the
-    clearance margin added to every semi-axis (zeta_obs, zeta_tar or epsilon(t_i)). s = 1 is the
+    sphere (4,) = centre (mm), radius (mm); box unbatched, a_k its half sizes; eps scalar or (3,) mm,
+    the clearance margin added to every semi-axis (zeta_obs, zeta_tar or epsilon(t_i)). s = 1 is the
     reference's inscribed ellipsoid; s = sqrt(3) encloses the box inflated by r + ε.
     """
-    local = jnp.sum(ellipsoid.rotation * (sphere[:3] - ellipsoid.center)[:, None], axis=0)  # Rᵀ(p − c)
-    denom = ellipsoid.scale * (ellipsoid.semi_axes + sphere[3] + eps)
-    return jnp.sum((local / denom) ** 2) - 1.0
+    denom = box.scale * (box.half_size + sphere[3] + eps)
+    return jnp.sum((_local(sphere[:3], box) / denom) ** 2) - 1.0
+
+
+def box_signed_distance(point, box: Boxes):
+    """Signed distance (mm) from a point (3,) to a box: ‖max(q, 0)‖ + min(max_k q_k, 0), q = |l| − a.
+
+    Outside it is the exact Euclidean distance, C¹ (its gradient is the unit vector from the nearest
+    point of the box), with a second derivative that jumps where the nearest point moves from a face
+    to an edge or a corner. Inside it is minus the depth to the nearest face (gradient: that face's
+    outward normal; where two faces are equally near, the average of their normals, JAX's choice for
+    ties of max). The norm's derivative is taken as 0 where q ≤ 0 (never NaN).
+    """
+    q = jnp.abs(_local(point, box)) - box.half_size
+    out2 = jnp.sum(jnp.maximum(q, 0.0) ** 2)
+    outside = out2 > 0.0
+    out = jnp.where(outside, jnp.sqrt(jnp.where(outside, out2, 1.0)), 0.0)
+    return out + jnp.minimum(jnp.max(q), 0.0)
+
+
+def sphere_box_clearance(sphere, box: Boxes, eps=0.0):
+    """sd(p) − r − ε ≥ 0 when the sphere (4,) keeps a clearance ε (mm) from the box: mm.
+
+    The true distance from the sphere's surface to the box minus ε (box_signed_distance); eps scalar.
+    """
+    return box_signed_distance(sphere[:3], box) - sphere[3] - eps
+
+
+def sphere_solid_clearance(sphere, box: Boxes, eps, exact: bool):
+    """The clearance row of a sphere and a box: the exact distance (`exact`, mm,
+    sphere_box_clearance) or the box's ellipsoid (dimensionless, sphere_ellipsoid_clearance)."""
+    if exact:
+        return sphere_box_clearance(sphere, box, eps)
+    return sphere_ellipsoid_clearance(sphere, box, eps)
 
 
 def sphere_sphere_clearance(a, b, gamma=0.0):

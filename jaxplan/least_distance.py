@@ -40,6 +40,9 @@ def ldp_step(g, J, x, w, xbar, lo, hi, row_scale=None):
     # rows A x' >= b: c(g + J(x' − x)) >= 0, x' >= lo, −x' >= −hi (finite bounds only)
     A = onp.vstack([c[:, None] * J, eye[has_lo], -eye[has_hi]])
     b = onp.concatenate([c * (J @ x - g), lo[has_lo], -hi[has_hi]])
+    if A.shape[0] == 0:  # nothing constrains x: the minimum is x̄ (nnls aborts on an empty matrix)
+        return LdpStep(x=onp.asarray(xbar, float).copy(), mult_g=onp.zeros(m), mult_lo=onp.zeros(n),
+                       mult_hi=onp.zeros(n))
     s = 1.0 / onp.sqrt(w)  # x' = x̄ + s·y: min ‖y‖² s.t. G y >= h
     G = A * s[None, :]
     h = b - A @ xbar

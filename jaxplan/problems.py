@@ -3,12 +3,14 @@
 Every constraint row is written as g >= 0. Families (reported per family):
   hand_position     β − ‖Hand + dHO·z_H − p_goal‖²                             [mm²]  (P#a)
   hand_orientation  δ − ‖x_H − x_t‖² − ‖z_H − z_t‖²                             [1]    (P#a)
-  obstacles         spheres vs the arm's obstacle ellipsoids, margin ζ_obs / ε_obs(t_i)  [1]
-  other_target      spheres vs the other hand's target object, ζ_tar / ε_tar(t_i)      [1]
-  own_target        spheres 4..15 vs the own target object, ε_own(t_i) schedule        [1] (P#b)
-  body              elbow, wrist, hand points vs the torso cylinder                   [1]
-  arm_arm           ‖p_L − p_R‖² − (r_L + r_R + γ or ψ(t_i))²                          [mm²]
-Clearance rows "[1]" are Σ_k (local_k / semi_k)² − 1 (reference §2.2, §2.4).
+  obstacles         spheres vs the arm's obstacle boxes, margin ζ_obs / ε_obs(t_i)   [mm] or [1]
+  other_target      spheres vs the other hand's target object, ζ_tar / ε_tar(t_i)  [mm] or [1]
+  own_target        spheres 4..15 vs the own target object, ε_own(t_i) schedule    [mm] or [1] (P#b)
+  body              elbow, wrist, hand points vs the torso cylinder                [1]
+  arm_arm           ‖p_L − p_R‖² − (r_L + r_R + γ or ψ(t_i))²                       [mm²]
+Box rows are the true distance from the sphere to the box minus r + ε, in mm (`exact_boxes`, the
+default), or the reference's ellipsoid rows Σ_k (local_k / semi_k)² − 1 (reference §2.2); the body
+rows are Σ_k (local_k / semi_k)² − 1 of the torso cylinder (§2.4).
 Joint limits are bounds on x: in P#a the limits themselves; in P#b the limits of θ_b (eq. 7) and of
 θ(t_i) at every sample (eq. 3), which are linear in a single variable each and fold exactly into
 bounds (reported as the family `joint_limits`, slack in rad).
@@ -24,12 +26,15 @@ import numpy as onp
 
 from . import kinematics as K
 from ._pytree import pytree_dataclass, static
-from .geometry import Ellipsoid, sphere_ellipsoid_clearance, sphere_sphere_clearance, torso_clearance
+from .geometry import Boxes, sphere_solid_clearance, sphere_sphere_clearance, torso_clearance
 from .nlp import NLP, Group
 from .robot import Robot, SphereRadii, arm_slice
 from .trajectory import Boundary, _basis, bounce_profile, evaluate
 
 ARM_ARM_FIRST, ARM_ARM_LAST = 3, 9  # spheres 4..9 (wrist, two hand points, three knuckles)
+EXEMPT_ROW = 1e4
+"""Value of an exempt sphere–obstacle row (ArmsData.exempt_from): always satisfied, zero derivative,
+never carried by row screening."""
 OWN_TARGET_SPHERES = (3, 15)  # spheres 4..15
 
 
@@ -39,11 +44,11 @@ class ArmsData:
 
     radii: SphereRadii
     """(2, 4) and (2, 4, 3) mm."""
-    obstacles: Ellipsoid
+    obstacles: Boxes
     """(K,) every obstacle of either arm; `obstacle_rows` says which arm keeps which."""
-    other_target: Ellipsoid
+    other_target: Boxes
     """(2,) the object the other hand goes for (ignored unless `other_target_on`)."""
-    own_target: Ellipsoid
+    own_target: Boxes
     """(2,) each hand's own object (P#b own-target avoidance; ignored unless `own_target_on`)."""
     carried_p: jnp.ndarray
     """(2, 3) mm: carried object position in the hand frame."""
@@ -53,14 +58,40 @@ class ArmsData:
     """(2, n_s, 3) mm: carried sphere centres in the object frame; n_s = 0 if nothing is held."""
     carried_radius: jnp.ndarray
     """(2,) mm."""
+    exempt_from: jnp.ndarray = None
+    """(2, K) int: spheres of that arm with index ≥ this are not checked against that obstacle (a
+    carried column standing in a hole of the plate it is placed into or lifted out of); None: none."""
     obstacle_rows: tuple = static(default=((), ()))
     """Indices into `obstacles` kept by the right and by the left arm (reach filter)."""
     other_target_on: bool = static(default=False)
     own_target_on: bool = static(default=False)
+    exact_boxes: bool = static(default=True)
+    """Box rows by the exact distance (mm); False: by the boxes' ellipsoids (dimensionless)."""
 
     @property
     def num_spheres(self) -> int:
         return 15 + self.carried_offsets.shape[1]
+
+
+ROW_TOLERANCE = {"joint_limits": 1e-9, "hand_position": 1e-3, "hand_orientation": 1e-6, "body": 1e-6,
+                 "arm_arm": 1e-3, "box_mm": 1e-5, "box_ellipsoid": 1e-6}
+"""Largest violation that still counts as satisfied, per family in its units: rad, mm², 1, 1, mm²;
+the box families (obstacles, other_target, own_target) 1e-5 mm as exact distances, 1e-6 as ellipsoid
+rows. IPOPT's own test (constr_viol_tol 1e-4 on the unscaled rows) is looser: a status 0 or 1 whose
+rows break these is not a solution. The verification uses the same table."""
+BOX_ROW_FAMILIES = ("obstacles", "other_target", "own_target")
+
+
+def row_tolerance(family: str, exact_boxes: bool) -> float:
+    """ROW_TOLERANCE of a family under the collision model (exact boxes or ellipsoids)."""
+    if family in BOX_ROW_FAMILIES:
+        return ROW_TOLERANCE["box_mm" if exact_boxes else "box_ellipsoid"]
+    return ROW_TOLERANCE[family]
+
+
+def violations(min_slack: dict, exact_boxes: bool) -> dict:
+    """{family: violation} of the families whose smallest slack breaks their tolerance."""
+    return {k: -v for k, v in min_slack.items() if v < -row_tolerance(k, exact_boxes)}
 
 
 def split_posture(q):
@@ -81,14 +112,14 @@ def posture_geometry(robot: Robot, q, ad: ArmsData):
     return S, body_p, body_r, pts
 
 
-def _vs_ellipsoids(S, ell: Ellipsoid, eps):
-    """(K, n) clearances of spheres S (n, 4) vs ellipsoids (K,)."""
-    return jax.vmap(lambda e: jax.vmap(lambda s: sphere_ellipsoid_clearance(s, e, eps))(S))(ell)
+def vs_boxes(S, boxes: Boxes, eps, exact: bool):
+    """(K, n) clearances of spheres S (n, 4) vs boxes (K,)."""
+    return jax.vmap(lambda b: vs_box(S, b, eps, exact))(boxes)
 
 
-def _vs_ellipsoid(S, ell: Ellipsoid, eps):
-    """(n,) clearances of spheres S (n, 4) vs one ellipsoid."""
-    return jax.vmap(lambda s: sphere_ellipsoid_clearance(s, ell, eps))(S)
+def vs_box(S, box: Boxes, eps, exact: bool):
+    """(n,) clearances of spheres S (n, 4) vs one box."""
+    return jax.vmap(lambda s: sphere_solid_clearance(s, box, eps, exact))(S)
 
 
 def arm_arm_rows(S, gamma):
@@ -105,9 +136,13 @@ def clearance_families(robot: Robot, S, body_p, body_r, ad: ArmsData, eps_obs, e
     for side in (0, 1):
         idx = onp.asarray(ad.obstacle_rows[side], dtype=int)
         ell = jax.tree_util.tree_map(lambda a: a[idx], ad.obstacles)
-        obs.append(_vs_ellipsoids(S[side], ell, eps_obs).ravel())
+        rows = vs_boxes(S[side], ell, eps_obs, ad.exact_boxes)
+        if ad.exempt_from is not None:
+            keep = jnp.arange(S.shape[1])[None, :] < ad.exempt_from[side][idx][:, None]
+            rows = jnp.where(keep, rows, EXEMPT_ROW)
+        obs.append(rows.ravel())
     if ad.other_target_on:
-        tar = jax.vmap(lambda s, e: _vs_ellipsoid(s, e, eps_tar))(S, ad.other_target).ravel()
+        tar = jax.vmap(lambda s, e: vs_box(s, e, eps_tar, ad.exact_boxes))(S, ad.other_target).ravel()
     else:
         tar = jnp.zeros(0)
     torso = lambda p, r: torso_clearance(p, r, robot.torso_center, robot.torso_size)  # noqa: E731
@@ -278,7 +313,7 @@ def _bounce_fn(x, d: BounceData):
     (obs, tar, body, aa), S = jax.vmap(at)(Q, d.eps_obs, d.eps_tar, d.psi)
     if d.arms.own_target_on:
         lo, hi = OWN_TARGET_SPHERES
-        own = jax.vmap(lambda Ss, e: jax.vmap(lambda s, ell: _vs_ellipsoid(s[lo:hi], ell, e))(
+        own = jax.vmap(lambda Ss, e: jax.vmap(lambda s, box: vs_box(s[lo:hi], box, e, d.arms.exact_boxes))(
             Ss, d.arms.own_target))(S, d.eps_own)
     else:
         own = jnp.zeros(0)

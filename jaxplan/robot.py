@@ -4,6 +4,7 @@ Units: mm, rad. Arm index 0 = right (R), 1 = left (L). Posture layout (22,):
 `[R arm 1..7, R hand (spread, F1, F2, F3), L arm 1..7, L hand (spread, F1, F2, F3)]`.
 """
 
+import math
 from pathlib import Path
 
 import jax.numpy as jnp
@@ -103,20 +104,22 @@ def load_robot(name_or_path="aros") -> Robot:
     arm = root.sub("arm")
     alpha, a, d = (arm.array(k, (7,)) for k in ("dh_alpha", "dh_a", "dh_d"))
     dh = onp.stack([alpha, a, d], axis=-1)
-    frames = tuple(
-        arm.integer(k, 1, 7) for k in ("shoulder_frame", "elbow_frame", "wrist_frame", "hand_frame")
-    )
+    frame_keys = ("shoulder_frame", "elbow_frame", "wrist_frame", "hand_frame")
+    frames = tuple(arm.integer(k, 1, 7) for k in frame_keys)
+    for k, lo, hi in zip(frame_keys[1:], frames[:-1], frames[1:]):
+        if hi <= lo:
+            arm.fail(k, hi, f"a frame after the previous point's frame {lo} (shoulder < elbow < wrist < hand)")
+    arm.array("dh_alpha", (7,), bound=2 * math.pi)
 
     T, q_min, q_max, q_home = [], [], [], []
     for side in SIDES:
         s = root.sub(side)
         T_side = s.array("T_world_base", (4, 4))
         R = T_side[:3, :3]
-        if not onp.allclose(R @ R.T, onp.eye(3), atol=1e-4) or not onp.allclose(
-            T_side[3], [0, 0, 0, 1]
-        ):
-            s.fail("T_world_base", T_side.tolist(), "a rigid transform (orthonormal rotation)")
-        lo, hi, home = (s.array(k, (11,)) for k in ("q_min", "q_max", "q_home"))
+        if (not onp.allclose(R @ R.T, onp.eye(3), atol=1e-4) or not onp.allclose(T_side[3], [0, 0, 0, 1])
+                or onp.linalg.det(R) < 0):
+            s.fail("T_world_base", T_side.tolist(), "a rigid transform (a proper rotation: orthonormal, det +1)")
+        lo, hi, home = (s.array(k, (11,), bound=2 * math.pi) for k in ("q_min", "q_max", "q_home"))
         if onp.any(lo >= hi):
             s.fail("q_max", hi.tolist(), f"every entry > q_min = {lo.tolist()}")
         if onp.any(home < lo) or onp.any(home > hi):
@@ -127,17 +130,19 @@ def load_robot(name_or_path="aros") -> Robot:
     hand = BarrettHand(
         **{k: jnp.asarray(h.number(k, positive=True)) for k in ("max_aperture", "Aw", "A1", "A2", "A3")},
         D3=jnp.asarray(h.number("D3", nonnegative=True)),
-        phi2=jnp.asarray(h.number("phi2")),
-        phi3=jnp.asarray(h.number("phi3")),
-        r_k=jnp.asarray(h.array("r_k", (3,))),
-        j_k=jnp.asarray(h.array("j_k", (3,))),
-        distal_ratio=jnp.asarray(h.number("distal_ratio", positive=True)),
-        aperture_opening=jnp.asarray(h.number("aperture_opening", nonnegative=True)),
+        phi2=jnp.asarray(h.number("phi2", bound=2 * math.pi)),
+        phi3=jnp.asarray(h.number("phi3", bound=2 * math.pi)),
+        r_k=jnp.asarray(_signs(h, "r_k", (-1.0, 0.0, 1.0))),
+        j_k=jnp.asarray(_signs(h, "j_k", (-1.0, 1.0))),
+        distal_ratio=jnp.asarray(h.number("distal_ratio", positive=True, bound=10.0)),
+        aperture_opening=jnp.asarray(h.number("aperture_opening", nonnegative=True, bound=math.pi)),
     )
     torso = root.sub("torso")
     spheres = root.sub("spheres")
     arm_r = spheres.array("arm", (4,), nonnegative=True)
     fing_r = spheres.array("fingers", (4, 3), nonnegative=True)
+    torso_center, torso_size = torso.array("center", (3,)), torso.array("size", (3,), positive=True)
+    root.finish()
     return Robot(
         dh=jnp.asarray(onp.stack([dh, dh])),
         T_world_base=jnp.asarray(onp.stack(T)),
@@ -145,13 +150,21 @@ def load_robot(name_or_path="aros") -> Robot:
         q_max=jnp.asarray(onp.concatenate(q_max)),
         q_home=jnp.asarray(onp.concatenate(q_home)),
         hand=hand,
-        torso_center=jnp.asarray(torso.array("center", (3,))),
-        torso_size=jnp.asarray(torso.array("size", (3,), positive=True)),
+        torso_center=jnp.asarray(torso_center),
+        torso_size=jnp.asarray(torso_size),
         radii=SphereRadii(arm=jnp.asarray(onp.stack([arm_r, arm_r])),
                           fingers=jnp.asarray(onp.stack([fing_r, fing_r]))),
         name=name,
         point_frames=frames,
     )
+
+
+def _signs(f, key: str, allowed) -> onp.ndarray:
+    """A (3,) array of signs from `allowed` (the finger chain's r_k and j_k)."""
+    v = f.array(key, (3,))
+    if not all(x in allowed for x in v):
+        f.fail(key, v.tolist(), f"three signs from {list(allowed)}")
+    return v
 
 
 def check_posture(q, robot: Robot | None = None, name: str = "q") -> onp.ndarray:

@@ -1,18 +1,18 @@
 """Scenes: boxes on a table, hand targets and what each hand does, from `experiments/scenes/*.toml`.
 
-Host-side, immutable; names live here, never in traced data. `Scene.ellipsoids()` gives the JAX
+Host-side, immutable; names live here, never in traced data. `Scene.boxes()` gives the JAX
 pytree the problems use. Units: mm, rad; RPY as reference §2.2 (R = Rz(roll)·Ry(pitch)·Rx(yaw)).
 """
 
 import dataclasses
+import math
 from pathlib import Path
 
 import numpy as onp
 
 from ._datafile import DataFileError, Fields, read_toml
-import jax.numpy as jnp
 
-from .geometry import ELLIPSOID_SIZES, box_ellipsoid, rpy_matrix
+from .geometry import check_collision, make_boxes, rpy_matrix
 
 SCENE_DIR = Path(__file__).resolve().parent.parent / "experiments" / "scenes"
 GRIPS = ("precision", "full")
@@ -27,8 +27,6 @@ class Box:
     position: onp.ndarray
     rpy: onp.ndarray
     size: onp.ndarray
-    collision: str = "inscribed"
-    """Which ellipsoid stands for the box in the model (geometry.ELLIPSOID_SIZES)."""
 
     @property
     def rotation(self) -> onp.ndarray:
@@ -70,6 +68,39 @@ class HandTask:
 FINAL_STAGES = ("pre_grasp", "grasp", "post_grasp", "pre_place", "place", "post_place")
 MOVEMENT_KINDS = ("reach-to-grasp", "transport-insert", "go-home")
 MOVEMENT_PARAMS = ("N_t", "beta", "delta", "zeta_tar", "zeta_obs", "gamma", "lambda", "T", "t_b")
+MOVEMENT_STAGES = {  # kind -> (optional stages, required stages); solving order = optional + required
+    "reach-to-grasp": ((), ("pre_grasp", "grasp")),
+    "transport-insert": (("post_grasp",), ("pre_place", "place")),
+    "go-home": ((), ("post_place",)),
+}
+PARAM_RANGES = {
+    "N_t": (2, 200), "beta": (0.0, 1e4), "delta": (0.0, 8.0), "zeta_tar": (0.0, 500.0),
+    "zeta_obs": (0.0, 500.0), "gamma": (0.0, 500.0), "psi": (0.0, 500.0), "lambda": (0.0, 1e6),
+    "T": (0.0, 60.0), "t_b": (0.01, 0.99), "T_approach": (0.0, 60.0),
+}
+"""Physical ranges of the movement parameters: N_t steps in [2, 200]; β mm², δ, λ, T and T_approach s
+in (lo, hi] (δ ≤ 8 = the largest ‖x_H − x_t‖² + ‖z_H − z_t‖²); the clearances ζ, γ, ψ mm in [0, 500];
+t_b in [0.01, 0.99]. Sample counts and trajectory lengths stay bounded (a plan is sampled every 5 ms)."""
+_OPEN_BELOW = ("beta", "delta", "lambda", "T", "T_approach")
+
+
+def validate_movement_params(p: dict):
+    """Reject a value of the movement parameters in `p` outside PARAM_RANGES: a ValueError
+    "NAME = VALUE: expected RULE"."""
+    for name, (lo, hi) in PARAM_RANGES.items():
+        if name not in p:
+            continue
+        v = p[name]
+        if name == "N_t":
+            if not isinstance(v, int) or isinstance(v, bool) or not lo <= v <= hi:
+                raise ValueError(f"{name} = {v!r}: expected an integer in [{lo}, {hi}]")
+            continue
+        if not isinstance(v, (int, float)) or isinstance(v, bool) or not math.isfinite(v):
+            raise ValueError(f"{name} = {v!r}: expected a finite number")
+        if name in _OPEN_BELOW and not lo < v <= hi:
+            raise ValueError(f"{name} = {v!r}: expected a number in ({lo:g}, {hi:g}]")
+        if name not in _OPEN_BELOW and not lo <= v <= hi:
+            raise ValueError(f"{name} = {v!r}: expected a number in [{lo:g}, {hi:g}]")
 
 
 @dataclasses.dataclass(frozen=True)
@@ -109,13 +140,11 @@ class Scene:
     def object_names(self) -> tuple:
         return tuple(b.name for b in self.objects)
 
-    def ellipsoids(self, names=None, kind: str = "scene"):
-        """Ellipsoid pytree (K,) of the named objects (default: all), in that order.
-
-        kind: "scene" (each object's own `collision` setting), "inscribed" or "enclosing" (all).
-        """
+    def boxes(self, names=None, model: str = "box"):
+        """geometry.Boxes (K,) of the named objects (default: all), in that order, for a collision
+        model of geometry.COLLISION_MODELS."""
         boxes = self.objects if names is None else [self.object(n) for n in names]
-        return boxes_ellipsoids(boxes, kind)
+        return boxes_pytree(boxes, model)
 
 
 def with_offsets(scene: Scene, offsets: dict) -> Scene:
@@ -141,20 +170,17 @@ def with_offsets(scene: Scene, offsets: dict) -> Scene:
     return dataclasses.replace(scene, objects=tuple(objects), targets=targets)
 
 
-def boxes_ellipsoids(boxes, kind: str = "scene"):
-    """Ellipsoid pytree (K,) of a list of Boxes; K = 0 gives empty leaves."""
-    if kind != "scene" and kind not in ELLIPSOID_SIZES:
-        raise ValueError(f"ellipsoid: expected 'scene' or one of {sorted(ELLIPSOID_SIZES)}, got {kind!r}")
+def boxes_pytree(boxes, model: str = "box"):
+    """geometry.Boxes (K,) of a list of scene Boxes for a collision model; K = 0: empty leaves."""
+    check_collision(model)
     if not boxes:
-        return box_ellipsoid(onp.zeros((0, 3)), onp.zeros((0, 3, 3)), onp.ones((0, 3)))
-    ell = box_ellipsoid(onp.stack([b.position for b in boxes]), onp.stack([b.rotation for b in boxes]),
-                        onp.stack([b.size for b in boxes]))
-    scale = [ELLIPSOID_SIZES[b.collision if kind == "scene" else kind] for b in boxes]
-    return dataclasses.replace(ell, scale=jnp.asarray(scale))
+        return make_boxes(onp.zeros((0, 3)), onp.zeros((0, 3, 3)), onp.ones((0, 3)), model)
+    return make_boxes(onp.stack([b.position for b in boxes]), onp.stack([b.rotation for b in boxes]),
+                      onp.stack([b.size for b in boxes]), model)
 
 
-def _vector(f: Fields, key: str, unit=False, positive=False):
-    v = f.array(key, (3,), positive=positive)
+def _vector(f: Fields, key: str, unit=False, positive=False, bound=1e5):
+    v = f.array(key, (3,), positive=positive, bound=bound)
     if unit and abs(onp.linalg.norm(v) - 1.0) > 1e-3:
         f.fail(key, v.tolist(), "a unit vector (norm 1 within 1e-3)")
     return v
@@ -172,18 +198,17 @@ def load_scene(name_or_path) -> Scene:
         path = SCENE_DIR / f"{name_or_path}.toml"
     root = Fields(read_toml(path), path)
     objects, targets = [], {}
-    for f in root.subs("objects"):
+    for f in root.subs("objects", nonempty=True):
         name = f.string("name")
         if name in [b.name for b in objects]:
             f.fail("name", name, "a name not used by another object")
-        collision = f.string("collision", choices=ELLIPSOID_SIZES) if f.has("collision") else "inscribed"
-        objects.append(Box(name, _vector(f, "position"), _vector(f, "rpy"),
-                           _vector(f, "size", positive=True), collision))
+        objects.append(Box(name, _vector(f, "position"), _vector(f, "rpy", bound=4 * math.pi),
+                           _vector(f, "size", positive=True)))
     for f in root.subs("targets"):
         name = f.string("name")
         if name in targets:
             f.fail("name", name, "a name not used by another target")
-        targets[name] = Pose(name, _vector(f, "position"), _vector(f, "rpy"))
+        targets[name] = Pose(name, _vector(f, "position"), _vector(f, "rpy", bound=4 * math.pi))
     hands_f = root.sub("hands")
     hands = []
     for side in ("right", "left"):
@@ -195,7 +220,8 @@ def load_scene(name_or_path) -> Scene:
         offsets = {}
         for key in STAGE_OFFSETS:
             o = h.sub(key)
-            offsets[key] = Offset(_vector(o, "direction", unit=True), o.number("distance", nonnegative=True))
+            offsets[key] = Offset(_vector(o, "direction", unit=True),
+                                  o.number("distance", nonnegative=True, bound=2000.0))
         hands.append(HandTask(obj, grip, grasp, place, offsets))
     if hands[0].object == hands[1].object:
         raise DataFileError(
@@ -203,26 +229,37 @@ def load_scene(name_or_path) -> Scene:
             "than the right hand's (two-handed carrying is not modelled)"
         )
     movements = []
-    if root.has("movements"):
-        for f in root.subs("movements"):
-            kind = f.string("name", choices=MOVEMENT_KINDS)
-            finals = f.raw("finals")
-            if not isinstance(finals, list) or not finals or any(x not in FINAL_STAGES for x in finals):
-                f.fail("finals", finals, f"a non-empty list of stages from {list(FINAL_STAGES)}")
-            params = {"N_t": f.integer("N_t", 2, 200)}
-            for k in MOVEMENT_PARAMS[1:]:
-                params[k] = f.number(k, nonnegative=True)
-            if not 0.0 < params["t_b"] < 1.0:
-                f.fail("t_b", params["t_b"], "a number in (0, 1)")
-            if params["T"] <= 0:
-                f.fail("T", params["T"], "a duration > 0 s")
-            r = f.sub("radii")
-            radii = tuple((r.array(side, (4,), nonnegative=True), r.number(f"fingers_{side}", nonnegative=True))
-                          for side in ("right", "left"))
-            movements.append(MovementSpec(kind, tuple(finals), params, radii))
+    for i, f in enumerate(root.subs("movements", nonempty=True)):
+        kind = f.string("name", choices=MOVEMENT_KINDS)
+        if i >= len(MOVEMENT_KINDS) or kind != MOVEMENT_KINDS[i]:
+            f.fail("name", kind, f"movement {i + 1} of the sequence {list(MOVEMENT_KINDS)} (a task is a "
+                   f"prefix of it), i.e. {MOVEMENT_KINDS[i] if i < len(MOVEMENT_KINDS) else 'no more'!r}")
+        finals = f.raw("finals")
+        allowed = MOVEMENT_STAGES[kind]
+        if (not isinstance(finals, list) or not all(isinstance(x, str) for x in finals)
+                or not set(allowed[1]) <= set(finals) or not set(finals) <= set(allowed[0] + allowed[1])
+                or finals != [x for x in allowed[0] + allowed[1] if x in finals]):
+            f.fail("finals", finals, f"for {kind}: the stages {list(allowed[1])}, optionally with "
+                   f"{list(allowed[0])}, in the order {list(allowed[0] + allowed[1])}")
+        params = {}
+        for k in MOVEMENT_PARAMS:
+            params[k] = f.integer(k) if k == "N_t" else f.number(k)
+        try:
+            validate_movement_params(params)
+        except ValueError as err:
+            name = str(err).split(" ", 1)[0]
+            f.fail(name, params[name], str(err).split("expected ", 1)[1])
+        r = f.sub("radii")
+        radii = tuple((r.array(side, (4,), nonnegative=True, bound=500.0),
+                       r.number(f"fingers_{side}", nonnegative=True, bound=500.0)) for side in ("right", "left"))
+        movements.append(MovementSpec(kind, tuple(finals), params, radii))
     arm_arm = root.raw("arm_arm") if root.has("arm_arm") else True
     if not isinstance(arm_arm, bool):
         root.fail("arm_arm", arm_arm, "true or false")
+    root.string("name")
+    if root.has("description"):
+        root.string("description")
+    root.finish()
     return Scene(
         movements=tuple(movements),
         arm_arm=arm_arm,

@@ -12,6 +12,8 @@ skips the finished cases (resume); a different spec in the same directory is an 
 import csv
 import dataclasses
 import hashlib
+import inspect
+import io
 import itertools
 import json
 import math
@@ -22,11 +24,10 @@ from pathlib import Path
 
 import numpy as onp
 
-from . import ipopt
 from .plan_metrics import HAND_METRICS, SCOPES, SYNC_METRICS, flatten, plan_metrics
 from .robot import SIDES, load_robot
 from .scene import Scene, load_scene, with_offsets
-from .tasks import START_METHODS, TaskPlanner, movement_params, problem_names
+from .tasks import TaskPlanner, check_options, movement_params, problem_names
 
 TIME_SUFFIX = "_time_s"
 """Columns ending in this hold wall times: the only columns that differ between identical runs."""
@@ -130,6 +131,10 @@ def check_cases(target: Target, cases) -> list:
         if not isinstance(case, dict):
             raise ValueError(f"case {i} = {case!r}: expected a dict of parameter name -> value")
         case = {str(k): _plain(v) for k, v in case.items()}
+        for k in case:
+            if not k or not k.isprintable() or any(c.isspace() or c in ',"' for c in k):
+                raise ValueError(f"case {i}: key {k!r}: expected a parameter name or offset.NAME.x|y|z "
+                                 "(printable, no spaces, commas or quotes)")
         try:
             scene, overrides = split_case(target, case)
             movement_params(scene, overrides)
@@ -200,15 +205,14 @@ class IpoptBackend:
 
     name = "ipopt"
 
-    def __init__(self, preset="default", bounce="paper", ellipsoid="scene", refine=True, screen=10.0,
+    def __init__(self, preset="default", bounce="paper", collision="box", refine=True, screen=10.0,
                  verify=True, robot="aros", start="ik", known_optimum=True, least_distance=True):
-        if preset not in ipopt.PRESETS:
-            raise ValueError(f"preset: expected one of {sorted(ipopt.PRESETS)}, got {preset!r}")
-        if start not in START_METHODS:
-            raise ValueError(f"start: expected one of {START_METHODS}, got {start!r}")
-        self.opts = dict(preset=preset, bounce=bounce, ellipsoid=ellipsoid, refine=bool(refine),
-                         screen=screen, verify=bool(verify), robot=str(robot), start=start,
-                         known_optimum=bool(known_optimum), least_distance=bool(least_distance))
+        check_options(preset=preset, bounce=bounce, collision=collision, start=start, screen=screen,
+                      refine=refine, verify=verify, known_optimum=known_optimum,
+                      least_distance=least_distance)
+        self.opts = dict(preset=preset, bounce=bounce, collision=collision, refine=refine,
+                         screen=screen, verify=verify, robot=str(robot), start=start,
+                         known_optimum=known_optimum, least_distance=least_distance)
         self.robot = load_robot(robot)
 
     def options(self) -> dict:
@@ -224,7 +228,7 @@ class IpoptBackend:
             try:
                 scene, overrides = split_case(target, case)
                 planner = TaskPlanner(scene, self.robot, overrides, o["preset"], o["bounce"],
-                                      o["ellipsoid"], o["refine"], screen=o["screen"],
+                                      o["collision"], o["refine"], screen=o["screen"],
                                       movements=target.movements, start=o["start"],
                                       known_optimum=o["known_optimum"],
                                       least_distance=o["least_distance"])
@@ -261,37 +265,100 @@ class SweepStore:
         self.csv = self.path / "results.csv"
         self.parquet = self.path / "results.parquet"
         spec_file = self.path / "sweep.json"
-        if restart and self.path.exists():
+        try:
+            self.path.mkdir(parents=True, exist_ok=True)
+        except OSError as err:
+            raise ValueError(f"sweep output {self.path}: cannot create it ({err.strerror})") from None
+        self._lock()
+        try:
+            self._open(spec_file, restart)
+        except BaseException:
+            self.close()
+            raise
+
+    def _open(self, spec_file: Path, restart: bool):
+        if restart:
             for p in [spec_file, self.csv, *self.parquet.glob("part-*.parquet")]:
                 p.unlink(missing_ok=True)
         if spec_file.exists():
-            old = json.loads(spec_file.read_text())
+            try:
+                old = json.loads(spec_file.read_text())
+            except (ValueError, UnicodeDecodeError) as err:
+                raise SweepMismatch(f"{spec_file}: not a sweep spec ({err}); use another output "
+                                    "directory or restart=True") from None
             for key in ("version", "target", "scope", "backend", "options", "cases"):
-                if old.get(key) != spec.get(key):
+                if old.get(key) != self.spec.get(key):
                     raise SweepMismatch(
                         f"{self.path} holds a different sweep: its {key!r} is {old.get(key)!r}, this "
-                        f"sweep's is {spec.get(key)!r}; use another output directory or restart=True")
-        self.path.mkdir(parents=True, exist_ok=True)
+                        f"sweep's is {self.spec.get(key)!r}; use another output directory or restart=True")
         self.parquet.mkdir(exist_ok=True)
+        self.staging = self.path / ".staging"  # parts are written here, then moved into the dataset
+        self.staging.mkdir(exist_ok=True)
+        for stale in [*self.staging.iterdir(), *self.parquet.glob("*.tmp")]:  # left by a kill
+            stale.unlink()
         if not spec_file.exists():
             tmp = spec_file.with_suffix(".json.tmp")
-            tmp.write_text(json.dumps(spec, indent=1))
+            tmp.write_text(json.dumps(self.spec, indent=1))
             os.replace(tmp, spec_file)
         self.done = self._read_done()
 
+    def _lock(self):
+        """Hold an exclusive lock on DIR/.lock while this store is open (released when the process
+        ends, however it ends): a second sweep in the same directory is refused."""
+        import fcntl
+
+        self._lock_file = open(self.path / ".lock", "a")
+        try:
+            fcntl.flock(self._lock_file, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except OSError:
+            self._lock_file.close()
+            raise SweepMismatch(f"{self.path}: another sweep is running in this directory") from None
+
+    def close(self):
+        """Release the directory's lock."""
+        if not self._lock_file.closed:
+            self._lock_file.close()
+
+    def _parts(self) -> dict:
+        return {int(p.stem.split("-")[1]): p for p in self.parquet.glob("part-*.parquet")}
+
+    def _write_csv(self, lines: list):
+        """Replace results.csv atomically by the header and `lines` (lists of cells)."""
+        tmp = self.csv.with_suffix(".csv.tmp")
+        with open(tmp, "w", newline="") as f:
+            w = csv.writer(f)
+            w.writerow(self.names)
+            w.writerows(lines)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, self.csv)
+
     def _read_done(self) -> set:
-        if not self.csv.exists():
-            with open(self.csv, "w", newline="") as f:
-                csv.writer(f).writerow(self.names)
-            return set()
-        text = self.csv.read_text()
-        if text and not text.endswith("\n"):  # a line cut by a crash: that case is not done
+        """The finished cases: a line in results.csv *and* a Parquet part. A line cut by a crash, or
+        a line whose part is missing, is dropped (the case runs again); an empty or missing
+        results.csv is rebuilt from the parts."""
+        import pyarrow.parquet as pq
+
+        parts = self._parts()
+        text = self.csv.read_text() if self.csv.exists() else ""
+        if not text.strip():
+            lines = []
+            for case in sorted(parts):
+                row = pq.read_table(parts[case], schema=self.schema).to_pylist()[0]
+                lines.append([_cell(row.get(n)) for n in self.names])
+            self._write_csv(lines)
+            return set(parts)
+        cut = not text.endswith("\n")  # a line cut by a crash: that case is not done
+        if cut:
             text = text[:text.rfind("\n") + 1]
-            self.csv.write_text(text)
-        rows = list(csv.reader(text.splitlines()))
+        rows = list(csv.reader(io.StringIO(text)))
         if not rows or rows[0] != self.names:
             raise SweepMismatch(f"{self.csv}: its header is not this sweep's columns")
-        return {int(r[0]) for r in rows[1:] if r}
+        lines = [r for r in rows[1:] if r]
+        kept = [r for r in lines if int(r[0]) in parts]
+        if cut or len(kept) != len(lines):
+            self._write_csv(kept)
+        return {int(r[0]) for r in kept}
 
     @property
     def schema(self):
@@ -310,7 +377,7 @@ class SweepStore:
             raise KeyError(f"row of case {row.get('case')}: columns not in the sweep table: {sorted(unknown)}")
         table = pa.table({n: [row.get(n)] for n in self.names}, schema=self.schema)
         part = self.parquet / f"part-{row['case']:06d}.parquet"
-        tmp = part.with_suffix(".tmp")
+        tmp = self.staging / part.name  # outside the dataset: a kill mid-write never breaks reading it
         pq.write_table(table, tmp)
         os.replace(tmp, part)
         with open(self.csv, "a", newline="") as f:
@@ -373,8 +440,16 @@ def sweep(target, grid: dict | None = None, cases: list | None = None, out=None,
         raise ValueError("sweep: give exactly one of grid (a full grid) or cases (a list of cases)")
     if scope not in SCOPES:
         raise ValueError(f"scope = {scope!r}: expected one of {SCOPES}")
+    if max_cases is not None and (isinstance(max_cases, bool) or not isinstance(max_cases, int)
+                                  or max_cases < 0):
+        raise ValueError(f"max_cases = {max_cases!r}: expected an integer >= 0 (or None: every case)")
     case_list = check_cases(t, grid_cases(grid) if grid is not None else list(cases))
     if backend is None:
+        known = set(inspect.signature(IpoptBackend).parameters)
+        unknown = sorted(set(backend_options) - known)
+        if unknown:
+            raise ValueError(f"sweep: unknown options {unknown} of the IPOPT backend; expected some of "
+                             f"{sorted(known)}")
         backend = IpoptBackend(**backend_options)
     elif backend_options:
         raise ValueError(f"sweep: options {sorted(backend_options)} go to the backend's constructor")
@@ -408,6 +483,7 @@ def sweep(target, grid: dict | None = None, cases: list | None = None, out=None,
               f"the same sweep again to resume", file=sys.stderr)
         raise
     finally:
+        store.close()
         if bar is not None:
             bar.close()
     return SweepResult(path, store.frame(), len(case_list), ran, skipped)
@@ -418,12 +494,20 @@ def load_config(path) -> dict:
     import tomllib
 
     path = Path(path)
+    if path.is_dir():
+        raise ValueError(f"sweep config {path}: is a directory; expected a TOML file")
     try:
-        cfg = tomllib.loads(path.read_text())
+        cfg = tomllib.loads(path.read_text(encoding="utf-8"))
     except FileNotFoundError:
         raise ValueError(f"sweep config {path}: no such file") from None
+    except UnicodeDecodeError as err:
+        raise ValueError(f"sweep config {path}: not UTF-8 text ({err.reason} at byte {err.start})") from None
+    except OSError as err:
+        raise ValueError(f"sweep config {path}: cannot be read ({err.strerror})") from None
     except tomllib.TOMLDecodeError as err:
         raise ValueError(f"sweep config {path}: not valid TOML ({err})") from None
+    if "options" in cfg and not isinstance(cfg["options"], dict):
+        raise ValueError(f"sweep config {path}: [options] must be a table, got {cfg['options']!r}")
     allowed = {"target", "grid", "cases", "out", "scope", "options"}
     unknown = set(cfg) - allowed
     if unknown:

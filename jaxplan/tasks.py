@@ -23,8 +23,9 @@ from . import ipopt
 from . import kinematics as K
 from . import problems as P
 from .robot import Robot, SphereRadii, arm_slice, load_robot
-from .scene import Box, Scene, boxes_ellipsoids, load_scene
-from .trajectory import Boundary, evaluate, static_boundary
+from .geometry import check_collision
+from .scene import Box, Scene, boxes_pytree, load_scene, validate_movement_params
+from .trajectory import BOUNCE_KINDS, Boundary, evaluate, static_boundary
 
 # Row scaling handed to IPOPT (the problem is unchanged): mm² rows in units of about (100 mm)².
 FAMILY_SCALING = {"hand_position": 1e-4, "arm_arm": 1e-5}
@@ -32,6 +33,12 @@ SCREEN_SCALING = {"hand_position": 1e-4, "arm_arm": 1e-4}
 """Row screening compares c·g with the threshold; arm–arm rows ‖p_L − p_R‖² − R² (mm²) are
 divided by about R² = (r_L + r_R + γ)² ≈ (100 mm)², so that, like the ellipsoid rows, c·g + 1 is a
 squared distance in units of the clearance."""
+BOX_FAMILIES = P.BOX_ROW_FAMILIES
+BOX_SCALING = {"ipopt": 0.02, "screen": 1.0 / 30.0}
+"""Exact box rows (mm): IPOPT sees them in units of 50 mm (their gradient then has the size of the
+ellipsoid rows' near a column); screening carries those within 300 mm of their clearance at the
+threshold 10 (about where it carries a column's ellipsoid rows)."""
+NOT_EXEMPT = 2**30  # ArmsData.exempt_from of a sphere–obstacle pair that is checked
 SAMPLE_BUCKET = 4  # P#b sample counts are padded to a multiple of this (refinement re-uses compiles)
 HAND_SPHERES = 4  # spheres 5..15 (hand points and fingers) may touch the object they grasp
 PRESET_SPACER = {"default": 0.0, "hump": math.radians(1.0)}
@@ -84,10 +91,13 @@ class ProblemResult:
     """Set when the first IPOPT solve failed and the reach-then-solve fallback was used."""
     start: dict | None = None
     """How the initial guess was found (P#a: the hand-pose IK start; its time is in solve_time)."""
+    violated: dict = dataclasses.field(default_factory=dict)
+    """Families whose rows break problems.ROW_TOLERANCE at the returned x, with the violation."""
 
     @property
     def success(self) -> bool:
-        return self.status in ipopt.STATUS_OK
+        """IPOPT reported success (status 0 or 1) and every row and bound holds within tolerance."""
+        return self.status in ipopt.STATUS_OK and not self.violated
 
     def to_dict(self) -> dict:
         out = {k: v for k, v in dataclasses.asdict(self).items() if k != "x"}
@@ -249,25 +259,36 @@ def problem_names(scene: Scene, movements: int | None = None) -> list:
 
 
 def validate_params(p: dict, where: str):
-    """Reject invalid parameter values with a message naming the field, the value and the rule."""
-    def bad(name, rule):
-        raise ValueError(f"{where}: parameter {name} = {p[name]!r}: expected {rule}")
+    """Reject invalid parameter values (scene.PARAM_RANGES) with a message naming the field, the
+    value and the rule."""
+    try:
+        validate_movement_params(p)
+    except ValueError as err:
+        raise ValueError(f"{where}: parameter {err}") from None
 
-    for name in ("beta", "delta", "zeta_tar", "zeta_obs", "gamma", "psi", "lambda", "T", "t_b",
-                 "T_approach"):
-        v = p[name]
-        if not isinstance(v, (int, float)) or isinstance(v, bool) or not math.isfinite(v):
-            bad(name, "a finite number")
-    for name in ("zeta_tar", "zeta_obs", "gamma", "psi", "lambda"):
-        if p[name] < 0:
-            bad(name, "a number >= 0")
-    for name in ("beta", "delta", "T", "T_approach"):
-        if p[name] <= 0:
-            bad(name, "a number > 0")
-    if not 0.0 < p["t_b"] < 1.0:
-        bad("t_b", "a number in the open interval (0, 1)")
-    if not isinstance(p["N_t"], int) or isinstance(p["N_t"], bool) or p["N_t"] < 2:
-        bad("N_t", "an integer >= 2")
+
+def check_options(**opts):
+    """Refuse a planner option outside its choices or range, naming it, before any work: preset,
+    bounce, collision, start (choices), screen (None or a finite threshold > 0), the flags (True or
+    False) and max_refinements, fine_factor (integers)."""
+    choices = {"preset": tuple(ipopt.PRESETS), "bounce": BOUNCE_KINDS, "start": START_METHODS}
+    for name, value in opts.items():
+        if name == "collision":
+            check_collision(value)
+        elif name in choices:
+            if value not in choices[name]:
+                raise ValueError(f"{name}: expected one of {list(choices[name])}, got {value!r}")
+        elif name == "screen":
+            if value is not None and (isinstance(value, bool) or not isinstance(value, (int, float))
+                                      or not math.isfinite(value) or value <= 0):
+                raise ValueError(f"screen = {value!r}: expected a finite threshold > 0, or None (0 on "
+                                 "the command line) to carry every row")
+        elif name in ("max_refinements", "fine_factor"):
+            low = 0 if name == "max_refinements" else 2
+            if isinstance(value, bool) or not isinstance(value, int) or not low <= value <= 100:
+                raise ValueError(f"{name} = {value!r}: expected an integer in [{low}, 100]")
+        elif not isinstance(value, bool):
+            raise ValueError(f"{name} = {value!r}: expected True or False")
 
 
 # --------------------------------------------------------------------------- scene helpers
@@ -307,7 +328,7 @@ def _moved(box: Box, T_new_old_R, p_old_t, p_new_t) -> Box:
     # back to the scene's rpy convention
     pitch = math.asin(max(-1.0, min(1.0, -R[2, 0])))
     roll, yaw = math.atan2(R[1, 0], R[0, 0]), math.atan2(R[2, 1], R[2, 2])
-    return Box(box.name, p, onp.array([roll, pitch, yaw]), box.size, box.collision)
+    return Box(box.name, p, onp.array([roll, pitch, yaw]), box.size)
 
 
 # --------------------------------------------------------------------------- the planner
@@ -317,15 +338,12 @@ class TaskPlanner:
     """Plans a task of a scene with IPOPT; keeps the world state (object poses) between movements."""
 
     def __init__(self, scene, robot=None, overrides=None, preset="default", bounce="paper",
-                 ellipsoid="scene", refine=True, max_refinements=10, fine_factor=10,
+                 collision="box", refine=True, max_refinements=10, fine_factor=10,
                  ipopt_options=None, screen=10.0, row_scaling=True, dry=False, movements=None,
                  start="ik", known_optimum=True, least_distance=True):
         self.scene = load_scene(scene) if isinstance(scene, str) else scene
         self.robot = load_robot("aros") if robot is None else robot
-        if preset not in ipopt.PRESETS:
-            raise ValueError(f"preset: expected one of {sorted(ipopt.PRESETS)}, got {preset!r}")
-        if bounce not in ("paper", "hump"):
-            raise ValueError(f"bounce: expected 'paper' or 'hump', got {bounce!r}")
+        check_options(preset=preset, bounce=bounce, collision=collision, start=start)
         self.params = movement_params(self.scene, overrides)
         n = len(self.params)
         if movements is not None and (isinstance(movements, bool) or not isinstance(movements, int)
@@ -333,16 +351,24 @@ class TaskPlanner:
             raise ValueError(f"movements = {movements!r}: expected an integer in 1..{n} (plan the "
                              f"first k movements of {self.scene.name})")
         self.movements = n if movements is None else movements
-        if start not in START_METHODS:
-            raise ValueError(f"start: expected one of {START_METHODS}, got {start!r}")
         self.start = start
         self.known_optimum = known_optimum
         """P#b: when θ_b = θ_0 satisfies every row, return it (the global minimum) without IPOPT."""
         self.least_distance = least_distance
         """P#b: IPOPT starts from least-distance QP steps (its objective is a distance to θ_0)."""
-        self.preset, self.bounce, self.ellipsoid = preset, bounce, ellipsoid
+        self.preset, self.bounce, self.collision = preset, bounce, collision
+        exact = collision == "box"
+        self.row_scaling_table = {**FAMILY_SCALING, **({f: BOX_SCALING["ipopt"] for f in BOX_FAMILIES}
+                                                      if exact else {})}
+        self.screen_scaling_table = {**SCREEN_SCALING, **({f: BOX_SCALING["screen"] for f in BOX_FAMILIES}
+                                                         if exact else {})}
         self.refine, self.max_refinements, self.fine_factor = refine, max_refinements, fine_factor
         self.ipopt_options = dict(ipopt_options or {})
+        check_options(screen=screen, refine=refine, row_scaling=row_scaling, dry=dry,
+                      known_optimum=known_optimum, least_distance=least_distance,
+                      max_refinements=max_refinements, fine_factor=fine_factor)
+        if not isinstance(self.ipopt_options, dict) or not all(isinstance(k, str) for k in self.ipopt_options):
+            raise ValueError(f"ipopt_options = {ipopt_options!r}: expected a dict of IPOPT option names")
         self.screen = screen
         self.row_scaling = row_scaling
         self.dry = dry
@@ -390,7 +416,7 @@ class TaskPlanner:
     # ----------------------------------------------------------------- arm data
     def _arms_data(self, params_radii, world, obstacles, other=None, own=None, carried=None) -> P.ArmsData:
         """ArmsData from box lists. other/own: per side Box or None; carried: per side (p, R) or None."""
-        kind = self.ellipsoid
+        kind = self.collision
         rows = tuple(obstacle_filter(self.robot, obstacles, self.shoulders[s]) for s in (0, 1))
         dummy = world[0]
         other_on = other is not None
@@ -407,13 +433,24 @@ class TaskPlanner:
             cp, cR = onp.zeros((2, 3)), onp.tile(onp.eye(3), (2, 1, 1))
             offsets, radius = onp.zeros((2, 0, 3)), onp.zeros(2)
         return P.ArmsData(
-            radii=params_radii, obstacles=boxes_ellipsoids(list(obstacles), kind),
-            other_target=boxes_ellipsoids(list(other) if other_on else [dummy, dummy], kind),
-            own_target=boxes_ellipsoids(list(own) if own_on else [dummy, dummy], kind),
+            radii=params_radii, obstacles=boxes_pytree(list(obstacles), kind),
+            other_target=boxes_pytree(list(other) if other_on else [dummy, dummy], kind),
+            own_target=boxes_pytree(list(own) if own_on else [dummy, dummy], kind),
             carried_p=jnp.asarray(cp), carried_R=jnp.asarray(cR), carried_offsets=jnp.asarray(offsets),
             carried_radius=jnp.asarray(radius), obstacle_rows=rows, other_target_on=other_on,
-            own_target_on=own_on,
+            own_target_on=own_on, exact_boxes=kind == "box",
+            exempt_from=jnp.full((2, len(obstacles)), NOT_EXEMPT, dtype=jnp.int32),
         )
+
+    @staticmethod
+    def _exempted(ad: P.ArmsData, obstacles, exempt) -> P.ArmsData:
+        """`ad` with the exemptions ((side, box name, first sphere), ...) of the boxes in `obstacles`."""
+        first = onp.asarray(ad.exempt_from).copy()
+        for side, name, k in exempt:
+            for i, b in enumerate(obstacles):
+                if b.name == name:
+                    first[side, i] = min(first[side, i], k)
+        return dataclasses.replace(ad, exempt_from=jnp.asarray(first))
 
     # ----------------------------------------------------------------- P#a
     def solve_final(self, name, stage, p, ad, q_ref, q_hand, x0) -> ProblemResult:
@@ -446,7 +483,7 @@ class TaskPlanner:
                              res.message, res.iterations, res.solve_time, res.compile_time,
                              res.max_violation, slack, res.eval_time, res.x, errs,
                              rows_passed=res.rows_passed, solves=res.solves, fallback=fallback,
-                             start=start), d, q
+                             start=start, violated=P.violations(slack, ad.exact_boxes)), d, q
 
     def solve_built(self, b: "Built"):
         """Solve a problem as the planner does: (IpoptResult, start info, fallback info or None).
@@ -524,26 +561,29 @@ class TaskPlanner:
         return onp.asarray(q).ravel(), info
 
     def hand_errors(self, q, d: P.FinalData) -> dict:
-        """Final hand pose errors of a P#a posture: position (mm) and axis errors (norms)."""
+        """Final hand pose errors of a P#a posture: position (mm), axis errors (norms), and the
+        problem's tolerances: ‖e‖² ≤ β (mm²) and ‖x_H − x_t‖² + ‖z_H − z_t‖² ≤ δ."""
         pts = K.posture_points(self.robot, q)
         out = {}
         for side, nm in enumerate(("right", "left")):
             pt = pts[side]
             R = onp.asarray(pt.R_hand)
             e = onp.asarray(pt.hand) + float(d.d_ho[side]) * R[:, 2] - onp.asarray(d.goal_pos[side])
-            out[nm] = {"position_mm": float(onp.linalg.norm(e)),
-                       "x_axis": float(onp.linalg.norm(R[:, 0] - onp.asarray(d.goal_x[side]))),
-                       "z_axis": float(onp.linalg.norm(R[:, 2] - onp.asarray(d.goal_z[side])))}
+            ex = float(onp.linalg.norm(R[:, 0] - onp.asarray(d.goal_x[side])))
+            ez = float(onp.linalg.norm(R[:, 2] - onp.asarray(d.goal_z[side])))
+            out[nm] = {"position_mm": float(onp.linalg.norm(e)), "x_axis": ex, "z_axis": ez,
+                       "beta_mm2": float(d.beta[side]), "orientation": ex**2 + ez**2,
+                       "delta": float(d.delta[side])}
         return out
 
     def _scaling(self, nlp):
-        return _family_vector(nlp, FAMILY_SCALING) if self.row_scaling else None
+        return _family_vector(nlp, self.row_scaling_table) if self.row_scaling else None
 
     def _solve(self, nlp, d, x0, lo, hi, scaling, warm=None, **kw):
         """IPOPT with the planner's preset and options (`warm` options under the user's)."""
         if not self.dry:
             return ipopt.solve(nlp, d, x0, lo, hi, self.preset, self.ipopt_options, scaling, warm=warm,
-                               screen_scaling=_family_vector(nlp, SCREEN_SCALING), **kw)
+                               screen_scaling=_family_vector(nlp, self.screen_scaling_table), **kw)
         # dry run (problem construction only): the initial guess stands for the solution
         x = onp.clip(onp.asarray(x0, float), lo, hi)
         f, g = nlp.values(x, d)
@@ -613,7 +653,7 @@ class TaskPlanner:
                                int(mask.sum()), res.objective, res.status, res.message, spent["iterations"],
                                spent["solve_time"], spent["compile_time"], res.max_violation, slack,
                                spent["eval_time"], res.x, rows_passed=res.rows_passed, solves=spent["solves"],
-                               start=start)
+                               start=start, violated=P.violations(slack, ad.exact_boxes))
         return result, bd, sorted(extra)
 
     # ----------------------------------------------------------------- a whole task
@@ -661,11 +701,19 @@ class TaskPlanner:
             solved = {}
             q_ref = q.copy()
             x_prev = onp.concatenate([q[0:7], q[11:18]])
+            # a carried column may stand in a hole of a plate: where it is placed, where it is lifted from
+            place_exempt = lift_exempt = ()
+            if carrying:
+                place_exempt = tuple((s, b.name, 15) for s in (0, 1) for b in obstacles
+                                     if _overlaps(b, self._placed(s)))
+                lift_exempt = tuple((s, b.name, 15) for s in (0, 1) for b in obstacles
+                                    if _overlaps(b, world[own_names[s]]))
             for k, stage in enumerate(finals):
                 qh = q_hand_final if stage in ("grasp", "place", "post_grasp") else q_hand_pre
                 if kind == "go-home":
                     qh = q_hand_pre
-                res, d, qf = self.solve_final(final_name(mi, k), stage, p, ad, q_ref, qh, x_prev)
+                ad_k = self._exempted(ad, obstacles, place_exempt) if stage == "place" else ad
+                res, d, qf = self.solve_final(final_name(mi, k), stage, p, ad_k, q_ref, qh, x_prev)
                 problems.append(res)
                 solved[stage] = qf
                 q_ref, x_prev = qf, res.x
@@ -679,9 +727,8 @@ class TaskPlanner:
                 if kind == "go-home":
                     exempt = tuple((s, own_names[s], HAND_SPHERES) for s in (0, 1))
                 else:  # lifting a carried object out of its support (e.g. a hole of the base)
-                    exempt = tuple((s, b.name, 15) for s in (0, 1) for b in world.values()
-                                   if b.name not in own_names and _overlaps(b, world[own_names[s]]))
-                chk = CheckContext(arms=ad, own_schedule=None, boxes=self._boxes(world, carrying),
+                    exempt = lift_exempt
+                chk = CheckContext(arms=self._exempted(ad, obstacles, exempt), own_schedule=None, boxes=self._boxes(world, carrying),
                                    exempt=exempt, carried_names=tuple(own_names) if carrying else (),
                                    **ctx_base)
                 stages.append(Stage(mi + 1, "retreat", t, static_boundary(
@@ -712,9 +759,8 @@ class TaskPlanner:
                 q_fin = solved[final]
                 exempt = tuple((s, own_names[s], HAND_SPHERES) for s in (0, 1))
                 if carrying:  # the carried column goes into a hole of the base
-                    exempt = tuple((s, b.name, 15) for s in (0, 1) for b in world.values()
-                                   if b.name not in own_names and _overlaps(b, self._placed(s)))
-                chk = CheckContext(arms=ad, own_schedule=None, boxes=self._boxes(world, carrying),
+                    exempt = place_exempt
+                chk = CheckContext(arms=self._exempted(ad, obstacles, exempt), own_schedule=None, boxes=self._boxes(world, carrying),
                                    exempt=exempt, carried_names=tuple(own_names) if carrying else (),
                                    **ctx_base)
                 stages.append(Stage(mi + 1, "approach", t, static_boundary(
@@ -726,8 +772,8 @@ class TaskPlanner:
                 for s in (0, 1):
                     world[own_names[s]] = self._placed(s)
         params = {"movements": self.params, "preset": self.preset, "bounce": self.bounce,
-                  "ellipsoid": self.ellipsoid, "ipopt_options": ipopt.PRESETS[self.preset],
-                  "row_scaling": FAMILY_SCALING, "refine": self.refine, "planned_movements": self.movements}
+                  "collision": self.collision, "ipopt_options": ipopt.PRESETS[self.preset],
+                  "row_scaling": self.row_scaling_table, "refine": self.refine, "planned_movements": self.movements}
         return Plan(sc.name, problems, stages, params, None, refinements)
 
     def _boxes(self, world, carrying):
@@ -775,9 +821,9 @@ def own_margin(taus, N_t: int, zeta: float, schedule: str):
 
 
 def plan_task(scene, robot=None, overrides=None, preset="default", bounce="paper",
-              ellipsoid="scene", refine=True, verify=True, screen=10.0, **options) -> Plan:
+              collision="box", refine=True, verify=True, screen=10.0, **options) -> Plan:
     """Plan a whole task (e.g. "task1", "task2" or a Scene) and verify it independently."""
-    planner = TaskPlanner(scene, robot, overrides, preset, bounce, ellipsoid, refine, screen=screen,
+    planner = TaskPlanner(scene, robot, overrides, preset, bounce, collision, refine, screen=screen,
                           **options)
     plan = planner.plan()
     if verify:

@@ -3,7 +3,8 @@
 Each stage is re-sampled at >= 10·N_t times and checked: joint limits; every clearance family of the
 model (obstacles, other target, own target with its schedule, body, arm-arm) with the margins the
 problems used; the true distance, with trimesh, between every sphere and every real box mesh in the
-world; the continuity of the chained stages; the final hand pose errors of every P#a.
+world; the continuity of the chained stages; the final hand pose errors of every P#a against its β
+and δ; and that every problem was solved with its rows within problems.ROW_TOLERANCE.
 """
 
 
@@ -12,11 +13,10 @@ import jax.numpy as jnp
 import numpy as onp
 
 from . import problems as P
+from .ipopt import STATUS_OK
 from .meshes import sphere_box_distance
 from .trajectory import evaluate
 
-TOL = {"joint_limits": 1e-9, "clearance": 1e-6, "arm_arm": 1e-3}
-"""Allowed violation per check: rad; clearance rows (dimensionless); mm²."""
 
 
 def fine_taus(N_t: int, factor: int = 10):
@@ -31,7 +31,7 @@ def _model_rows(robot, Q, ad, eps_obs, eps_tar, psi, eps_own):
         obs, tar, body = P.clearance_families(robot, S, bp, br, ad, eo, et)
         aa = P.arm_arm_rows(S, ps).ravel()
         lo, hi = P.OWN_TARGET_SPHERES
-        own = jax.vmap(lambda s, e: P._vs_ellipsoid(s[lo:hi], e, ew))(S, ad.own_target).ravel()
+        own = jax.vmap(lambda s, e: P.vs_box(s[lo:hi], e, ew, ad.exact_boxes))(S, ad.own_target).ravel()
         return {"obstacles": obs, "other_target": tar, "body": body, "arm_arm": aa, "own_target": own}, S
 
     return jax.vmap(at)(Q, eps_obs, eps_tar, psi, eps_own)
@@ -72,17 +72,13 @@ def model_families(robot, bd, bounce, ctx, taus, N_t):
     return out, onp.asarray(S), Q
 
 
-def _tol(name):
-    return TOL.get(name, TOL["clearance"])
-
-
 def model_check(robot, bd, bounce, ctx, taus, N_t):
     """(worst value per family, τ of the worst sample of every run of failing samples)."""
     fam, _, _ = model_families(robot, bd, bounce, ctx, taus, N_t)
     worst = {k: float(v.min()) for k, v in fam.items()}
     where = []
     for name, v in fam.items():
-        bad = v < -_tol(name)
+        bad = v < -P.row_tolerance(name, ctx.arms.exact_boxes)
         i = 0
         while i < len(v):
             if bad[i]:
@@ -134,7 +130,7 @@ def verify_plan(robot, plan, factor: int = 10) -> dict:
             "exempt": [[("right", "left")[s], n, k] for s, n, k in st.check.exempt],
         }
         for name, v in worst.items():
-            if v < -_tol(name):
+            if v < -P.row_tolerance(name, st.check.arms.exact_boxes):
                 failures.append(f"movement {st.movement} {st.name}: {name} violated by {-v:.3g}")
         for (side, box), (dist, i) in true.items():
             if dist < 0:
@@ -154,8 +150,18 @@ def verify_plan(robot, plan, factor: int = 10) -> dict:
                 or jumps[-1]["velocity"] > 1e-9):
             failures.append(f"stages at t = {b.t0:.3f} s do not chain (position or velocity jump)")
     hand = {r.name: r.hand_errors for r in plan.problems if r.hand_errors}
+    for name, errs in hand.items():
+        for side, e in errs.items():
+            if e["position_mm"] ** 2 > e["beta_mm2"] + P.ROW_TOLERANCE["hand_position"]:
+                failures.append(f"{name}: {side} hand {e['position_mm']:.3g} mm from its goal, beyond "
+                                f"sqrt(beta) = {e['beta_mm2'] ** 0.5:.3g} mm")
+            if e["orientation"] > e["delta"] + P.ROW_TOLERANCE["hand_orientation"]:
+                failures.append(f"{name}: {side} hand orientation error {e['orientation']:.3g} beyond "
+                                f"delta = {e['delta']:.3g}")
     for r in plan.problems:
-        if not r.success:
+        if r.status not in STATUS_OK:
             failures.append(f"{r.name}: IPOPT status {r.status} ({r.message})")
+        for fam, v in r.violated.items():
+            failures.append(f"{r.name}: {fam} violated by {v:.3g} at the returned solution")
     return {"passed": not failures, "failures": failures, "stages": stages, "junctions": jumps,
             "hand_errors": hand, "factor": factor}

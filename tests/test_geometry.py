@@ -1,8 +1,9 @@
+import jax
 import jax.numpy as jnp
 import numpy as onp
 import pytest
 import trimesh
-from helpers import check_jacobians
+from helpers import central_jacobian, check_jacobians, relative_error
 
 from jaxplan import geometry as G
 from jaxplan.meshes import box_mesh, sphere_box_distance
@@ -23,13 +24,13 @@ def test_rpy_matches_reference_axes(task2):
 
 
 def _ellipsoid(box, kind):
-    return G.box_ellipsoid(box.position, box.rotation, box.size, kind)
+    return G.make_boxes(box.position, box.rotation, box.size, kind)
 
 
 def _random_points_in_ellipsoid(ell, n):
     d = RNG.normal(size=(n, 3))
     d /= onp.linalg.norm(d, axis=1, keepdims=True)
-    local = d * RNG.random((n, 1)) ** (1 / 3) * onp.asarray(ell.semi_axes * ell.scale)
+    local = d * RNG.random((n, 1)) ** (1 / 3) * onp.asarray(ell.half_size * ell.scale)
     return onp.asarray(ell.center) + local @ onp.asarray(ell.rotation).T
 
 
@@ -71,7 +72,7 @@ def test_enclosing_clearance_guarantees_true_distance(task2, name, eps):
     d = RNG.normal(size=(n, 3))
     d /= onp.linalg.norm(d, axis=1, keepdims=True)
     # sample near the clearance boundary: scale each direction to the boundary times [1, 1.05]
-    semi = onp.asarray(ell.scale * (ell.semi_axes[None] + radii[:, None] + eps))
+    semi = onp.asarray(ell.scale * (ell.half_size[None] + radii[:, None] + eps))
     s = 1.0 / onp.sqrt(onp.sum((d / semi) ** 2, axis=1)) * RNG.uniform(1.0, 1.05, size=n)
     centres = box.position + (d * s[:, None]) @ box.rotation.T
     spheres = onp.column_stack([centres, radii])
@@ -89,9 +90,75 @@ def test_enclosing_ellipsoid_contains_box(task2):
         assert float(G.sphere_ellipsoid_clearance(jnp.append(jnp.asarray(v), 0.0), ell)) <= 1e-9
 
 
-def test_ellipsoid_kind_rejected():
-    with pytest.raises(ValueError, match="inscribed"):
-        G.box_ellipsoid(onp.zeros(3), onp.eye(3), onp.ones(3), "bigger")
+def test_collision_model_rejected():
+    with pytest.raises(ValueError, match="collision: expected one of .*'box'.*got 'bigger'"):
+        G.make_boxes(onp.zeros(3), onp.eye(3), onp.ones(3), "bigger")
+
+
+def _random_box(rng):
+    """A box with random centre, rotation (from random RPY) and sizes 5–500 mm, as (scene Box, Boxes)."""
+    from jaxplan.scene import Box
+
+    b = Box("b", rng.uniform(-500, 500, 3), rng.uniform(-onp.pi, onp.pi, 3), rng.uniform(5.0, 500.0, 3))
+    return b, G.make_boxes(b.position, b.rotation, b.size)
+
+
+def test_exact_box_distance_equals_trimesh_on_10000_pairs():
+    """sphere_box_clearance + ε is trimesh's true sphere-to-box distance (inside: minus the depth)."""
+    rng = onp.random.default_rng(11)
+    f = jax.jit(jax.vmap(G.sphere_box_clearance, in_axes=(0, None, None)))
+    worst, inside = 0.0, 0
+    for _ in range(20):  # 20 boxes x 500 spheres, centres inside, near and far from each box
+        b, box = _random_box(rng)
+        local = rng.normal(size=(500, 3)) * b.size * rng.choice([0.3, 0.6, 1.5], size=(500, 1))
+        centres = b.position + local @ b.rotation.T
+        spheres = onp.column_stack([centres, rng.uniform(0.0, 60.0, 500)])
+        eps = float(rng.uniform(0.0, 10.0))
+        ours = onp.asarray(f(jnp.asarray(spheres), box, eps)) + eps
+        true = sphere_box_distance(spheres, b)
+        worst = max(worst, float(onp.abs(ours - true).max()))
+        inside += int((true + spheres[:, 3] < 0).sum())
+    assert worst <= 1e-6, worst
+    assert inside > 1000  # the inside branch is exercised too
+
+
+def test_exact_box_clearance_derivatives():
+    """Outside: jacfwd/jacrev equal central differences (faces, edges, corners), the gradient in p is
+    a unit vector, and the Hessian (C¹, piecewise smooth) matches differences of the gradient away from
+    region boundaries. Inside: the gradient is the nearest face's outward normal. Never NaN."""
+    b, box = _random_box(onp.random.default_rng(3))
+    R, h = b.rotation, b.size / 2
+    for local in ([h[0] + 20.0, 0.1 * h[1], -0.2 * h[2]],       # face region
+                  [h[0] + 15.0, h[1] + 25.0, 0.3 * h[2]],       # edge region
+                  [-h[0] - 10.0, h[1] + 7.0, -h[2] - 12.0]):    # corner region
+        x = onp.append(b.position + R @ onp.asarray(local), 12.0)
+        clear = lambda s: G.sphere_box_clearance(s, box, 5.0)[None]  # noqa: E731
+        check_jacobians(clear, x)
+        g = jax.grad(lambda s: G.sphere_box_clearance(s, box, 5.0))(jnp.asarray(x))
+        assert abs(float(jnp.linalg.norm(g[:3])) - 1.0) < 1e-12 and float(g[3]) == -1.0
+        hess = jax.hessian(lambda s: G.sphere_box_clearance(s, box, 5.0))(jnp.asarray(x))
+        fd = central_jacobian(lambda s: jax.grad(lambda z: G.sphere_box_clearance(z, box, 5.0))(s), x, 1e-5)
+        assert relative_error(hess, fd) < 1e-6
+    local = onp.array([0.1, -0.2, 0.65]) * h
+    k = int(onp.argmax(onp.abs(local) - h))  # the nearest face
+    g = onp.asarray(jax.grad(lambda s: G.sphere_box_clearance(s, box))(
+        jnp.asarray(onp.append(b.position + R @ local, 5.0))))
+    assert onp.allclose(g[:3], onp.sign(local[k]) * R[:, k], atol=1e-12)
+    # on the box surface and at its centre (ties of max): finite
+    for p in (b.position, b.position + R @ onp.array([h[0], 0.0, 0.0])):
+        g = jax.grad(lambda s: G.sphere_box_clearance(s, box))(jnp.append(jnp.asarray(p), 1.0))
+        assert bool(jnp.all(jnp.isfinite(g)))
+
+
+def test_exact_box_clearance_has_no_leak_at_corners(task2):
+    """The sphere that the inscribed ellipsoid lets into the column's corner violates the box row."""
+    box = task2.object("MagentaColumn")
+    h, r = box.size / 2, 5.0
+    u = h / onp.linalg.norm(h)
+    s = 1.0 / onp.sqrt(onp.sum((u / (h + r)) ** 2)) + 1e-6
+    sphere = jnp.asarray(onp.append(box.position + box.rotation @ (u * s), r))
+    assert float(G.sphere_ellipsoid_clearance(sphere, _ellipsoid(box, "inscribed"))) >= 0
+    assert float(G.sphere_box_clearance(sphere, _ellipsoid(box, "box"))) < -r
 
 
 def test_torso_and_sphere_clearance_signs(robot):

@@ -20,10 +20,17 @@ def test_grid_is_the_full_product_last_name_fastest():
 
 
 @pytest.mark.parametrize("kwargs,msg", [
-    (dict(grid={"zeta_obs": [5.0, -1.0]}), "zeta_obs = -1.0: expected a number >= 0"),
+    (dict(grid={"zeta_obs": [5.0, -1.0]}), r"zeta_obs = -1.0: expected a number in \[0, 500\]"),
     (dict(grid={"nope": [1.0]}), "'nope': unknown"),
-    (dict(grid={"m1.t_b": [1.5]}), "t_b = 1.5: expected a number in the open interval"),
-    (dict(grid={"N_t": [1]}), "N_t = 1: expected an integer >= 2"),
+    (dict(grid={"m1.t_b": [1.5]}), r"t_b = 1.5: expected a number in \[0.01, 0.99\]"),
+    (dict(grid={"N_t": [1]}), r"N_t = 1: expected an integer in \[2, 200\]"),
+    (dict(grid={"T": [1e6]}), r"T = 1000000.0: expected a number in \(0, 60\]"),
+    (dict(cases=[{"T\n": 1.0}]), "printable, no spaces"),
+    (dict(cases=[{"T": 1.0}], max_cases=-1), "max_cases = -1: expected an integer >= 0"),
+    (dict(cases=[{"T": 1.0}], bounce="sine"), "bounce: expected one of"),
+    (dict(cases=[{"T": 1.0}], collision="sphere"), "collision: expected one of"),
+    (dict(cases=[{"T": 1.0}], ellipsoid="inscribed"), r"unknown options \['ellipsoid'\]"),
+    (dict(cases=[{"T": 1.0}], screen=float("nan")), "screen = nan: expected a finite threshold"),
     (dict(grid={"offset.Nowhere.x": [1.0]}), "'Nowhere': no such object or target"),
     (dict(grid={"offset.BlueColumn.w": [1.0]}), "offset.NAME.x"),
     (dict(grid={"t_b": []}), "non-empty list"),

@@ -36,8 +36,8 @@ def test_task_is_solved_and_verified(task, tmp_path, robot, capsys):
         p1a1 = plan.result("P1a1").objective
         assert abs(p1a1 - paper["P1a1"][3]) <= 0.10 * paper["P1a1"][3], p1a1
     rep = plan.verification
-    model_failures = [f for f in rep["failures"] if "inside the box" not in f]
-    assert not model_failures, model_failures
+    assert rep["passed"], rep["failures"]  # true boxes included: the exact box model has no leaks
+    assert all(st["true_min_distance_mm"] >= 0.0 for st in rep["stages"])
     for st in rep["stages"]:
         assert st["samples"] >= 10 * 2
     for j in rep["junctions"]:
@@ -90,10 +90,15 @@ def test_unreachable_target_is_reported_before_solving(task2):
 
 
 @pytest.mark.parametrize("over,msg", [
-    ({"zeta_obs": -1.0}, "zeta_obs = -1.0: expected a number >= 0"),
-    ({"t_b": 1.2}, r"t_b = 1.2: expected a number in the open interval \(0, 1\)"),
-    ({"m2.N_t": 1}, "N_t = 1: expected an integer >= 2"),
-    ({"T": 0.0}, "T = 0.0: expected a number > 0"),
+    ({"zeta_obs": -1.0}, r"zeta_obs = -1.0: expected a number in \[0, 500\]"),
+    ({"t_b": 1.2}, r"t_b = 1.2: expected a number in \[0.01, 0.99\]"),
+    ({"m2.N_t": 1}, r"N_t = 1: expected an integer in \[2, 200\]"),
+    ({"N_t": 10**6}, r"N_t = 1000000: expected an integer in \[2, 200\]"),
+    ({"T": 0.0}, r"T = 0.0: expected a number in \(0, 60\]"),
+    ({"T": 1e300}, r"T = 1e\+300: expected a number in \(0, 60\]"),
+    ({"m1.T_approach": 1e6}, r"T_approach = 1000000.0: expected a number in \(0, 60\]"),
+    ({"gamma": 1e9}, r"gamma = 1000000000.0: expected a number in \[0, 500\]"),
+    ({"delta": 9.0}, r"delta = 9.0: expected a number in \(0, 8\]"),
     ({"speed": 3.0}, "parameter 'speed': unknown"),
     ({"m9.T": 1.0}, "movement prefix m1..m3"),
     ({"beta": "big"}, "beta = 'big': expected a finite number"),
