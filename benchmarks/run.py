@@ -7,7 +7,7 @@ compile excluded) is reported beside the paper's CPU column. "start": how the so
 from the previous posture, ik×8 = multi-start IK, known = θ_b = θ_0 feasible, so IPOPT was not run,
 ldp×k = IPOPT from k least-distance QP steps, previous = IPOPT from x0).
 Usage: python benchmarks/run.py [--repeats 5] [--preset default|hump] [--tasks task1 task2]
-       [--start ik|previous] [--no-known-optimum] [--no-least-distance]
+       [--start ik|previous] [--no-known-optimum] [--no-least-distance] [--collision box|inscribed|enclosing]
 """
 
 import argparse
@@ -43,14 +43,17 @@ def main(argv=None):
                     help="solve every P#b with IPOPT, even when θ_b = θ_0 is feasible")
     ap.add_argument("--no-least-distance", action="store_true",
                     help="start P#b's IPOPT from θ_0, not from least-distance QP steps")
+    ap.add_argument("--collision", default="box", choices=["box", "inscribed", "enclosing"])
     args = ap.parse_args(argv)
     print(f"machine: {machine()}")
-    print(f"IPOPT preset {args.preset!r}: {ipopt.PRESETS[args.preset]}; P#b row screening {args.screen}")
+    print(f"IPOPT preset {args.preset!r}: {ipopt.PRESETS[args.preset]}; P#b row screening {args.screen}; "
+          f"collision {args.collision!r}")
     print(f"{'task':<6} {'problem':<7} {'N':>3} {'M':>5} {'rows':>5} {'status':>6} {'iter':>5} "
           f"{'median ms':>10} {'min ms':>8} {'eval ms':>8} {'compile s':>9} {'paper s':>8} {'objective':>10}  start")
     for task in args.tasks:
         t0 = time.perf_counter()
-        pl = TaskPlanner(task, preset=args.preset, screen=args.screen or None, start=args.start,
+        pl = TaskPlanner(task, preset=args.preset, collision=args.collision, screen=args.screen or None,
+                         start=args.start,
                          known_optimum=not args.no_known_optimum, least_distance=not args.no_least_distance)
         plan = pl.plan()
         wall = time.perf_counter() - t0

@@ -45,12 +45,12 @@ class Fields:
 
     def __init__(self, table: dict, path: Path, prefix: str = ""):
         self.table, self.path, self.prefix = table, Path(path), prefix
-        self.used, self.children = set(), []
+        self.used, self.asked, self.children = set(), set(), []
 
     def finish(self, optional=()):
         """Refuse keys that were never read (here and in every sub-table read), naming the nearest
         known key; `optional` lists keys that may be present without being read."""
-        known = self.used | set(optional)
+        known = self.used | self.asked | set(optional)
         for key in self.table:
             if key not in known:
                 near = difflib.get_close_matches(key, sorted(known), n=1)
@@ -69,6 +69,8 @@ class Fields:
         )
 
     def has(self, key: str) -> bool:
+        """Whether the optional field `key` is there (it counts as a known field either way)."""
+        self.asked.add(key)
         return key in self.table
 
     def raw(self, key: str):

@@ -42,6 +42,16 @@ def rpy_matrix(rpy):
     )
 
 
+def rpy_from_matrix(R):
+    """(roll, pitch, yaw) rad of a rotation (3, 3) in the convention of `rpy_matrix` (host side;
+    pitch in [−π/2, π/2])."""
+    import numpy as onp
+
+    R = onp.asarray(R, dtype=float)
+    pitch = math.asin(max(-1.0, min(1.0, -R[2, 0])))
+    return onp.array([math.atan2(R[1, 0], R[0, 0]), pitch, math.atan2(R[2, 1], R[2, 2])])
+
+
 @pytree_dataclass
 class Boxes:
     """Oriented boxes, batched along leading axes: centre (..., 3) mm, rotation (..., 3, 3) (axes as

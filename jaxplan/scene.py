@@ -12,7 +12,7 @@ import numpy as onp
 
 from ._datafile import DataFileError, Fields, read_toml
 
-from .geometry import check_collision, make_boxes, rpy_matrix
+from .geometry import check_collision, make_boxes, rpy_from_matrix, rpy_matrix
 
 SCENE_DIR = Path(__file__).resolve().parent.parent / "experiments" / "scenes"
 GRIPS = ("precision", "full")
@@ -167,6 +167,37 @@ def with_offsets(scene: Scene, offsets: dict) -> Scene:
         else:
             raise ValueError(f"offset of {name!r}: no such object or target in scene {scene.name}; "
                              f"objects: {list(scene.object_names)}, targets: {sorted(targets)}")
+    return dataclasses.replace(scene, objects=tuple(objects), targets=targets)
+
+
+def rigid_move(scene: Scene, names, offset=(0.0, 0.0, 0.0), yaw: float = 0.0, pivot=None) -> Scene:
+    """A copy of the scene with the named objects and targets moved together as one rigid body: a
+    rotation by `yaw` rad about the world z axis through `pivot` (mm; default: the first name's
+    position), then a translation by `offset` (mm, world frame). E.g. a column with its grasp target."""
+    objects, targets = list(scene.objects), dict(scene.targets)
+    offset = onp.asarray(offset, dtype=float)
+    if offset.shape != (3,) or not onp.all(onp.isfinite(offset)) or not math.isfinite(yaw):
+        raise ValueError(f"rigid_move: offset {offset.tolist()} and yaw {yaw!r}: expected 3 finite "
+                         "numbers (mm) and a finite angle (rad)")
+    Rz = onp.asarray(rpy_matrix(onp.array([yaw, 0.0, 0.0])))
+
+    def lookup(name):
+        for i, b in enumerate(objects):
+            if b.name == name:
+                return "object", i, b
+        if name in targets:
+            return "target", name, targets[name]
+        raise ValueError(f"rigid_move: no object or target {name!r} in scene {scene.name}")
+
+    items = [lookup(n) for n in names]
+    c = items[0][2].position if pivot is None else onp.asarray(pivot, dtype=float)
+    for kind, key, item in items:
+        moved = dataclasses.replace(item, position=c + Rz @ (item.position - c) + offset,
+                                    rpy=rpy_from_matrix(Rz @ item.rotation))
+        if kind == "object":
+            objects[key] = moved
+        else:
+            targets[key] = moved
     return dataclasses.replace(scene, objects=tuple(objects), targets=targets)
 
 

@@ -23,7 +23,7 @@ from . import ipopt
 from . import kinematics as K
 from . import problems as P
 from .robot import Robot, SphereRadii, arm_slice, load_robot
-from .geometry import check_collision
+from .geometry import check_collision, rpy_from_matrix
 from .scene import Box, Scene, boxes_pytree, load_scene, validate_movement_params
 from .trajectory import BOUNCE_KINDS, Boundary, evaluate, static_boundary
 
@@ -121,17 +121,17 @@ class Built(typing.NamedTuple):
     g_scaling: onp.ndarray | None
 
 
-def _timed(fn, *args):
-    """(fn(*args) ready, seconds, compile seconds) for a jitted fn: a call that compiled (its cache
-    grew) is run again for the time."""
+def _timed(fn, *args, **kwargs):
+    """(fn(*args, **kwargs) ready, seconds, compile seconds) for a jitted fn: a call that compiled
+    (its cache grew) is run again for the time."""
     n = fn._cache_size()
     t0 = time.perf_counter()
-    out = jax.block_until_ready(fn(*args))
+    out = jax.block_until_ready(fn(*args, **kwargs))
     t = time.perf_counter() - t0
     if fn._cache_size() == n:
         return out, t, 0.0
     t0 = time.perf_counter()
-    out = jax.block_until_ready(fn(*args))
+    out = jax.block_until_ready(fn(*args, **kwargs))
     return out, time.perf_counter() - t0, t
 
 
@@ -270,7 +270,7 @@ def validate_params(p: dict, where: str):
 def check_options(**opts):
     """Refuse a planner option outside its choices or range, naming it, before any work: preset,
     bounce, collision, start (choices), screen (None or a finite threshold > 0), the flags (True or
-    False) and max_refinements, fine_factor (integers)."""
+    False) and max_refinements, fine_factor, retries (integers)."""
     choices = {"preset": tuple(ipopt.PRESETS), "bounce": BOUNCE_KINDS, "start": START_METHODS}
     for name, value in opts.items():
         if name == "collision":
@@ -283,8 +283,8 @@ def check_options(**opts):
                                       or not math.isfinite(value) or value <= 0):
                 raise ValueError(f"screen = {value!r}: expected a finite threshold > 0, or None (0 on "
                                  "the command line) to carry every row")
-        elif name in ("max_refinements", "fine_factor"):
-            low = 0 if name == "max_refinements" else 2
+        elif name in ("max_refinements", "fine_factor", "retries"):
+            low = 2 if name == "fine_factor" else 0
             if isinstance(value, bool) or not isinstance(value, int) or not low <= value <= 100:
                 raise ValueError(f"{name} = {value!r}: expected an integer in [{low}, 100]")
         elif not isinstance(value, bool):
@@ -324,11 +324,7 @@ def _moved(box: Box, T_new_old_R, p_old_t, p_new_t) -> Box:
     p' = p'_t + R'R_oldᵀ(p − p_t), R'_obj = R'R_oldᵀR_obj (the intended rotation, QUIRK 11)."""
     R_rel = T_new_old_R
     p = p_new_t + R_rel @ (box.position - p_old_t)
-    R = R_rel @ box.rotation
-    # back to the scene's rpy convention
-    pitch = math.asin(max(-1.0, min(1.0, -R[2, 0])))
-    roll, yaw = math.atan2(R[1, 0], R[0, 0]), math.atan2(R[2, 1], R[2, 2])
-    return Box(box.name, p, onp.array([roll, pitch, yaw]), box.size)
+    return Box(box.name, p, rpy_from_matrix(R_rel @ box.rotation), box.size)
 
 
 # --------------------------------------------------------------------------- the planner
@@ -340,7 +336,7 @@ class TaskPlanner:
     def __init__(self, scene, robot=None, overrides=None, preset="default", bounce="paper",
                  collision="box", refine=True, max_refinements=10, fine_factor=10,
                  ipopt_options=None, screen=10.0, row_scaling=True, dry=False, movements=None,
-                 start="ik", known_optimum=True, least_distance=True):
+                 start="ik", known_optimum=True, least_distance=True, retries=0):
         self.scene = load_scene(scene) if isinstance(scene, str) else scene
         self.robot = load_robot("aros") if robot is None else robot
         check_options(preset=preset, bounce=bounce, collision=collision, start=start)
@@ -366,7 +362,10 @@ class TaskPlanner:
         self.ipopt_options = dict(ipopt_options or {})
         check_options(screen=screen, refine=refine, row_scaling=row_scaling, dry=dry,
                       known_optimum=known_optimum, least_distance=least_distance,
-                      max_refinements=max_refinements, fine_factor=fine_factor)
+                      max_refinements=max_refinements, fine_factor=fine_factor, retries=retries)
+        self.retries = retries
+        """P#a: after a failed solve and the reaching fallback, IPOPT again from the multi-start IK
+        of up to this many further seed sets (each: the previous posture, θ_ref, 6 random draws)."""
         if not isinstance(self.ipopt_options, dict) or not all(isinstance(k, str) for k in self.ipopt_options):
             raise ValueError(f"ipopt_options = {ipopt_options!r}: expected a dict of IPOPT option names")
         self.screen = screen
@@ -534,22 +533,39 @@ class TaskPlanner:
         r1 = ipopt.solve(reach, d, b.x0, lo, hi, self.preset, self.ipopt_options, self._scaling(reach))
         r2 = self._solve(nlp, d, r1.x, lo, hi, scaling)
         fallback = {"first_status": res.status, "reach_status": r1.status, "reach_iterations": r1.iterations}
+        spent = [res, r1, r2]
+        # Retries: IPOPT again from the IK solutions of other seed sets (multi-start IK, seed k)
+        for seed in range(1, self.retries + 1):
+            if r2.success:
+                break
+            x_ik, info = self.ik_start(d, b.x0, lo, hi, seed=seed)
+            r2.solve_time += info["time_s"]
+            if not info["converged"]:
+                fallback.setdefault("retries", []).append({"seed": seed, "ik_converged": False})
+                continue
+            r2 = self._solve(nlp, d, x_ik, lo, hi, scaling, warm=ipopt.WARM_START,
+                             screen=self.screen if exact else None)
+            spent.append(r2)
+            fallback.setdefault("retries", []).append({"seed": seed, "status": r2.status})
         for k in ("iterations", "solve_time", "eval_time"):
-            setattr(r2, k, getattr(res, k) + getattr(r1, k) + getattr(r2, k))
-        r2.compile_time = res.compile_time + r1.compile_time
+            setattr(r2, k, sum(getattr(r, k) for r in spent))
+        r2.compile_time = sum(r.compile_time for r in spent[:-1])
         return r2, start, fallback
 
-    def ik_start(self, d: P.FinalData, x0, lo, hi):
+    def ik_start(self, d: P.FinalData, x0, lo, hi, seed: int = 0):
         """Hand-pose IK from x0 (then from several starts when that one does not converge):
-        (x (14,), info with the residuals, whether they are below ik.CONVERGED, and the time spent)."""
+        (x (14,), info with the residuals, whether they are below ik.CONVERGED, and the time spent).
+        seed > 0: the multi-start IK alone, with that seed's random starts (a retry)."""
         from . import ik
 
         qref = onp.stack([onp.asarray(d.q_ref)[arm_slice(s)] for s in (0, 1)])
         args = (d.robot, jnp.asarray(onp.reshape(x0, (2, 7))), jnp.asarray(qref), d.goal_pos, d.goal_x,
                 d.goal_z, d.d_ho, jnp.asarray(onp.reshape(lo, (2, 7))), jnp.asarray(onp.reshape(hi, (2, 7))))
         info = {"method": "ik", "starts": 1, "time_s": 0.0, "compile_time_s": 0.0}
-        for fn in (ik.hand_pose_ik_jit, ik.multi_start_ik_jit):
-            (q, res), t, tc = _timed(fn, *args)
+        calls = [(ik.multi_start_ik_jit, {"seed": seed})] if seed else [(ik.hand_pose_ik_jit, {}),
+                                                                      (ik.multi_start_ik_jit, {})]
+        for fn, kw in calls:
+            (q, res), t, tc = _timed(fn, *args, **kw)
             info["time_s"] += t
             info["compile_time_s"] += tc
             res = onp.asarray(res)

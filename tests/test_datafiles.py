@@ -40,6 +40,16 @@ ROBOT_CASES = [
     (("size = [156.0, 506.0, 750.0]", "size = [156.0, -506.0, 750.0]"), "torso.size"),
     (("T_world_base = [[-1.0, 0.0, 0.0, -0.002]", "T_world_base = [[-2.0, 0.0, 0.0, -0.002]"),
      "right.T_world_base"),
+    # a reflection (det -1) is orthonormal but not a rotation
+    (("T_world_base = [[-1.0, 0.0, 0.0, -0.002]", "T_world_base = [[1.0, 0.0, 0.0, -0.002]"),
+     "right.T_world_base"),
+    (("elbow_frame = 3", "elbow_frame = 1"), "arm.elbow_frame"),
+    (("j_k = [-1.0, -1.0, 1.0]", "j_k = [-1.0, 0.5, 1.0]"), "hand.j_k"),
+    (("r_k = [-1.0, 1.0, 0.0]", "r_k = [-1.0, 2.0, 0.0]"), "hand.r_k"),
+    (("dh_a = [0.0, 0.0,", "dh_a = [true, 0.0,"), "arm.dh_a"),
+    (("dh_d = [340.0,", "dh_d = [3.4e9,"), "arm.dh_d"),
+    (("Aw = 25.0", "Aw = 25.0\nAww = 3.0"), "hand.Aww"),
+    (("[torso]", "[torsoo]\nx = 1\n[torso]"), "torsoo"),
 ]
 
 
@@ -66,6 +76,15 @@ SCENE_CASES = [
     (("distance = 210.0", "distance = -210.0"), "hands.right.approach.distance"),
     (("rpy = [-2.6270, -1.1212, -2.7557]", "rpy = [-2.6270, -1.1212]"), "targets[0].rpy"),
     (('object = "GreenColumn"\ngrip = "full"', 'object = "MagentaColumn"\ngrip = "full"'), "hands.left.object"),
+    (("size = [90.0, 90.0, 340.0]", "size = [90.0, true, 340.0]"), "objects[0].size"),
+    (("size = [90.0, 90.0, 340.0]", "size = [90.0, 90.0, 1e12]"), "objects[0].size"),
+    (("size = [90.0, 90.0, 340.0]", "size = [90.0, 90.0, 340.0]\ncollision = \"inscribed\""),
+     "objects[0].collision"),
+    (('name = "reach-to-grasp"', 'name = "go-home"'), "movements[0].name"),
+    (('finals = ["pre_grasp", "grasp"]', 'finals = ["grasp", "pre_grasp"]'), "movements[0].finals"),
+    (('finals = ["pre_grasp", "grasp"]', 'finals = ["grasp"]'), "movements[0].finals"),
+    (("t_b = 0.5", "t_b = 1.5"), "movements[0].t_b"),
+    (("N_t = 20", "N_t = 20000"), "movements[0].N_t"),
 ]
 
 
@@ -85,6 +104,24 @@ def test_missing_file_and_bad_toml(tmp_path):
         jaxplan.load_scene(tmp_path / "none.toml")
     with pytest.raises(jaxplan.DataFileError, match="not valid TOML"):
         jaxplan.load_robot(write(tmp_path, "name = ["))
+    bad = tmp_path / "latin1.toml"
+    bad.write_bytes(SCENE_TEXT.replace("Swap", "Caf\xe9 swap").encode("latin-1"))
+    with pytest.raises(jaxplan.DataFileError, match=f"{bad}: not UTF-8"):
+        jaxplan.load_scene(bad)
+    with pytest.raises(jaxplan.DataFileError, match="is a directory"):
+        jaxplan.load_scene(tmp_path)
+
+
+def test_unknown_key_names_the_nearest_known_one(tmp_path):
+    path = write(tmp_path, SCENE_TEXT.replace("arm_arm = true", "arm_arms = true"))
+    with pytest.raises(jaxplan.DataFileError, match="unknown field 'arm_arms'; did you mean 'arm_arm'"):
+        jaxplan.load_scene(path)
+
+
+def test_a_scene_without_movements_is_refused(tmp_path):
+    text = SCENE_TEXT[:SCENE_TEXT.index("[[movements]]")]
+    with pytest.raises(jaxplan.DataFileError, match="'movements'"):
+        jaxplan.load_scene(write(tmp_path, text))
 
 
 def test_task1_columns_reachable_by_own_arm_only(task1, robot):

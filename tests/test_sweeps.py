@@ -117,3 +117,80 @@ def test_sweep_cli(tmp_path, capsys):
     bad.write_text('target = "task1"\n')
     assert main(["sweep", str(bad), "--out", str(tmp_path / "o2")]) == 2
     assert "exactly one of [grid] or [[cases]]" in capsys.readouterr().err
+
+
+class Quick:
+    """A backend that 'solves' each case at once (a row of the case's own numbers), to test the
+    store without planning."""
+
+    name = "quick"
+
+    def __init__(self, hook=None):
+        self.hook = hook
+
+    def options(self):
+        return {}
+
+    def run(self, target, cases, scope):
+        for index, case in cases:
+            if self.hook is not None:
+                self.hook(index)
+            yield index, {"status": "error", "error": f"T was {case['T']}", "plan_time_s": 0.0}
+
+
+QUICK = [{"T": 1.0}, {"T": 1.2}, {"T": 1.4}]
+
+
+def _quick(out, **kw):
+    return sweep("task1:m1", cases=QUICK, out=out, backend=Quick(kw.pop("hook", None)), progress=False, **kw)
+
+
+def test_a_kill_during_a_parquet_write_never_breaks_reading_the_table(tmp_path, monkeypatch):
+    import pyarrow.parquet as pq
+
+    _quick(tmp_path / "s", max_cases=1)
+    real = pq.write_table
+    written = []
+
+    def killed(table, where, *a, **k):  # the process dies with a 0-byte file where it was writing
+        written.append(where)
+        open(where, "wb").close()
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(pq, "write_table", killed)
+    with pytest.raises(KeyboardInterrupt):
+        _quick(tmp_path / "s")
+    assert written and (tmp_path / "s" / "results.parquet") not in written[0].parents
+    assert len(pd.read_parquet(tmp_path / "s" / "results.parquet")) == 1  # readable before resuming
+    monkeypatch.setattr(pq, "write_table", real)
+    res = _quick(tmp_path / "s")
+    assert (res.ran, res.skipped) == (2, 1) and list(res.frame.case) == [0, 1, 2]
+    assert not list((tmp_path / "s" / ".staging").iterdir())
+
+
+def test_lost_parts_run_again_and_an_empty_journal_is_rebuilt(tmp_path):
+    whole = _quick(tmp_path / "s")
+    (tmp_path / "s" / "results.parquet" / "part-000001.parquet").unlink()  # its CSV line is there
+    res = _quick(tmp_path / "s")
+    assert (res.ran, res.skipped) == (1, 2)
+    pd.testing.assert_frame_equal(res.frame, whole.frame)
+    assert len((tmp_path / "s" / "results.csv").read_text().splitlines()) == 4  # no doubled line
+    (tmp_path / "s" / "results.csv").write_text("")  # emptied by a crash; every part is intact
+    res = _quick(tmp_path / "s")
+    assert (res.ran, res.skipped) == (0, 3)
+    journal = pd.read_csv(tmp_path / "s" / "results.csv")
+    assert list(journal.case) == [0, 1, 2] and list(journal.error) == list(whole.frame.error)
+
+
+def test_two_sweeps_in_one_directory_are_refused_while_one_runs(tmp_path):
+    seen = []
+
+    def second(index):
+        if index == 1:
+            with pytest.raises(SweepMismatch, match="another sweep is running"):
+                _quick(tmp_path / "s")
+            seen.append(index)
+
+    res = _quick(tmp_path / "s", hook=second)
+    assert seen == [1] and res.ran == 3
+    assert _quick(tmp_path / "s").skipped == 3  # the lock is released when the sweep ends

@@ -1,5 +1,6 @@
 """Whole tasks planned with IPOPT, checked against the paper and independently verified."""
 
+import dataclasses
 import json
 
 import numpy as onp
@@ -77,6 +78,22 @@ def test_refinement_catches_violations_between_samples():
     assert fails, "expected the fine check to catch violations between samples"
     for r in coarse.problems:
         assert r.added_samples == 0
+
+
+def test_hand_pose_beyond_beta_fails_verification(robot):
+    """A plan whose P#a hand errors exceed β (or δ) fails verification, whatever IPOPT reported."""
+    from jaxplan.verify import verify_plan
+
+    plan = planned("task1")
+    assert plan.verification["passed"]
+    r = plan.problems[0]
+    far = {side: {**e, "position_mm": 5.0} for side, e in r.hand_errors.items()}  # β = 1 mm²
+    twisted = {side: {**e, "orientation": 0.1} for side, e in r.hand_errors.items()}  # δ = 1e-5
+    for errs, what in ((far, "mm from its goal, beyond sqrt(beta)"), (twisted, "beyond delta")):
+        changed = dataclasses.replace(plan, problems=[dataclasses.replace(r, hand_errors=errs),
+                                                      *plan.problems[1:]])
+        rep = verify_plan(robot, changed)
+        assert not rep["passed"] and any(what in f for f in rep["failures"]), rep["failures"]
 
 
 def test_unreachable_target_is_reported_before_solving(task2):

@@ -1,0 +1,118 @@
+"""Honest outcomes and the defects found by probing: exit codes, errors before work, one-line errors."""
+
+import dataclasses
+import types
+
+import numpy as onp
+import pytest
+
+import jaxplan
+import jaxplan.tasks
+from jaxplan.cli import main
+from jaxplan.least_distance import ldp_step
+from jaxplan.scene import rigid_move
+
+
+def _fake_plan(passed: bool, solved: bool = True):
+    report = {"stages": [], "factor": 10, "passed": passed, "failures": [] if passed else ["a failure"]}
+    return types.SimpleNamespace(task="task1", problems=[], verification=report, all_solved=solved)
+
+
+@pytest.mark.parametrize("passed,solved,code", [(True, True, 0), (False, True, 1), (True, False, 1)])
+def test_plan_exit_code_follows_solve_and_verification(monkeypatch, capsys, passed, solved, code):
+    monkeypatch.setattr(jaxplan.tasks, "plan_task", lambda *a, **k: _fake_plan(passed, solved))
+    assert main(["plan", "task1"]) == code
+    assert ("FAILED" in capsys.readouterr().out) == (not passed)
+
+
+def test_ctrl_c_during_plan_is_one_line_and_130(monkeypatch, capsys):
+    def interrupted(*a, **k):
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(jaxplan.tasks, "plan_task", interrupted)
+    assert main(["plan", "task1"]) == 130
+    err = capsys.readouterr().err
+    assert err.strip() == "jaxplan plan: interrupted"
+
+
+def _never(*a, **k):
+    raise AssertionError("planning started before the input was checked")
+
+
+@pytest.mark.parametrize("argv,msg", [
+    (["plan", "task1", "--out", "/proc/jaxplan-out"], "--out /proc/jaxplan-out: cannot write there"),
+    (["plan", "task1", "--screen", "nan"], "screen = nan: expected a finite threshold"),
+    (["plan", "task1", "--screen", "-1"], "screen = -1.0: expected a finite threshold"),
+    (["plan", "task1", "--set", "T=1e300"], r"T = 1e+300: expected a number in (0, 60]"),
+    (["plan", "task1", "--set", "m1.N_t=100000"], "N_t = 100000: expected an integer in [2, 200]"),
+])
+def test_bad_plan_input_is_refused_before_any_work(monkeypatch, capsys, argv, msg):
+    monkeypatch.setattr(jaxplan.tasks.TaskPlanner, "plan", _never)
+    assert main(argv) == 2
+    err = capsys.readouterr().err
+    assert msg in err and err.count("\n") == 1, err
+
+
+def test_metrics_and_sweep_errors_are_one_line_naming_the_file(tmp_path, capsys):
+    d = tmp_path / "plan"
+    d.mkdir()
+    (d / "results.json").write_text('{"stages": []}')
+    (d / "trajectory.npz").write_bytes(b"PK\x03\x04 truncated")
+    assert main(["metrics", str(d)]) == 2
+    err = capsys.readouterr().err
+    assert "trajectory.npz: not a readable trajectory" in err and err.count("\n") == 1
+    (d / "results.json").write_text("{not json")
+    assert main(["metrics", str(d)]) == 2
+    assert "results.json: not a results file" in capsys.readouterr().err
+    assert main(["sweep", str(tmp_path), "--out", str(tmp_path / "o")]) == 2  # a directory as config
+    assert "is a directory" in capsys.readouterr().err
+    bad = tmp_path / "latin1.toml"
+    bad.write_bytes('target = "task1"\n# caf\xe9\n'.encode("latin-1"))
+    assert main(["sweep", str(bad), "--out", str(tmp_path / "o")]) == 2
+    err = capsys.readouterr().err
+    assert str(bad) in err and "not UTF-8" in err
+    cfg = tmp_path / "opts.toml"
+    cfg.write_text('target = "task1:m1"\n[grid]\nT = [1.5]\n[options]\nellipsoid = "inscribed"\n')
+    assert main(["sweep", str(cfg), "--out", str(tmp_path / "o3"), "--no-progress"]) == 2
+    assert "unknown options ['ellipsoid']" in capsys.readouterr().err
+    assert not (tmp_path / "o3").exists()
+
+
+def test_ldp_step_without_any_row_or_finite_bound_returns_the_target():
+    """The case that aborted scipy's nnls (an empty matrix) is answered without calling it."""
+    n = 18
+    xbar = onp.linspace(-1.0, 1.0, n)
+    s = ldp_step(onp.zeros(0), onp.zeros((0, n)), onp.zeros(n), onp.ones(n), xbar,
+                 onp.full(n, -onp.inf), onp.full(n, onp.inf))
+    assert onp.array_equal(s.x, xbar) and s.mult_g.shape == (0,) and not s.mult_lo.any()
+
+
+def test_violated_rows_make_a_status_0_result_a_failure():
+    from jaxplan.tasks import ProblemResult
+
+    base = dict(name="P1a1", kind="P#a", N=14, N_t=None, added_samples=0, M=10, objective=1.0, status=0,
+                message="Solve_Succeeded", iterations=3, solve_time=0.1, compile_time=0.0,
+                max_violation=0.0, eval_time=0.0, x=onp.zeros(14))
+    ok = ProblemResult(min_slack={"hand_position": 0.5}, **base)
+    bad = ProblemResult(min_slack={"hand_position": -99.0}, violated={"hand_position": 99.0}, **base)
+    assert ok.success and not bad.success
+    from jaxplan.problems import violations
+
+    assert violations({"hand_position": -99.0, "obstacles": -1e-7}, True) == {"hand_position": 99.0}
+    assert violations({"obstacles": -1e-4}, True) == {"obstacles": 1e-4}  # mm rows: 1e-5 mm
+    assert violations({"obstacles": -1e-4}, False) == {"obstacles": 1e-4}
+
+
+def test_rigid_move_keeps_a_column_and_its_target_together(task2):
+    obj, tgt = "MagentaColumn", "MagentaColumn_targetRight"
+    moved = rigid_move(task2, [obj, tgt], (10.0, -20.0, 5.0), onp.radians(8.0))
+    a, b = task2.object(obj), moved.object(obj)
+    ta, tb = task2.targets[tgt], moved.targets[tgt]
+    assert onp.allclose(b.position, a.position + [10.0, -20.0, 5.0])
+    # the target's pose relative to the column is unchanged
+    assert onp.allclose(b.rotation.T @ (tb.position - b.position), a.rotation.T @ (ta.position - a.position))
+    assert onp.allclose(b.rotation.T @ tb.rotation, a.rotation.T @ ta.rotation, atol=1e-12)
+    Rz = b.rotation @ a.rotation.T
+    assert abs(onp.degrees(onp.arctan2(Rz[1, 0], Rz[0, 0])) - 8.0) < 1e-9 and abs(Rz[2, 2] - 1) < 1e-12
+    with pytest.raises(ValueError, match="no object or target 'Teapot'"):
+        rigid_move(task2, ["Teapot"], (0.0, 0.0, 0.0))
