@@ -744,7 +744,8 @@ class TaskPlanner:
                     exempt = tuple((s, own_names[s], HAND_SPHERES) for s in (0, 1))
                 else:  # lifting a carried object out of its support (e.g. a hole of the base)
                     exempt = lift_exempt
-                chk = CheckContext(arms=self._exempted(ad, obstacles, exempt), own_schedule=None, boxes=self._boxes(world, carrying),
+                chk = CheckContext(arms=self._exempted(ad, obstacles, exempt), own_schedule=None,
+                                   boxes=self._boxes(world, carrying),
                                    exempt=exempt, carried_names=tuple(own_names) if carrying else (),
                                    **ctx_base)
                 stages.append(Stage(mi + 1, "retreat", t, static_boundary(
@@ -776,7 +777,8 @@ class TaskPlanner:
                 exempt = tuple((s, own_names[s], HAND_SPHERES) for s in (0, 1))
                 if carrying:  # the carried column goes into a hole of the base
                     exempt = place_exempt
-                chk = CheckContext(arms=self._exempted(ad, obstacles, exempt), own_schedule=None, boxes=self._boxes(world, carrying),
+                chk = CheckContext(arms=self._exempted(ad, obstacles, exempt), own_schedule=None,
+                                   boxes=self._boxes(world, carrying),
                                    exempt=exempt, carried_names=tuple(own_names) if carrying else (),
                                    **ctx_base)
                 stages.append(Stage(mi + 1, "approach", t, static_boundary(

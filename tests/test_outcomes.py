@@ -1,6 +1,5 @@
 """Honest outcomes and the defects found by probing: exit codes, errors before work, one-line errors."""
 
-import dataclasses
 import types
 
 import numpy as onp
