@@ -10,6 +10,11 @@ failing problem and its status, or the failing check), the median time per case,
 
     python benchmarks/perturb.py [--tasks task1 task2] [--cases 200] [--out benchmarks/perturb]
                                  [--retries 0] [--summary]
+    python benchmarks/perturb.py --rerun-failed --retries 3   # the failed cases again, with retries
+
+A failed P#a is also checked for reachability: when the least residual of 240 IK starts within
+the joint limits exceeds what its hand rows allow, the failure is "unreachable within the joint
+limits" (the perturbed goal itself is infeasible; no solver can meet it).
 """
 
 import argparse
@@ -70,15 +75,49 @@ def classify(plan) -> str:
     return kinds[0] if kinds else ""
 
 
+IK_SEED_SETS = 30  # the reachability check: 30 multi-start IK runs, 8 starts each
+
+
+def unreachable(planner, name) -> str:
+    """For a failed P#a: "" if its hand goals look reachable within the joint limits, else which
+    arm's is not. The IK runs with the residuals scaled by the rows' own tolerances, e/√β and the
+    axis errors /√δ, so that any posture satisfying both hand rows has r² ≤ 2; when the least r²
+    found by IK_SEED_SETS multi-start runs (240 starts within the joint limits) exceeds 2, no
+    posture was found that satisfies them (clearances ignored)."""
+    import jax.numpy as jnp
+
+    from jaxplan import ik
+    from jaxplan.robot import arm_slice
+
+    b = [x for x in planner.built if x.name == name][-1]
+    d = b.data
+    qref = onp.stack([onp.asarray(d.q_ref)[arm_slice(s)] for s in (0, 1)])
+    scales = dict(pos_scale=jnp.sqrt(d.beta)[:, None], ori_scale=jnp.sqrt(d.delta)[:, None])
+    best = onp.full(2, onp.inf)
+    for seed in range(1, IK_SEED_SETS + 1):
+        _, r = ik.multi_start_ik_jit(d.robot, jnp.asarray(onp.reshape(b.x0, (2, 7))), jnp.asarray(qref),
+                                     d.goal_pos, d.goal_x, d.goal_z, d.d_ho,
+                                     jnp.asarray(onp.reshape(b.lo, (2, 7))), jnp.asarray(onp.reshape(b.hi, (2, 7))),
+                                     seed=seed, steps=200, **scales)
+        best = onp.minimum(best, onp.asarray(r))
+    arms = [f"{side} arm, least r² {r**2:.3g}" for side, r in zip(("right", "left"), best) if r**2 > 2.0]
+    return f"{name} unreachable within the joint limits ({'; '.join(arms)})" if arms else ""
+
+
 def run_case(robot, scene, task_index, case, retries):
     scene, moves = case_scene(scene, task_index, case)
     t0 = time.perf_counter()
     row = {"case": case, "task": scene.name, "moves": repr(moves), "retried": 0}
     try:
-        plan = TaskPlanner(scene, robot, retries=retries).plan()
+        planner = TaskPlanner(scene, robot, retries=retries)
+        plan = planner.plan()
         plan.verification = verify_plan(robot, plan)
         ok = plan.all_solved and plan.verification["passed"]
-        row.update(success=int(ok), failure="" if ok else classify(plan),
+        failure = "" if ok else classify(plan)
+        first = next((r for r in plan.problems if not r.success), None)
+        if first is not None and first.kind == "P#a":
+            failure = unreachable(planner, first.name) or failure
+        row.update(success=int(ok), failure=failure,
                    failures=" | ".join(plan.verification["failures"])[:500],
                    min_true_distance_mm=min(s["true_min_distance_mm"] for s in plan.verification["stages"]),
                    retried=sum("retries" in (r.fallback or {}) for r in plan.problems))
@@ -94,6 +133,29 @@ def done_cases(path: Path) -> set:
         return set()
     with open(path, newline="") as f:
         return {int(r["case"]) for r in csv.DictReader(f) if r.get("time_s")}
+
+
+def rerun_failed(robot, out: Path, task: str, retries: int):
+    """Plan the failed cases of OUT/<task>.csv again with `retries` (and the reachability check)
+    into OUT/<task>-retries<K>.csv."""
+    with open(out / f"{task}.csv", newline="") as f:
+        failed = [int(r["case"]) for r in csv.DictReader(f) if not int(r["success"])]
+    path = out / f"{task}-retries{retries}.csv"
+    done = done_cases(path)
+    scene = jaxplan.load_scene(task)
+    with open(path, "a", newline="") as f:
+        w = csv.DictWriter(f, FIELDS)
+        if not done:
+            w.writeheader()
+        for case in failed:
+            if case in done:
+                continue
+            row = run_case(robot, scene, int(task[-1]), case, retries)
+            w.writerow(row)
+            f.flush()
+            os.fsync(f.fileno())
+            print(f"{task} case {case} (retries {retries}): {'ok' if row['success'] else row['failure']} "
+                  f"({row['time_s']} s)", flush=True)
 
 
 def summary(out: Path, tasks) -> str:
@@ -113,6 +175,27 @@ def summary(out: Path, tasks) -> str:
         med = float(onp.median([float(r["time_s"]) for r in rows])) if rows else float("nan")
         cls = ", ".join(f"{k} ×{v}" for k, v in classes.most_common()) or "-"
         lines.append(f"{task:<6} {n:>5}  {ok:>7}  {100.0 * ok / max(n, 1):>6.1f}  {med:>13.2f}  {cls}")
+        rescued = sum(int(r["success"]) and int(r["retried"]) > 0 for r in rows)
+        if rescued:  # a retry runs only after a failure: without retries these cases fail
+            lines.append(f"  of which {rescued} needed a retry: without retries {ok - rescued} "
+                         f"({100.0 * (ok - rescued) / max(n, 1):.1f} %)")
+        unreach = sum(v for c, v in classes.items() if "unreachable" in c)
+        if unreach:
+            lines.append(f"  {unreach} failed cases have a goal unreachable within the joint limits; among the "
+                         f"other {n - unreach}: {100.0 * ok / max(n - unreach, 1):.1f} % solved and verified")
+        for retry in sorted(out.glob(f"{task}-retries*.csv")):
+            with open(retry, newline="") as f:
+                again = list(csv.DictReader(f))
+            k = retry.stem.split("retries")[1]
+            fixed = sum(int(r["success"]) for r in again)
+            classes = collections.Counter(r["failure"] for r in again if not int(r["success"]))
+            unreach = sum(v for c, v in classes.items() if "unreachable" in c)
+            med = float(onp.median([float(r["time_s"]) for r in again])) if again else float("nan")
+            cls = ", ".join(f"{c} ×{v}" for c, v in classes.most_common()) or "-"
+            lines.append(f"  the {len(again)} failed cases again with retries={k} (and the reachability check): "
+                         f"{fixed} solved, rate {100.0 * (ok + fixed) / max(n, 1):.1f} %; among the cases whose "
+                         f"goals are reachable {100.0 * (ok + fixed) / max(n - unreach, 1):.1f} % "
+                         f"({n - unreach} cases); median {med:.2f} s/case; left: {cls}")
     return "\n".join(lines)
 
 
@@ -125,10 +208,16 @@ def main(argv=None):
     ap.add_argument("--retries", type=int, default=0,
                     help="TaskPlanner(retries=K): a failed P#a is solved again from K more IK seed sets")
     ap.add_argument("--summary", action="store_true", help="print the table of what is on disk, run nothing")
+    ap.add_argument("--rerun-failed", action="store_true",
+                    help="plan the failed cases of OUT/<task>.csv again with --retries into OUT/<task>-retries<K>.csv")
     args = ap.parse_args(argv)
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
-    if not args.summary:
+    if args.rerun_failed:
+        robot = jaxplan.load_robot("aros")
+        for task in args.tasks:
+            rerun_failed(robot, out, task, args.retries)
+    elif not args.summary:
         robot = jaxplan.load_robot("aros")
         for task in args.tasks:
             scene = jaxplan.load_scene(task)

@@ -18,24 +18,26 @@ MULTI_START_RANDOM = 6  # random starts of `multi_start_ik` (besides the given s
 CONVERGED = 1e-3  # residual norm (`hand_residuals` units) below which an IK solution counts as converged
 
 
-def hand_residuals(robot, q_arms, goal_pos, goal_x, goal_z, d_ho):
-    """(2, 9) residuals [e/s, x_H − x_t, z_H − z_t] of both hands; q_arms (2, 7) rad."""
+def hand_residuals(robot, q_arms, goal_pos, goal_x, goal_z, d_ho, pos_scale=POSITION_SCALE, ori_scale=1.0):
+    """(2, 9) residuals [e/s, (x_H − x_t)/o, (z_H − z_t)/o] of both hands; q_arms (2, 7) rad;
+    s = pos_scale mm, o = ori_scale (scalars or (2, 1))."""
     pts = K.both_arm_points(robot, q_arms)
     z = pts.R_hand[:, :, 2]
-    e = (pts.hand + d_ho[:, None] * z - goal_pos) / POSITION_SCALE
-    return jnp.concatenate([e, pts.R_hand[:, :, 0] - goal_x, z - goal_z], axis=1)
+    e = (pts.hand + d_ho[:, None] * z - goal_pos) / pos_scale
+    return jnp.concatenate([e, (pts.R_hand[:, :, 0] - goal_x) / ori_scale, (z - goal_z) / ori_scale], axis=1)
 
 
 def hand_pose_ik(robot, q_start, q_ref, goal_pos, goal_x, goal_z, d_ho, lo, hi, steps: int = 60,
-                 weight=1e-3, final_weight=1e-7):
+                 weight=1e-3, final_weight=1e-7, pos_scale=POSITION_SCALE, ori_scale=1.0):
     """Both arms' postures (2, 7) that put each hand on its goal, near q_ref.
 
     q_start, q_ref, lo, hi: (2, 7) rad; goal_pos (2, 3) mm; goal_x, goal_z (2, 3); d_ho (2,) mm.
     The weight w on ‖θ − θ_ref‖² is `weight` for the first half of the steps and `final_weight` after
-    (the hand error then shrinks to what the bounds allow). Returns (θ (2, 7), residual norms (2,)).
+    (the hand error then shrinks to what the bounds allow). pos_scale, ori_scale: the residuals'
+    scales (hand_residuals). Returns (θ (2, 7), residual norms (2,)).
     """
     def res(q):
-        return hand_residuals(robot, q, goal_pos, goal_x, goal_z, d_ho)
+        return hand_residuals(robot, q, goal_pos, goal_x, goal_z, d_ho, pos_scale, ori_scale)
 
     def cost(r, q, w):
         return jnp.sum(r * r, axis=1) + w * jnp.sum((q - q_ref) ** 2, axis=1)
@@ -63,14 +65,15 @@ def hand_pose_ik(robot, q_start, q_ref, goal_pos, goal_x, goal_z, d_ho, lo, hi, 
 
 def multi_start_ik(robot, q_start, q_ref, goal_pos, goal_x, goal_z, d_ho, lo, hi,
                    num_random: int = MULTI_START_RANDOM,
-                   steps: int = 60, weight=1e-3, tol=CONVERGED, seed=0):
+                   steps: int = 60, weight=1e-3, tol=CONVERGED, seed=0, pos_scale=POSITION_SCALE,
+                   ori_scale=1.0):
     """`hand_pose_ik` from q_start, q_ref and `num_random` uniform draws in [lo, hi] (batched); per arm
     the solution with a residual below `tol` nearest θ_ref, else the one with the least residual.
     Returns (θ (2, 7), residual norms (2,))."""
     u = jax.random.uniform(jax.random.PRNGKey(seed), (num_random,) + q_start.shape, q_start.dtype)
     seeds = jnp.concatenate([q_start[None], q_ref[None], lo + (hi - lo) * u])
     solve = lambda q0: hand_pose_ik(robot, q0, q_ref, goal_pos, goal_x, goal_z, d_ho, lo, hi,  # noqa: E731
-                                    steps, weight)
+                                    steps, weight, pos_scale=pos_scale, ori_scale=ori_scale)
     Q, R = jax.vmap(solve)(seeds)  # (S, 2, 7), (S, 2)
     dist = jnp.sum((Q - q_ref) ** 2, axis=2)
     score = jnp.where(R < tol, dist, 1e6 + R)

@@ -42,6 +42,9 @@ NOT_EXEMPT = 2**30  # ArmsData.exempt_from of a sphere–obstacle pair that is c
 SAMPLE_BUCKET = 4  # P#b sample counts are padded to a multiple of this (refinement re-uses compiles)
 HAND_SPHERES = 4  # spheres 5..15 (hand points and fingers) may touch the object they grasp
 PRESET_SPACER = {"default": 0.0, "hump": math.radians(1.0)}
+BOUNCE_RETRY_OPTIONS = ({"mu_strategy": "adaptive"}, {})
+"""P#b retries (TaskPlanner(retries=k) takes the first k): IPOPT from x0 with adaptive μ, then with
+the preset alone (μ_0 = 0.1, the start pushed into the interior), instead of the warm-start options."""
 START_METHODS = ("ik", "previous")
 """P#a initial guess: "ik" (hand-pose IK from the previous posture, then IPOPT warm-started from
 it when it puts both hands on their goals) or "previous" (the previous posture, as HUMP)."""
@@ -88,7 +91,8 @@ class ProblemResult:
     """Rows IPOPT carried after screening (M counts the model's rows)."""
     solves: int = 1
     fallback: dict | None = None
-    """Set when the first IPOPT solve failed and the reach-then-solve fallback was used."""
+    """Set when the first IPOPT solve failed: P#a the reach-then-solve fallback and any retries
+    (`retries`), P#b the retries with other IPOPT options."""
     start: dict | None = None
     """How the initial guess was found (P#a: the hand-pose IK start; its time is in solve_time)."""
     violated: dict = dataclasses.field(default_factory=dict)
@@ -365,7 +369,8 @@ class TaskPlanner:
                       max_refinements=max_refinements, fine_factor=fine_factor, retries=retries)
         self.retries = retries
         """P#a: after a failed solve and the reaching fallback, IPOPT again from the multi-start IK
-        of up to this many further seed sets (each: the previous posture, θ_ref, 6 random draws)."""
+        of up to this many further seed sets (each: the previous posture, θ_ref, 6 random draws).
+        P#b: after a failed solve, IPOPT again from x0 with up to this many of BOUNCE_RETRY_OPTIONS."""
         if not isinstance(self.ipopt_options, dict) or not all(isinstance(k, str) for k in self.ipopt_options):
             raise ValueError(f"ipopt_options = {ipopt_options!r}: expected a dict of IPOPT option names")
         self.screen = screen
@@ -507,11 +512,27 @@ class TaskPlanner:
             res = self._solve(nlp, d, b.x0, lo, hi, scaling, warm=ipopt.WARM_START, row_mask=b.row_mask,
                               screen=self.screen, distance=distance)
             if res.ldp_steps:
-                return res, {"method": "least_distance", "steps": res.ldp_steps}, None
-            start = {"method": "previous"}
-            if distance is not None:
-                start["least_distance"] = "the linearized rows are inconsistent"
-            return res, start, None
+                start = {"method": "least_distance", "steps": res.ldp_steps}
+            else:
+                start = {"method": "previous"}
+                if distance is not None:
+                    start["least_distance"] = "the linearized rows are inconsistent"
+            if res.success or not self.retries:
+                return res, start, None
+            # Retries: IPOPT from x0 with other barrier strategies (a warm start near an infeasible
+            # region can stall in local infeasibility; adaptive μ or the preset's μ_0 explore more)
+            spent, fallback = [res], {"first_status": res.status, "retries": []}
+            for options in BOUNCE_RETRY_OPTIONS[:self.retries]:
+                res = self._solve(nlp, d, b.x0, lo, hi, scaling, warm=options, row_mask=b.row_mask,
+                                  screen=self.screen)
+                spent.append(res)
+                fallback["retries"].append({"options": options, "status": res.status})
+                if res.success:
+                    break
+            for k in ("iterations", "solve_time", "eval_time", "solves"):
+                setattr(res, k, sum(getattr(r, k) for r in spent))
+            res.compile_time = sum(r.compile_time for r in spent)
+            return res, start, fallback
         x_start, warm, start = b.x0, {}, {"method": "previous"}
         if self.start == "ik":
             x_ik, start = self.ik_start(d, b.x0, lo, hi)
@@ -640,6 +661,7 @@ class TaskPlanner:
         extra = []
         x_start = None
         spent = dict(iterations=0, solve_time=0.0, eval_time=0.0, compile_time=0.0, solves=0)
+        fallback = None
         for attempt in range(self.max_refinements + 1):
             real = onp.sort(onp.concatenate([base, onp.asarray(extra, dtype=float)]))
             N = int(math.ceil(len(real) / SAMPLE_BUCKET) * SAMPLE_BUCKET)
@@ -651,7 +673,8 @@ class TaskPlanner:
             mask = P.bounce_row_mask(nlp, len(real), N, own_rows)
             b = Built(name, "P#b", nlp, d, x0, lo, hi, mask, self._scaling(nlp))
             self.built.append(b)
-            res, start, _ = self.solve_built(b)
+            res, start, fb = self.solve_built(b)
+            fallback = fb or fallback
             for k in ("iterations", "solve_time", "eval_time", "compile_time", "solves"):
                 spent[k] += getattr(res, k)
             bd = P.bounce_boundary(d, res.x)
@@ -669,7 +692,7 @@ class TaskPlanner:
                                int(mask.sum()), res.objective, res.status, res.message, spent["iterations"],
                                spent["solve_time"], spent["compile_time"], res.max_violation, slack,
                                spent["eval_time"], res.x, rows_passed=res.rows_passed, solves=spent["solves"],
-                               start=start, violated=P.violations(slack, ad.exact_boxes))
+                               start=start, violated=P.violations(slack, ad.exact_boxes), fallback=fallback)
         return result, bd, sorted(extra)
 
     # ----------------------------------------------------------------- a whole task

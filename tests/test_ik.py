@@ -76,3 +76,26 @@ def test_known_optimum_only_when_feasible():
     assert sol.status == 0 and abs(sol.x[0] - 2.0) < 1e-6
     # outside the bounds: no shortcut
     assert ipopt.known_optimum(_toy(0.0), jnp.zeros(0), onp.array([1.0]), onp.array([2.0]), onp.array([5.0])) is None
+
+
+def test_scaled_residuals_and_ik_with_scales():
+    """hand_residuals with pos_scale s and ori_scale o (per arm) are the position part divided by s
+    and the axis parts by o; the scaled IK still reaches a reachable goal (residual ≈ 0)."""
+    robot = load_robot("aros")
+    lo, hi = _arm_bounds(robot)
+    home = onp.asarray(robot.q_home)
+    q = jnp.asarray(onp.stack([home[arm_slice(s)] for s in (0, 1)]))
+    pts = K.both_arm_points(robot, q)
+    goal_x, goal_z = pts.R_hand[:, :, 0] + 0.01, pts.R_hand[:, :, 2] - 0.02
+    goal_p, d_ho = pts.hand + 3.0, jnp.asarray([60.0, 45.0])
+    plain = onp.asarray(ik.hand_residuals(robot, q, goal_p, goal_x, goal_z, d_ho, 1.0, 1.0))
+    s, o = jnp.asarray([[2.0], [4.0]]), jnp.asarray([[0.1], [0.5]])
+    scaled = onp.asarray(ik.hand_residuals(robot, q, goal_p, goal_x, goal_z, d_ho, s, o))
+    assert onp.allclose(scaled[:, :3], plain[:, :3] / onp.asarray(s))
+    assert onp.allclose(scaled[:, 3:], plain[:, 3:] / onp.asarray(o))
+    q_goal = jnp.asarray(onp.clip(onp.asarray(q) + 0.2, lo + 0.1, hi - 0.1))
+    g = K.both_arm_points(robot, q_goal)
+    _, r = ik.multi_start_ik_jit(robot, q, q, g.hand + d_ho[:, None] * g.R_hand[:, :, 2], g.R_hand[:, :, 0],
+                                 g.R_hand[:, :, 2], d_ho, jnp.asarray(lo), jnp.asarray(hi), steps=120,
+                                 pos_scale=jnp.ones((2, 1)), ori_scale=jnp.full((2, 1), 0.00316))
+    assert onp.all(onp.asarray(r) < 1e-3), r
