@@ -158,6 +158,11 @@ def rerun_failed(robot, out: Path, task: str, retries: int):
                   f"({row['time_s']} s)", flush=True)
 
 
+def failure_class(text: str) -> str:
+    """A failure without its numbers (the least r² of each arm), for counting classes."""
+    return re.sub(r", least r² [^;)]*", "", text).replace("; ", ", ")
+
+
 def summary(out: Path, tasks) -> str:
     lines = [f"machine: {machine()}",
              f"moves: each column with its grasp target, uniform ±{SHIFT_MM:g} mm per axis and "
@@ -171,7 +176,7 @@ def summary(out: Path, tasks) -> str:
             rows = list(csv.DictReader(f))
         n = len(rows)
         ok = sum(int(r["success"]) for r in rows)
-        classes = collections.Counter(r["failure"] for r in rows if not int(r["success"]))
+        classes = collections.Counter(failure_class(r["failure"]) for r in rows if not int(r["success"]))
         med = float(onp.median([float(r["time_s"]) for r in rows])) if rows else float("nan")
         cls = ", ".join(f"{k} ×{v}" for k, v in classes.most_common()) or "-"
         lines.append(f"{task:<6} {n:>5}  {ok:>7}  {100.0 * ok / max(n, 1):>6.1f}  {med:>13.2f}  {cls}")
@@ -188,7 +193,7 @@ def summary(out: Path, tasks) -> str:
                 again = list(csv.DictReader(f))
             k = retry.stem.split("retries")[1]
             fixed = sum(int(r["success"]) for r in again)
-            classes = collections.Counter(r["failure"] for r in again if not int(r["success"]))
+            classes = collections.Counter(failure_class(r["failure"]) for r in again if not int(r["success"]))
             unreach = sum(v for c, v in classes.items() if "unreachable" in c)
             med = float(onp.median([float(r["time_s"]) for r in again])) if again else float("nan")
             cls = ", ".join(f"{c} ×{v}" for c, v in classes.most_common()) or "-"

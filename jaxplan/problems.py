@@ -329,9 +329,30 @@ def x_from_theta_jnp(theta, free_hands: bool):
     return jnp.concatenate([theta[0:7], theta[8:9], theta[10:11], theta[11:18], theta[19:20], theta[21:22]])
 
 
+OWN_TARGET_SCHEDULE = (0.8, 0.95)  # ε_own: ζ until 80 % of the samples, ζ/100 until 95 %, 0 after
+
+
+def own_margin(taus, N_t: int, zeta: float, schedule: str):
+    """ε_own (mm) at sample times τ of the own-target rows.
+
+    approach: ζ for l ≤ 0.8(N_t + 1), ζ/100 for l < 0.95(N_t + 1), 0 after (HUMP's 1-based sample
+    index l = τ·N_t + 1, `i` here); retreat mirrors it in time. HUMP leaves the last ⌊0.1 N_t⌋
+    samples without rows, for a plan that ends on the object; our plan stage ends at the pre-grasp
+    posture (and the go-home one starts at the post-place posture), clear of the object, so those
+    samples keep their rows at ε = 0: without them the fingers entered the column they had just
+    released by up to 4 mm (perturbation benchmark, exact boxes).
+    """
+    taus = onp.asarray(taus, dtype=float)
+    tt = taus if schedule == "approach" else 1.0 - taus
+    i = tt * N_t + 1.0
+    a, b = OWN_TARGET_SCHEDULE
+    return onp.where(i <= a * (N_t + 1), zeta, onp.where(i < b * (N_t + 1), zeta / 100.0, 0.0))
+
+
 def bounce_row_mask(nlp: NLP, num_real: int, num_samples: int, own_rows) -> onp.ndarray:
     """Model rows of a P#b whose samples were padded: rows of samples >= num_real are not model
-    rows; own-target rows only where `own_rows` (N,) is True. Rows are sample-major per family."""
+    rows; own-target rows only where `own_rows` (N,) is True (all or none: whether the movement has an
+    own-target schedule). Rows are sample-major per family."""
     mask = onp.zeros(nlp.structure.m, bool)
     for fam, ranges in nlp.structure.family_slices.items():
         for a, b in ranges:

@@ -48,7 +48,6 @@ the preset alone (μ_0 = 0.1, the start pushed into the interior), instead of th
 START_METHODS = ("ik", "previous")
 """P#a initial guess: "ik" (hand-pose IK from the previous posture, then IPOPT warm-started from
 it when it puts both hands on their goals) or "previous" (the previous posture, as HUMP)."""
-OWN_TARGET_SCHEDULE = (0.8, 0.95, 0.10)  # ε_own: ζ until 80 % of samples, ζ/100 until 95 %; last 10 % free
 PAPER = {  # the paper's Tables 2-3: problem -> (N, N_t, M, Obj, CPU s)
     "task1": {"P1a1": (14, None, 226, 17.997, 0.87), "P1a2": (14, None, 226, 0.61, 0.43),
               "P1b": (18, 15, 2406, 0.085, 1.01), "P2a1": (14, None, 226, 4.106, 0.63),
@@ -634,16 +633,14 @@ class TaskPlanner:
         bd = static_boundary(jnp.asarray(q0), jnp.asarray(qf), jnp.asarray(q0), p["T"], p["t_b"])
         taus = onp.asarray(taus, dtype=float)
         N = len(taus)
-        if own_schedule is not None and ad.own_target_on:
-            eps = own_margin(taus, N_t, float(p["zeta_tar"]), own_schedule)
-        else:
-            eps = onp.full(N, onp.nan)
-        own_rows = ~onp.isnan(eps)
+        own = own_schedule is not None and ad.own_target_on
+        eps = P.own_margin(taus, N_t, float(p["zeta_tar"]), own_schedule) if own else onp.zeros(N)
+        own_rows = onp.full(N, own)
         d = P.BounceData(
             robot=self.robot, boundary=bd, taus=jnp.asarray(taus),
             lam=jnp.full(P.bounce_num_vars(free_hands), float(p["lambda"])), arms=ad,
             eps_obs=jnp.full(N, float(p["zeta_obs"])), eps_tar=jnp.full(N, float(p["zeta_tar"])),
-            psi=jnp.full(N, float(p["psi"])), eps_own=jnp.asarray(onp.nan_to_num(eps)),
+            psi=jnp.full(N, float(p["psi"])), eps_own=jnp.asarray(eps),
             free_hands=free_hands, arm_arm=self.scene.arm_arm, bounce=self.bounce,
         )
         return d, own_rows
@@ -844,21 +841,6 @@ def _overlaps(box: Box, obj: Box) -> bool:
     loc = box.rotation.T @ (obj.position - box.position)
     extent = onp.abs(box.rotation.T @ obj.rotation) @ (obj.size / 2)
     return bool(onp.all(onp.abs(loc) < box.size / 2 + extent))
-
-
-def own_margin(taus, N_t: int, zeta: float, schedule: str):
-    """ε_own at sample times τ (NaN where the samples carry no own-target rows).
-
-    approach: ζ for l ≤ 0.8(N_t + 1), ζ/100 for l < 0.95(N_t + 1), 0 after, no rows for
-    l > N_t − ⌊0.1 N_t⌋ (HUMP's 1-based sample index l = τ·N_t + 1, `i` here); retreat mirrors it
-    in time.
-    """
-    taus = onp.asarray(taus, dtype=float)
-    tt = taus if schedule == "approach" else 1.0 - taus
-    i = tt * N_t + 1.0
-    a, b, blank = OWN_TARGET_SCHEDULE
-    eps = onp.where(i <= a * (N_t + 1), zeta, onp.where(i < b * (N_t + 1), zeta / 100.0, 0.0))
-    return onp.where(i <= N_t - math.floor(blank * N_t) + 1e-9, eps, onp.nan)
 
 
 def plan_task(scene, robot=None, overrides=None, preset="default", bounce="paper",

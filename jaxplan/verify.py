@@ -44,17 +44,12 @@ def stage_postures(bd, bounce, taus):
 
 def model_families(robot, bd, bounce, ctx, taus, N_t):
     """Per-family worst row at each τ, {name: (N,)}, and the spheres (N, 2, n, 4)."""
-    from .tasks import own_margin
-
     Q = stage_postures(bd, bounce, taus)
     n = len(taus)
-    if ctx.own_schedule is not None and ctx.arms.own_target_on:
-        eps_own = own_margin(taus, N_t, ctx.zeta_own, ctx.own_schedule)
-    else:
-        eps_own = onp.full(n, onp.nan)
+    own = ctx.own_schedule is not None and ctx.arms.own_target_on
+    eps_own = P.own_margin(taus, N_t, ctx.zeta_own, ctx.own_schedule) if own else onp.zeros(n)
     rows, S = _model_rows(robot, jnp.asarray(Q), ctx.arms, jnp.full(n, ctx.eps_obs),
-                          jnp.full(n, ctx.eps_tar), jnp.full(n, ctx.psi),
-                          jnp.asarray(onp.nan_to_num(eps_own)))
+                          jnp.full(n, ctx.eps_tar), jnp.full(n, ctx.psi), jnp.asarray(eps_own))
     out = {}
     for name, v in rows.items():
         v = onp.asarray(v)
@@ -62,10 +57,8 @@ def model_families(robot, bd, bounce, ctx, taus, N_t):
             continue
         if name == "arm_arm" and not ctx.arm_arm:
             continue
-        if name == "own_target":
-            if not ctx.arms.own_target_on or ctx.own_schedule is None:
-                continue
-            v = onp.where(onp.isnan(eps_own)[:, None], onp.inf, v)
+        if name == "own_target" and not own:
+            continue
         out[name] = v.min(axis=1) if v.shape[1] else onp.full(n, onp.inf)
     lim = P.joint_limit_slack(robot, Q)
     out["joint_limits"] = lim.min(axis=1)

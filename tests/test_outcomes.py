@@ -115,3 +115,15 @@ def test_rigid_move_keeps_a_column_and_its_target_together(task2):
     assert abs(onp.degrees(onp.arctan2(Rz[1, 0], Rz[0, 0])) - 8.0) < 1e-9 and abs(Rz[2, 2] - 1) < 1e-12
     with pytest.raises(ValueError, match="no object or target 'Teapot'"):
         rigid_move(task2, ["Teapot"], (0.0, 0.0, 0.0))
+
+
+def test_own_target_rows_at_every_sample_the_last_at_zero_margin():
+    """ε_own: ζ, then ζ/100, then 0 near the object; no sample is left without rows (HUMP leaves the
+    last 10 % free, which let fingers into the column just released); retreat mirrors approach."""
+    from jaxplan.problems import own_margin
+
+    taus = onp.arange(1, 20) / 20
+    eps = own_margin(taus, 20, 10.0, "approach")
+    assert onp.all(onp.isfinite(eps)) and eps[0] == 10.0 and eps[-1] == 0.0
+    assert set(onp.unique(eps)) == {0.0, 0.1, 10.0} and onp.all(onp.diff(eps) <= 0)
+    assert onp.array_equal(own_margin(1.0 - taus, 20, 10.0, "retreat"), eps)
