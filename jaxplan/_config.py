@@ -1,5 +1,70 @@
-"""The one global switch of jaxplan: float64 everywhere (IPOPT works in float64)."""
+"""The global switches of jaxplan, set once when it is imported: float64 everywhere (IPOPT works in
+float64) and a persistent compilation cache.
+
+The cache keeps XLA's compiled programs on disk so that a new process (the CLI, a notebook kernel, a
+sweep, the tests) loads what an earlier one compiled. Where it lives, in this order:
+  JAXPLAN_CACHE=off (or 0, no, false)     no persistent cache
+  JAXPLAN_CACHE=DIR                       DIR
+  JAX_COMPILATION_CACHE_DIR=DIR           JAX's own setting, respected
+  otherwise                               $XDG_CACHE_HOME/jaxplan (default ~/.cache/jaxplan)
+Entries go into a subdirectory per jax/jaxlib version (`jax-<version>`), so another version never
+reads them; writes are serialized by a file lock, so concurrent processes are safe.
+"""
+
+import os
+from pathlib import Path
 
 import jax
 
 jax.config.update("jax_enable_x64", True)
+
+OFF = ("off", "0", "no", "false")
+
+
+def cache_root() -> Path | None:
+    """The cache's root directory by the rules above; None when it is switched off."""
+    value = os.environ.get("JAXPLAN_CACHE", "").strip()
+    if value.lower() in OFF:
+        return None
+    if value:
+        return Path(value).expanduser()
+    if os.environ.get("JAX_COMPILATION_CACHE_DIR"):
+        return Path(os.environ["JAX_COMPILATION_CACHE_DIR"]).expanduser()
+    base = os.environ.get("XDG_CACHE_HOME") or Path.home() / ".cache"
+    return Path(base).expanduser() / "jaxplan"
+
+
+def cache_dir(root: Path | None = None) -> Path | None:
+    """The directory of this jax version's entries under `root` (default cache_root())."""
+    root = cache_root() if root is None else root
+    if root is None:
+        return None
+    import jaxlib
+
+    return root / f"jax-{jax.__version__}-jaxlib-{jaxlib.__version__}"
+
+
+def enable_cache(root=None) -> Path | None:
+    """Point JAX's persistent compilation cache at cache_dir(root); returns the directory (None: off).
+    A directory that cannot be created switches the cache off with a warning, never an error."""
+    d = cache_dir(None if root is None else Path(root))
+    if d is None:
+        jax.config.update("jax_enable_compilation_cache", False)
+        return None
+    try:
+        d.mkdir(parents=True, exist_ok=True)
+    except OSError as err:
+        import warnings
+
+        warnings.warn(f"jaxplan: compilation cache {d} cannot be created ({err}); compiling without it")
+        jax.config.update("jax_enable_compilation_cache", False)
+        return None
+    jax.config.update("jax_enable_compilation_cache", True)
+    jax.config.update("jax_compilation_cache_dir", str(d))
+    if "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS" not in os.environ:  # JAX's default is 1 s
+        jax.config.update("jax_persistent_cache_min_compile_time_secs", 0.0)  # the small kernels too
+    jax.config.update("jax_compilation_cache_max_size", 4 * 2**30)  # LRU eviction, with a file lock
+    return d
+
+
+CACHE = enable_cache()

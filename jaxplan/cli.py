@@ -3,10 +3,13 @@
 import argparse
 import json
 import sys
+import time
 import zipfile
 from pathlib import Path
 
 import numpy as onp
+
+START = time.perf_counter()  # when this module was loaded (jaxplan and jax are imported by then)
 
 
 def _fk(args) -> int:
@@ -102,9 +105,18 @@ def _plan(args) -> int:
     print(paper_table(plan))
     print()
     print(verification_summary(plan.verification))
+    t_out = time.perf_counter()
     if args.out:
         paths = save_plan(plan, robot, scene, args.out)
         print("\nwrote " + ", ".join(str(p) for p in paths.values()))
+    t_out = time.perf_counter() - t_out
+    compile_s = sum(r.compile_time for r in plan.problems)
+    solve_s = sum(r.solve_time for r in plan.problems)
+    other = plan.times.get("planning", 0.0) - compile_s - solve_s
+    print(f"\ntime [s]: compile {compile_s:.1f}, solve {solve_s:.1f}, other planning (tracing, set-up, "
+          f"refinement checks) {other:.1f}, verification {plan.times.get('verification', 0.0):.1f}, output "
+          f"{t_out:.1f}; since jaxplan was imported {time.perf_counter() - START:.1f}; "
+          f"compilation cache: {_cache_text()}")
     return 0 if plan.all_solved and plan.verification["passed"] else 1
 
 
@@ -161,8 +173,47 @@ def _sweep(args) -> int:
     return 0
 
 
+def _cache_text() -> str:
+    from jaxplan import _config
+
+    return str(_config.CACHE) if _config.CACHE is not None else "off"
+
+
+def _cache(args) -> int:
+    from jaxplan import _config
+
+    root, here = _config.cache_root(), _config.CACHE
+    if root is None:
+        print("compilation cache: off (JAXPLAN_CACHE=off or --no-cache)")
+        return 0
+    dirs = sorted(p for p in root.glob("jax-*") if p.is_dir()) if root.is_dir() else []
+
+    def size(d):
+        files = [f for f in d.rglob("*") if f.is_file()]
+        return len(files), sum(f.stat().st_size for f in files)
+
+    print(f"compilation cache: {root}")
+    for d in dirs:
+        n, b = size(d)
+        mark = " (this jax)" if here is not None and d == here else ""
+        print(f"  {d.name}{mark}: {n} files, {b / 2**20:.1f} MiB")
+    if not dirs:
+        print("  empty")
+    if args.clear:
+        import shutil
+
+        gone = [d for d in dirs if args.all or (here is not None and d == here)]
+        for d in gone:
+            shutil.rmtree(d)
+        print("cleared " + (", ".join(d.name for d in gone) if gone else "nothing"))
+    return 0
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="jaxplan", description=__doc__)
+    parser.add_argument("--no-cache", action="store_true",
+                        help="no persistent compilation cache (also JAXPLAN_CACHE=off)")
+    parser.add_argument("--cache-dir", help="the persistent compilation cache's directory (also JAXPLAN_CACHE=DIR)")
     sub = parser.add_subparsers(dest="command", required=True)
     p = sub.add_parser("fk", help="forward kinematics at home or at a given posture")
     p.add_argument("q", nargs="*", type=float, help="22 joint angles (rad), DECISIONS.md order")
@@ -209,7 +260,18 @@ def main(argv=None) -> int:
     p.add_argument("--max-cases", type=int, help="run at most this many new cases, then stop")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=_sweep)
+    p = sub.add_parser("cache", help="the persistent compilation cache: where, how big; --clear empties it")
+    p.add_argument("--clear", action="store_true", help="remove this jax version's entries")
+    p.add_argument("--all", action="store_true", help="with --clear: every version's entries")
+    p.set_defaults(func=_cache)
     args = parser.parse_args(argv)
+    if args.no_cache or args.cache_dir:
+        import os
+
+        from jaxplan import _config
+
+        os.environ["JAXPLAN_CACHE"] = "off" if args.no_cache else args.cache_dir
+        _config.CACHE = _config.enable_cache()  # nothing is compiled yet: JAX reads the setting later
     if getattr(args, "screen", None) == 0:
         args.screen = None
     try:

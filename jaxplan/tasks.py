@@ -179,6 +179,9 @@ class Plan:
     params: dict
     verification: dict | None = None
     refinements: dict = dataclasses.field(default_factory=dict)
+    times: dict = dataclasses.field(default_factory=dict)
+    """Wall times of plan_task, s: "planning" (problems posed, compiled, solved, refined) and
+    "verification"."""
 
     @property
     def duration(self) -> float:
@@ -848,9 +851,13 @@ def plan_task(scene, robot=None, overrides=None, preset="default", bounce="paper
     """Plan a whole task (e.g. "task1", "task2" or a Scene) and verify it independently."""
     planner = TaskPlanner(scene, robot, overrides, preset, bounce, collision, refine, screen=screen,
                           **options)
+    t0 = time.perf_counter()
     plan = planner.plan()
+    plan.times["planning"] = time.perf_counter() - t0
     if verify:
         from .verify import verify_plan
 
+        t0 = time.perf_counter()
         plan.verification = verify_plan(planner.robot, plan)
+        plan.times["verification"] = time.perf_counter() - t0
     return plan
