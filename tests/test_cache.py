@@ -18,7 +18,8 @@ print(_config.CACHE, float(f(jnp.ones((16, 16)))), jax.config.jax_enable_compila
 
 
 def _env(**extra):
-    env = {k: v for k, v in os.environ.items() if k not in ("JAXPLAN_CACHE", "JAX_COMPILATION_CACHE_DIR")}
+    drop = ("JAXPLAN_CACHE", "JAX_COMPILATION_CACHE_DIR", "JAX_PERSISTENT_CACHE_MIN_COMPILE_TIME_SECS")
+    env = {k: v for k, v in os.environ.items() if k not in drop}
     env.update(extra)
     return env
 

@@ -14,7 +14,7 @@ from jaxplan.scene import rigid_move
 
 def _fake_plan(passed: bool, solved: bool = True):
     report = {"stages": [], "factor": 10, "passed": passed, "failures": [] if passed else ["a failure"]}
-    return types.SimpleNamespace(task="task1", problems=[], verification=report, all_solved=solved)
+    return types.SimpleNamespace(task="task1", problems=[], verification=report, all_solved=solved, times={})
 
 
 @pytest.mark.parametrize("passed,solved,code", [(True, True, 0), (False, True, 1), (True, False, 1)])
