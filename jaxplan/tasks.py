@@ -33,7 +33,6 @@ SCREEN_SCALING = {"hand_position": 1e-4, "arm_arm": 1e-4}
 """Row screening compares c·g with the threshold; arm–arm rows ‖p_L − p_R‖² − R² (mm²) are
 divided by about R² = (r_L + r_R + γ)² ≈ (100 mm)², so that, like the ellipsoid rows, c·g + 1 is a
 squared distance in units of the clearance."""
-BOX_FAMILIES = P.BOX_ROW_FAMILIES
 BOX_SCALING = {"ipopt": 0.02, "screen": 1.0 / 30.0}
 """Exact box rows (mm): IPOPT sees them in units of 50 mm (their gradient then has the size of the
 ellipsoid rows' near a column); screening carries those within 300 mm of their clearance at the
@@ -360,9 +359,9 @@ class TaskPlanner:
         """P#b: IPOPT starts from least-distance QP steps (its objective is a distance to θ_0)."""
         self.preset, self.bounce, self.collision = preset, bounce, collision
         exact = collision == "box"
-        self.row_scaling_table = {**FAMILY_SCALING, **({f: BOX_SCALING["ipopt"] for f in BOX_FAMILIES}
+        self.row_scaling_table = {**FAMILY_SCALING, **({f: BOX_SCALING["ipopt"] for f in P.BOX_ROW_FAMILIES}
                                                       if exact else {})}
-        self.screen_scaling_table = {**SCREEN_SCALING, **({f: BOX_SCALING["screen"] for f in BOX_FAMILIES}
+        self.screen_scaling_table = {**SCREEN_SCALING, **({f: BOX_SCALING["screen"] for f in P.BOX_ROW_FAMILIES}
                                                          if exact else {})}
         self.refine, self.max_refinements, self.fine_factor = refine, max_refinements, fine_factor
         self.ipopt_options = dict(ipopt_options or {})
