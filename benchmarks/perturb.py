@@ -89,15 +89,15 @@ def unreachable(planner, name) -> str:
     from jaxplan import ik
     from jaxplan.robot import arm_slice
 
-    b = [x for x in planner.built if x.name == name][-1]
-    d = b.data
+    b = [x for x in planner.posed if x.name == name][-1]
+    d = b.program.data
     qref = onp.stack([onp.asarray(d.q_ref)[arm_slice(s)] for s in (0, 1)])
     scales = dict(pos_scale=jnp.sqrt(d.beta)[:, None], ori_scale=jnp.sqrt(d.delta)[:, None])
     best = onp.full(2, onp.inf)
     for seed in range(1, IK_SEED_SETS + 1):
         _, r = ik.multi_start_ik_jit(d.robot, jnp.asarray(onp.reshape(b.x0, (2, 7))), jnp.asarray(qref),
                                      d.goal_pos, d.goal_x, d.goal_z, d.d_ho,
-                                     jnp.asarray(onp.reshape(b.lo, (2, 7))), jnp.asarray(onp.reshape(b.hi, (2, 7))),
+                                     jnp.reshape(b.program.lower, (2, 7)), jnp.reshape(b.program.upper, (2, 7)),
                                      seed=seed, steps=200, **scales)
         best = onp.minimum(best, onp.asarray(r))
     arms = [f"{side} arm, least r² {r**2:.3g}" for side, r in zip(("right", "left"), best) if r**2 > 2.0]

@@ -1,7 +1,7 @@
 """Warm solve times of every problem of both tasks (medians over repeats), printed as a table.
 
 Each task is planned once (which compiles every problem structure); then each problem is solved
-again `--repeats` times the way the planner solves it (`TaskPlanner.solve_built`: the P#a IK start,
+again `--repeats` times the way the planner solves it (`strategies.solve`: the P#a IK start,
 the P#b known-optimum check and least-distance steps, IPOPT), and the median wall time (JAX
 compile excluded) is reported beside the paper's CPU column. "start": how the solve began (ik = IK
 from the previous posture, ik×8 = multi-start IK, known = θ_b = θ_0 feasible, so IPOPT was not run,
@@ -20,6 +20,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from jaxplan import ipopt  # noqa: E402
 from jaxplan.report import machine  # noqa: E402
+from jaxplan.strategies import solve  # noqa: E402
 from jaxplan.tasks import PAPER, TaskPlanner  # noqa: E402
 
 
@@ -57,21 +58,19 @@ def main(argv=None):
                          known_optimum=not args.no_known_optimum, least_distance=not args.no_least_distance)
         plan = pl.plan()
         wall = time.perf_counter() - t0
-        last = {}
-        for b in pl.built:
-            last[b.name] = b
+        last = {b.name: b for b in pl.posed}
         for r in plan.problems:
             b = last[r.name]
             times, evals = [], []
             for _ in range(args.repeats):
-                res, start, _ = pl.solve_built(b)
-                times.append(res.solve_time * 1e3)
-                evals.append(res.eval_time * 1e3)
-            print(f"{task:<6} {r.name:<7} {r.N:>3} {r.M:>5} {res.rows_passed:>5} {res.status:>6} "
-                  f"{res.iterations:>5} {statistics.median(times):>10.1f} {min(times):>8.1f} "
+                s = solve(pl.policy, pl.solver, b)
+                times.append(s.stats.solve_time * 1e3)
+                evals.append(s.stats.eval_time * 1e3)
+            print(f"{task:<6} {r.name:<7} {r.N:>3} {r.M:>5} {s.stats.rows_passed:>5} {s.solution.status:>6} "
+                  f"{s.solution.iterations:>5} {statistics.median(times):>10.1f} {min(times):>8.1f} "
                   f"{statistics.median(evals):>8.1f} {r.compile_time:>9.2f} {PAPER[task][r.name][4]:>8.2f} "
-                  f"{res.objective:>10.4g}  "
-                  f"{_start(start)}")
+                  f"{s.solution.f:>10.4g}  "
+                  f"{_start(s.start)}")
         print(f"{task}: whole plan (compiles, solves, refinement; no verification) {wall:.1f} s")
 
 

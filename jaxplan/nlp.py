@@ -1,24 +1,30 @@
-"""A nonlinear program assembled from JAX functions, with sparse first and second derivatives.
+"""A posed nonlinear program as a value, its pure evaluators, and its sparse structure.
 
-min f(x)  s.t.  g(x) >= 0 (every row),  x_lb <= x <= x_ub.
+min f(x)  s.t.  g(x) >= 0 (the rows of `row_mask`),  lower <= x <= upper.
 
-The program is a list of *groups* (Drake-style bindings): group k reads only x[cols_k], returns a
-part of the objective and some constraint rows, each row belonging to a named *family*. Because a
-group's function sees nothing but its own variables, its rows cannot depend on others: the block
-(rows_k × cols_k) contains the Jacobian's structure by construction. Inside each block, entries that
-are zero at several random points are structural zeros (the functions are analytic, with no
-branches on x) and are dropped. The Hessian of the Lagrangian σ∇²f + Σλᵢ∇²gᵢ keeps, in each
-group's (cols_k × cols_k) lower triangle, the entries nonzero at a probe point for random
-multipliers. Nothing here knows about robots.
+A program's function is a list of *groups* (Drake-style bindings): group k reads only x[cols_k],
+returns a part of the objective and some constraint rows, each row belonging to a named *family*.
+Because a group's function sees nothing but its own variables, its rows cannot depend on others:
+the block (rows_k × cols_k) contains the Jacobian's structure by construction. `Program` carries the
+static `Layout` (n, groups, m, family row ranges) and, as traced leaves, the data, the bounds, the
+row mask and row scale, and the (w, x̄) of a weighted-distance objective. The evaluators
+(`objective_and_rows`, `first_order`, `lagrangian_hessian`) are pure functions of (program, x):
+jit, vmap and grad apply; one compilation serves every program of a layout. `analyze` finds, once
+per layout on the host, the sparse index sets a sparse solver (IPOPT) needs: entries zero at several
+random points are structural zeros (the functions are analytic, with no branches on x). Nothing
+here knows about robots or solvers.
 """
 
+import collections
 import dataclasses
 import time
-from typing import Callable
+from typing import Any, Callable
 
 import jax
 import jax.numpy as jnp
 import numpy as onp
+
+from ._pytree import pytree_dataclass, static
 
 
 def canonical(data):
@@ -46,192 +52,283 @@ class Group:
 
 
 @dataclasses.dataclass(frozen=True)
+class Layout:
+    """What fixes a program's compiled shape (hashable): n variables, the groups, m rows and where
+    each family's rows lie in g."""
+
+    n: int
+    groups: tuple
+    m: int
+    group_rows: tuple
+    """((start, stop), ...) of each group's rows in g."""
+    families: tuple
+    """((family name, ((start, stop), ...)), ...) in order of first appearance."""
+
+    @property
+    def family_slices(self) -> dict:
+        """family name -> [(start, stop), ...] row ranges in g."""
+        return {name: list(r) for name, r in self.families}
+
+    def family_values(self, g) -> dict:
+        """Split a row vector g (m,) into its families: name -> 1-D array."""
+        g = onp.asarray(g)
+        return {k: onp.concatenate([g[a:b] for a, b in v]) for k, v in self.families}
+
+    def family_vector(self, values: dict, default: float = 1.0) -> onp.ndarray:
+        """(m,) per-row factors from a family -> factor table (`default` for the others)."""
+        out = onp.full(self.m, float(default))
+        for fam, ranges in self.families:
+            for a, b in ranges:
+                out[a:b] = values.get(fam, default)
+        return out
+
+
+@pytree_dataclass
+class Distance:
+    """f(x) = Σ w (x − x̄)² (or f has this as its known unconstrained minimum at x̄)."""
+
+    w: jnp.ndarray
+    """(n,)"""
+    x_bar: jnp.ndarray
+    """(n,)"""
+
+
+@pytree_dataclass
+class Program:
+    """A posed program: every number a traced leaf; `layout` static."""
+
+    data: Any
+    lower: jnp.ndarray
+    """(n,) variable bounds (−inf/inf where free)."""
+    upper: jnp.ndarray
+    row_mask: jnp.ndarray
+    """(m,) bool: the model's rows; the others (padding, schedule gaps, filtered obstacles) are
+    computed but never constrain."""
+    row_scale: jnp.ndarray
+    """(m,) positive factors for conditioning (a solver may use or ignore them)."""
+    distance: Distance | None = None
+    layout: Layout = static(default=None)
+
+    @property
+    def n(self) -> int:
+        return self.layout.n
+
+    @property
+    def m(self) -> int:
+        return self.layout.m
+
+
+_LAYOUTS: dict = {}
+
+
+def _shape_key(tree):
+    leaves, treedef = jax.tree_util.tree_flatten(tree)
+    return treedef, tuple((onp.shape(x), onp.asarray(x).dtype.str) for x in leaves)
+
+
+def make_layout(n: int, groups, data) -> Layout:
+    """The layout of `groups` for data of this structure (row counts by abstract evaluation; cached)."""
+    groups = tuple(groups)
+    key = (n, groups, _shape_key(data))
+    if key not in _LAYOUTS:
+        fam, group_rows, row = {}, [], 0
+        for grp in groups:
+            z = jax.ShapeDtypeStruct((len(grp.cols),), jnp.float64)
+            _, rows = jax.eval_shape(lambda zz, g=grp: g.fn(zz, data), z)
+            start = row
+            for name, r in zip(grp.families, rows):
+                cnt = int(onp.prod(r.shape))
+                fam.setdefault(name, []).append((row, row + cnt))
+                row += cnt
+            group_rows.append((start, row))
+        _LAYOUTS[key] = Layout(n, groups, row, tuple(group_rows),
+                               tuple((k, tuple(v)) for k, v in fam.items()))
+    return _LAYOUTS[key]
+
+
+def program(n: int, groups, data, lower, upper, row_mask=None, row_scale=None, distance=None) -> Program:
+    """Pose a program: the layout from `groups` and the data's shapes; row_mask default all rows,
+    row_scale default ones; every leaf canonical (strongly typed), so values never retrace."""
+    data = canonical(data)
+    layout = make_layout(n, groups, data)
+    m = layout.m
+    mask = jnp.ones(m, bool) if row_mask is None else jnp.asarray(row_mask, bool)
+    scale = jnp.ones(m) if row_scale is None else jnp.asarray(row_scale, jnp.float64)
+    if mask.shape != (m,) or scale.shape != (m,):
+        raise ValueError(f"row_mask and row_scale: expected shape ({m},), got {mask.shape} and {scale.shape}")
+    if distance is not None and not isinstance(distance, Distance):
+        distance = Distance(*(jnp.asarray(a, jnp.float64) for a in distance))
+    return Program(data, jnp.asarray(lower, jnp.float64), jnp.asarray(upper, jnp.float64), mask, scale,
+                   distance, layout)
+
+
+# --------------------------------------------------------------------------- pure evaluators
+
+TRACES = collections.Counter()
+"""Traces of each evaluator ("values", "first", "hessian"), all layouts together (tests count them)."""
+
+
+def _group_rows(grp: Group, z, data):
+    f, rows = grp.fn(z, data)
+    return f, jnp.concatenate([jnp.ravel(r) for r in rows]) if rows else jnp.zeros(0)
+
+
+def objective_and_rows(p: Program, x):
+    """f(x) and g(x) (m,) of every row (masked or not)."""
+    TRACES["values"] += 1
+    fs, gs = [], []
+    for grp in p.layout.groups:
+        f, g = _group_rows(grp, x[jnp.asarray(grp.cols)], p.data)
+        fs.append(f), gs.append(g)
+    return sum(fs), jnp.concatenate(gs)
+
+
+def first_order(p: Program, x):
+    """f, ∇f (n,), g (m,) and the dense Jacobian J (m, n), each group's block by forward mode."""
+    TRACES["first"] += 1
+    n, m = p.layout.n, p.layout.m
+    f_tot, grad, gs = 0.0, jnp.zeros(n, dtype=x.dtype), []
+    J = jnp.zeros((m, n), dtype=x.dtype)
+    for grp, (a, b) in zip(p.layout.groups, p.layout.group_rows):
+        cols = jnp.asarray(grp.cols)
+        z = x[cols]
+        fun = lambda zz, g=grp: _group_rows(g, zz, p.data)  # noqa: E731
+        eye = jnp.eye(z.shape[0], dtype=z.dtype)
+        (f, g), (df, dg) = jax.vmap(lambda t: jax.jvp(fun, (z,), (t,)), out_axes=((None, None), 0))(eye)
+        f_tot = f_tot + f
+        grad = grad.at[cols].add(df)
+        gs.append(g)
+        J = J.at[a:b, cols].set(dg.T)
+    return f_tot, grad, jnp.concatenate(gs), J
+
+
+def lagrangian_hessian(p: Program, x, lam, sigma):
+    """The dense Hessian (n, n) of σ f + Σ λ_i g_i (every row; give masked rows λ = 0)."""
+    TRACES["hessian"] += 1
+    n = p.layout.n
+    H = jnp.zeros((n, n), dtype=x.dtype)
+    for grp, (a, b) in zip(p.layout.groups, p.layout.group_rows):
+        cols = jnp.asarray(grp.cols)
+
+        def lagr(z, g=grp, lk=lam[a:b]):
+            f, rows = _group_rows(g, z, p.data)
+            return sigma * f + jnp.dot(lk, rows)
+
+        H = H.at[jnp.ix_(cols, cols)].add(jax.hessian(lagr)(x[cols]))
+    return H
+
+
+values_jit = jax.jit(objective_and_rows)
+first_order_jit = jax.jit(first_order)
+hessian_jit = jax.jit(lagrangian_hessian)
+EVALUATORS = {"values": values_jit, "first": first_order_jit, "hessian": hessian_jit}
+
+
+def compilations() -> int:
+    """Compiled variants of the three evaluators in this process (all layouts together)."""
+    return sum(f._cache_size() for f in EVALUATORS.values())
+
+
+def _x(x):
+    return jnp.asarray(x, dtype=jnp.float64)
+
+
+def values(p: Program, x):
+    """(f, g) at x, compiled."""
+    return values_jit(p, _x(x))
+
+
+def first(p: Program, x):
+    """(f, ∇f, g, dense J) at x, compiled."""
+    return first_order_jit(p, _x(x))
+
+
+def hessian(p: Program, x, lam, sigma=1.0):
+    """Dense ∇²(σf + λᵀg) (n, n) at x, compiled."""
+    return hessian_jit(p, _x(x), _x(lam), _x(sigma))
+
+
+# --------------------------------------------------------------------------- sparse structure (host)
+
+
+@dataclasses.dataclass(frozen=True)
 class Structure:
-    """Host-side layout of an NLP, computed once per shape (numpy)."""
+    """Host-side sparse index sets of a layout (numpy): the Jacobian's structural nonzeros and the
+    lower triangle of the Lagrangian's Hessian."""
 
     n: int
     m: int
-    family_slices: dict  # family name -> list of (start, stop) row ranges in g
     jac_rows: onp.ndarray
     jac_cols: onp.ndarray
     hess_rows: onp.ndarray
     hess_cols: onp.ndarray
+    seconds: float
+    """Wall time of the analysis (it compiles `first` and `hessian` for the layout)."""
+
+    def jac_values(self, J) -> onp.ndarray:
+        """Values of a dense Jacobian in (jac_rows, jac_cols) order."""
+        return onp.asarray(J)[self.jac_rows, self.jac_cols]
+
+    def hess_values(self, H) -> onp.ndarray:
+        """Values of a dense Hessian in (hess_rows, hess_cols) order (lower triangle)."""
+        return onp.asarray(H)[self.hess_rows, self.hess_cols]
 
 
-class NLP:
-    """Evaluators (jit-compiled once per shape) and the sparse structure of a grouped program.
+_STRUCTURES: dict = {}
 
-    `data` is a pytree of every numeric parameter: new values re-use the compiled functions; only a
-    new structure (static fields, shapes) compiles again. `traces` counts the traces of each evaluator.
-    """
 
-    def __init__(self, n: int, groups, data, probe_points):
-        self.n, self.groups = n, tuple(groups)
-        self.traces = {"first": 0, "hessian": 0, "values": 0}
-        self._first = jax.jit(self._first_impl)
-        self._hess = jax.jit(self._hess_impl)
-        self._values = jax.jit(self._values_impl)
-        t0 = time.perf_counter()
-        self.structure = self._structure(data, probe_points)
-        self.unreported_compile_time = time.perf_counter() - t0
-        """Seconds the structure detection spent (it compiles `_first` and `_hess`); the first
-        solve reports them as compile time."""
+def analyze(p: Program, probes: int = 3, seed: int = 0) -> Structure:
+    """The sparse structure of p's layout (cached per layout and data shapes): Jacobian entries of
+    each group block, and Hessian entries of each group's (cols × cols) block, nonzero at one of
+    `probes` random points in the bounds (Hessian with random multipliers in [0.5, 1.5])."""
+    key = (p.layout, _shape_key(p.data))
+    if key in _STRUCTURES:
+        return _STRUCTURES[key]
+    t0 = time.perf_counter()
+    lay = p.layout
+    n, m = lay.n, lay.m
+    rng = onp.random.default_rng(seed)
+    lo, hi = onp.asarray(p.lower), onp.asarray(p.upper)
+    lo, hi = onp.where(onp.isfinite(lo), lo, -1.0), onp.where(onp.isfinite(hi), hi, 1.0)
+    pts = [lo + (hi - lo) * rng.random(n) for _ in range(probes)]
+    jmask = onp.zeros((m, n), bool)
+    for x in pts:
+        jmask |= onp.asarray(first(p, x)[3]) != 0.0
+    rng = onp.random.default_rng(1)
+    hmask = onp.zeros((n, n), bool)
+    for x in pts:
+        hmask |= onp.asarray(hessian(p, x, rng.uniform(0.5, 1.5, size=m), 1.0)) != 0.0
+    jr, jc = [], []
+    block = onp.zeros((n, n), bool)
+    for grp, (a, b) in zip(lay.groups, lay.group_rows):
+        cols = onp.asarray(grp.cols, dtype=int)
+        r, c = onp.nonzero(jmask[a:b][:, cols])
+        jr.append(r + a), jc.append(cols[c])
+        block[onp.ix_(cols, cols)] = True
+    hr, hc = onp.nonzero(onp.tril((hmask | hmask.T) & block))
+    _STRUCTURES[key] = Structure(
+        n=n, m=m, jac_rows=onp.concatenate(jr) if jr else onp.zeros(0, int),
+        jac_cols=onp.concatenate(jc) if jc else onp.zeros(0, int), hess_rows=hr, hess_cols=hc,
+        seconds=time.perf_counter() - t0)
+    return _STRUCTURES[key]
 
-    # ------------------------------------------------------------------ pure evaluators
-    def _group_rows(self, k, z, data):
-        f, rows = self.groups[k].fn(z, data)
-        return f, jnp.concatenate([jnp.ravel(r) for r in rows]) if rows else jnp.zeros(0)
 
-    def _values_impl(self, x, data):
-        """f(x) and g(x) (m,) in layout order (all rows, before structure pruning)."""
-        self.traces["values"] += 1
-        fs, gs = [], []
-        for k, grp in enumerate(self.groups):
-            f, g = self._group_rows(k, x[jnp.asarray(grp.cols)], data)
-            fs.append(f), gs.append(g)
-        return sum(fs), jnp.concatenate(gs)
+def warm_up(p: Program, x) -> float:
+    """Compile p's evaluators (and analyze its layout) if not yet done: seconds spent, 0 when all
+    was compiled already."""
+    before, t0 = compilations(), time.perf_counter()
+    new_layout = (p.layout, _shape_key(p.data)) not in _STRUCTURES
+    analyze(p)
+    _, g = values(p, x)
+    first(p, x)[3].block_until_ready()
+    hessian(p, x, onp.zeros(p.layout.m)).block_until_ready()
+    g.block_until_ready()
+    return time.perf_counter() - t0 if new_layout or compilations() > before else 0.0
 
-    def _group_dense(self, k, x, data):
-        cols = jnp.asarray(self.groups[k].cols)
-        z = x[cols]
-        eye = jnp.eye(z.shape[0], dtype=z.dtype)
-        fun = lambda zz: self._group_rows(k, zz, data)  # noqa: E731
-        (f, g), (df, dg) = jax.vmap(lambda t: jax.jvp(fun, (z,), (t,)), out_axes=((None, None), 0))(eye)
-        return f, g, df, dg.T  # dg.T: (rows, |cols|)
 
-    def _first_impl(self, x, data):
-        """f, ∇f (n,), g (m,), and each group's dense Jacobian block (rows, |cols|), computed
-        together; `jac_values` picks the structural nonzeros on the host."""
-        self.traces["first"] += 1
-        f_tot, grad, gs, blocks = 0.0, jnp.zeros(self.n, dtype=x.dtype), [], []
-        for k, grp in enumerate(self.groups):
-            f, g, df, dg = self._group_dense(k, x, data)
-            f_tot = f_tot + f
-            grad = grad.at[jnp.asarray(grp.cols)].add(df)
-            gs.append(g)
-            blocks.append(dg)
-        return f_tot, grad, jnp.concatenate(gs), blocks
-
-    def _group_hessian(self, k, x, lam_k, sigma, data):
-        def lagr(z):
-            f, g = self._group_rows(k, z, data)
-            return sigma * f + jnp.dot(lam_k, g)
-
-        return jax.hessian(lagr)(x[jnp.asarray(self.groups[k].cols)])
-
-    def _hess_impl(self, x, lam, sigma, data):
-        """Each group's dense block of σ∇²f + Σλᵢ∇²gᵢ (|cols|, |cols|); `hess_values` sums them into
-        the lower triangle on the host."""
-        self.traces["hessian"] += 1
-        return [self._group_hessian(k, x, lam[a:b], sigma, data)
-                for k, (a, b) in enumerate(self._row_range)]
-
-    # ------------------------------------------------------------------ dense blocks -> sparse (host)
-    def jac_values(self, blocks) -> onp.ndarray:
-        """Jacobian values in (jac_rows, jac_cols) order from the dense group blocks of `_first`."""
-        return onp.concatenate([onp.asarray(b)[r, c] for b, (r, c) in zip(blocks, self._keep)])
-
-    def hess_values(self, blocks) -> onp.ndarray:
-        """Lower-triangle Hessian values in (hess_rows, hess_cols) order from `_hess`'s blocks."""
-        vals = onp.concatenate([onp.asarray(H).ravel()[flat] for H, flat in zip(blocks, self._hess_flat)])
-        return onp.bincount(self._hess_pos, weights=vals, minlength=len(self.structure.hess_rows))
-
-    # ------------------------------------------------------------------ structure (host)
-    def _structure(self, data, probe_points) -> Structure:
-        sizes, fam = [], {}
-        row = 0
-        for k, grp in enumerate(self.groups):
-            z = jnp.zeros(len(grp.cols))
-            _, rows = jax.eval_shape(lambda zz, k=k: self.groups[k].fn(zz, data), z)
-            size = 0
-            for name, r in zip(grp.families, rows):
-                cnt = int(onp.prod(r.shape))
-                fam.setdefault(name, []).append((row + size, row + size + cnt))
-                size += cnt
-            sizes.append(size)
-            row += size
-        self._group_sizes = sizes
-        self._row_range = [(sum(sizes[:k]), sum(sizes[:k + 1])) for k in range(len(sizes))]
-        # structural nonzeros of each group block: nonzero at a probe point (the evaluators' own
-        # compiled code computes the dense blocks, so detection costs no extra compilation)
-        masks = [onp.zeros((s, len(g.cols)), bool) for s, g in zip(sizes, self.groups)]
-        for x in probe_points:
-            for k, dg in enumerate(self._first(jnp.asarray(x, dtype=jnp.float64), canonical(data))[3]):
-                masks[k] |= onp.asarray(dg) != 0.0
-        self._keep, jr, jc = [], [], []
-        row = 0
-        for k, grp in enumerate(self.groups):
-            r, c = onp.nonzero(masks[k])
-            self._keep.append((r, c))
-            jr.append(r + row), jc.append(onp.asarray(grp.cols)[c])
-            row += sizes[k]
-        # Hessian of the Lagrangian: lower-triangle entries of each group's (cols x cols) block that
-        # are nonzero at a probe point for random multipliers; their union over the groups.
-        rng = onp.random.default_rng(1)
-        hmask = [onp.zeros((len(g.cols), len(g.cols)), bool) for g in self.groups]
-        for x in probe_points:
-            lam = rng.uniform(0.5, 1.5, size=sum(sizes))
-            for k, H in enumerate(self._hess(jnp.asarray(x, dtype=jnp.float64),
-                                             jnp.asarray(lam, dtype=jnp.float64),
-                                             jnp.asarray(1.0, dtype=jnp.float64), canonical(data))):
-                hmask[k] |= onp.asarray(H) != 0.0
-        pairs = {}
-        self._hess_flat, pos_all = [], []
-        for k, grp in enumerate(self.groups):
-            cols = onp.asarray(grp.cols)
-            li, lj = onp.nonzero(onp.tril(hmask[k] | hmask[k].T))
-            gi, gj = cols[li], cols[lj]
-            lo, hi = onp.maximum(gi, gj), onp.minimum(gi, gj)
-            pos_all += [pairs.setdefault((int(a), int(b)), len(pairs)) for a, b in zip(lo, hi)]
-            self._hess_flat.append(li * len(cols) + lj)
-        self._hess_pos = onp.asarray(pos_all, dtype=int)
-        hp = onp.array(list(pairs.keys()), dtype=int).reshape(-1, 2)
-        return Structure(
-            n=self.n, m=int(sum(sizes)), family_slices=fam,
-            jac_rows=onp.concatenate(jr) if jr else onp.zeros(0, int),
-            jac_cols=onp.concatenate(jc) if jc else onp.zeros(0, int),
-            hess_rows=hp[:, 0], hess_cols=hp[:, 1],
-        )
-
-    # ------------------------------------------------------------------ public evaluators
-    def first(self, x, data):
-        """(f, ∇f, g, Jacobian values in (jac_rows, jac_cols) order) at x."""
-        f, grad, g, blocks = self._first(jnp.asarray(x, dtype=jnp.float64), canonical(data))
-        return f, grad, g, self.jac_values(blocks)
-
-    def first_dense(self, x, data):
-        """(f, ∇f, g, the Jacobian as a dense (m, n) host array) at x, from the group blocks."""
-        f, grad, g, blocks = self._first(jnp.asarray(x, dtype=jnp.float64), canonical(data))
-        J = onp.zeros((self.structure.m, self.n))
-        for (a, b), grp, blk in zip(self._row_range, self.groups, blocks):
-            J[a:b, onp.asarray(grp.cols)] = onp.asarray(blk)
-        return f, grad, g, J
-
-    def hessian(self, x, lam, sigma, data):
-        """Lower-triangle values of σ∇²f + Σλᵢ∇²gᵢ in (hess_rows, hess_cols) order at x."""
-        return self.hess_values(self._hess(jnp.asarray(x, dtype=jnp.float64),
-                                           jnp.asarray(lam, dtype=jnp.float64),
-                                           jnp.asarray(sigma, dtype=jnp.float64), canonical(data)))
-
-    def values(self, x, data):
-        """(f, g) at x."""
-        return self._values(jnp.asarray(x, dtype=jnp.float64), canonical(data))
-
-    def family_values(self, g) -> dict:
-        """Split a constraint vector g (m,) into its families: name -> 1-D array."""
-        g = onp.asarray(g)
-        return {k: onp.concatenate([g[a:b] for a, b in v]) for k, v in self.structure.family_slices.items()}
-
-    def dense_jacobian(self, x, data):
-        """The dense Jacobian of g (m, n) rebuilt from the sparse values (for tests)."""
-        _, _, _, jv = self.first(x, data)
-        J = onp.zeros((self.structure.m, self.n))
-        J[self.structure.jac_rows, self.structure.jac_cols] = onp.asarray(jv)
-        return J
-
-    def dense_hessian(self, x, lam, sigma, data):
-        """The full symmetric Hessian of the Lagrangian (n, n) rebuilt from the lower triangle."""
-        hv = onp.asarray(self.hessian(x, lam, sigma, data))
-        H = onp.zeros((self.n, self.n))
-        H[self.structure.hess_rows, self.structure.hess_cols] = hv
-        return H + onp.tril(H, -1).T
+def stack(programs):
+    """Programs of one layout stacked along a new leading axis (for jax.vmap of the evaluators)."""
+    layouts = {p.layout for p in programs}
+    if len(layouts) != 1:
+        raise ValueError(f"stack: expected programs of one layout, got {len(layouts)} layouts")
+    return jax.tree_util.tree_map(lambda *a: jnp.stack(a), *programs)

@@ -1,4 +1,4 @@
-"""The paper's problems as NLPs: final posture P#a and bounce posture P#b (eq. 2).
+"""The paper's problems posed as programs (`nlp.Program`): final posture P#a and bounce posture P#b (eq. 2).
 
 Every constraint row is written as g >= 0. Families (reported per family):
   hand_position     β − ‖Hand + dHO·z_H − p_goal‖²                             [mm²]  (P#a)
@@ -15,10 +15,12 @@ Joint limits are bounds on x: in P#a the limits themselves; in P#b the limits of
 θ(t_i) at every sample (eq. 3), which are linear in a single variable each and fold exactly into
 bounds (reported as the family `joint_limits`, slack in rad).
 Both arms are evaluated together (batched), so the compiled functions stay small; the Jacobian and
-Hessian structure of the rows is found by the NLP (each arm's rows depend on its own joints only).
+Hessian structure of the rows is found by `nlp.analyze` (each arm's rows depend on its own joints only).
 Units: mm, rad, s. Variables: P#a x = (R arm 1..7, L arm 1..7); P#b x = per arm (arm 1..7, F1=F2, F3)
 with free hands (18), or the arm joints only when the hands hold objects (14).
 """
+
+import dataclasses
 
 import jax
 import jax.numpy as jnp
@@ -27,7 +29,7 @@ import numpy as onp
 from . import kinematics as K
 from ._pytree import pytree_dataclass, static
 from .geometry import Boxes, sphere_solid_clearance, sphere_sphere_clearance, torso_clearance
-from .nlp import NLP, Group
+from .nlp import Group, Program, program
 from .robot import Robot, SphereRadii, arm_slice
 from .trajectory import Boundary, _basis, bounce_profile, evaluate
 
@@ -221,11 +223,29 @@ def _reach_fn(x, d: FinalData):
     return f, rows[2:]
 
 
-def final_nlp(d: FinalData, lo, hi, reach: bool = False) -> NLP:
-    """The (cached) NLP of P#a for the structure of `d` (or of its reaching problem)."""
-    if reach:
-        return cached_nlp(("reach",), [Group(tuple(range(14)), _reach_fn, REACH_FAMILIES)], 14, d, lo, hi)
-    return cached_nlp(("final",), [Group(tuple(range(14)), _final_fn, FINAL_FAMILIES)], 14, d, lo, hi)
+FINAL_GROUP = Group(tuple(range(14)), _final_fn, FINAL_FAMILIES)
+REACH_GROUP = Group(tuple(range(14)), _reach_fn, REACH_FAMILIES)
+
+
+def final_program(d: FinalData, lo, hi, row_scaling: dict | None = None) -> Program:
+    """P#a posed: f = Σλ(θ_ref − x)², its rows, bounds (lo, hi) and per-family row scale factors."""
+    ref = jnp.concatenate([d.q_ref[arm_slice(0)], d.q_ref[arm_slice(1)]])
+    p = program(14, [FINAL_GROUP], d, lo, hi, distance=(d.lam, ref))
+    return _scaled(p, row_scaling)
+
+
+def reach_program(p: Program) -> Program:
+    """The reaching problem of a posed P#a (same data and bounds; its rows keep their scale)."""
+    q = program(14, [REACH_GROUP], p.data, p.lower, p.upper)
+    scale = onp.asarray(p.row_scale)
+    table = {name: float(scale[r[0][0]]) for name, r in p.layout.families if r and r[0][1] > r[0][0]}
+    return _scaled(q, table)
+
+
+def _scaled(p: Program, table: dict | None) -> Program:
+    if not table:
+        return p
+    return dataclasses.replace(p, row_scale=jnp.asarray(p.layout.family_vector(table)))
 
 
 def final_bounds(robot: Robot, spacer: float = 0.0):
@@ -349,12 +369,12 @@ def own_margin(taus, N_t: int, zeta: float, schedule: str):
     return onp.where(i <= a * (N_t + 1), zeta, onp.where(i < b * (N_t + 1), zeta / 100.0, 0.0))
 
 
-def bounce_row_mask(nlp: NLP, num_real: int, num_samples: int, own_rows) -> onp.ndarray:
+def bounce_row_mask(layout, num_real: int, num_samples: int, own_rows) -> onp.ndarray:
     """Model rows of a P#b whose samples were padded: rows of samples >= num_real are not model
     rows; own-target rows only where `own_rows` (N,) is True (all or none: whether the movement has an
     own-target schedule). Rows are sample-major per family."""
-    mask = onp.zeros(nlp.structure.m, bool)
-    for fam, ranges in nlp.structure.family_slices.items():
+    mask = onp.zeros(layout.m, bool)
+    for fam, ranges in layout.families:
         for a, b in ranges:
             per = (b - a) // num_samples
             ok = onp.arange(num_samples) < num_real
@@ -364,10 +384,17 @@ def bounce_row_mask(nlp: NLP, num_real: int, num_samples: int, own_rows) -> onp.
     return mask
 
 
-def bounce_nlp(d: BounceData, lo, hi) -> NLP:
-    """The (cached) NLP of P#b for the structure of `d`."""
+BOUNCE_GROUPS = {n: Group(tuple(range(n)), _bounce_fn, BOUNCE_FAMILIES) for n in (14, 18)}
+
+
+def bounce_program(d: BounceData, lo, hi, num_real: int, own_rows, row_scaling: dict | None = None) -> Program:
+    """P#b posed: f = Σλ(x_0 − x)² (x_0 the variables of θ_0), its rows at d.taus (the first
+    `num_real` real, the rest padding), bounds and per-family row scale factors."""
     n = bounce_num_vars(d.free_hands)
-    return cached_nlp(("bounce",), [Group(tuple(range(n)), _bounce_fn, BOUNCE_FAMILIES)], n, d, lo, hi)
+    x_bar = x_from_theta_jnp(d.boundary.theta_0, d.free_hands)
+    p = program(n, [BOUNCE_GROUPS[n]], d, lo, hi, distance=(d.lam, x_bar))
+    p = dataclasses.replace(p, row_mask=jnp.asarray(bounce_row_mask(p.layout, num_real, len(d.taus), own_rows)))
+    return _scaled(p, row_scaling)
 
 
 def bounce_bounds(d: BounceData, robot: Robot):
@@ -407,24 +434,3 @@ def bounce_samples(d: BounceData, x):
     """Postures (N, 22) of the trajectory at the P#b sample times."""
     bd = bounce_boundary(d, x)
     return onp.asarray(evaluate(bd, onp.asarray(d.taus) * float(bd.T), d.bounce)[0])
-
-
-# =========================================================================== NLP cache
-
-_NLP_CACHE: dict = {}
-
-
-def _structure_key(kind, n, d):
-    leaves, treedef = jax.tree_util.tree_flatten(d)
-    return (kind, n, treedef, tuple((onp.shape(x), onp.asarray(x).dtype.str) for x in leaves))
-
-
-def cached_nlp(kind, groups, n, d, lo, hi, probes=3, seed=0) -> NLP:
-    """One NLP (and one compilation) per structure: same static fields and leaf shapes reuse it."""
-    key = _structure_key(kind, n, d)
-    if key not in _NLP_CACHE:
-        rng = onp.random.default_rng(seed)
-        lo, hi = onp.asarray(lo), onp.asarray(hi)
-        pts = [lo + (hi - lo) * rng.random(n) for _ in range(probes)]
-        _NLP_CACHE[key] = NLP(n, groups, d, pts)
-    return _NLP_CACHE[key]

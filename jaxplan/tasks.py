@@ -13,18 +13,18 @@ and open again in the retreat after placing. Units: mm, rad, s.
 import dataclasses
 import math
 import time
-import typing
 
-import jax
 import jax.numpy as jnp
 import numpy as onp
 
 from . import ipopt
+from . import strategies as S
 from . import kinematics as K
 from . import problems as P
-from .robot import Robot, SphereRadii, arm_slice, load_robot
+from .robot import Robot, SphereRadii, load_robot
 from .geometry import check_collision, rpy_from_matrix
 from .scene import Box, Scene, boxes_pytree, load_scene, validate_movement_params
+from .solution import STATUS_OK
 from .trajectory import BOUNCE_KINDS, Boundary, evaluate, static_boundary
 
 # Row scaling handed to IPOPT (the problem is unchanged): mm² rows in units of about (100 mm)².
@@ -41,12 +41,6 @@ NOT_EXEMPT = 2**30  # ArmsData.exempt_from of a sphere–obstacle pair that is c
 SAMPLE_BUCKET = 4  # P#b sample counts are padded to a multiple of this (refinement re-uses compiles)
 HAND_SPHERES = 4  # spheres 5..15 (hand points and fingers) may touch the object they grasp
 PRESET_SPACER = {"default": 0.0, "hump": math.radians(1.0)}
-BOUNCE_RETRY_OPTIONS = ({"mu_strategy": "adaptive"}, {})
-"""P#b retries (TaskPlanner(retries=k) takes the first k): IPOPT from x0 with adaptive μ, then with
-the preset alone (μ_0 = 0.1, the start pushed into the interior), instead of the warm-start options."""
-START_METHODS = ("ik", "previous")
-"""P#a initial guess: "ik" (hand-pose IK from the previous posture, then IPOPT warm-started from
-it when it puts both hands on their goals) or "previous" (the previous posture, as HUMP)."""
 PAPER = {  # the paper's Tables 2-3: problem -> (N, N_t, M, Obj, CPU s)
     "task1": {"P1a1": (14, None, 226, 17.997, 0.87), "P1a2": (14, None, 226, 0.61, 0.43),
               "P1b": (18, 15, 2406, 0.085, 1.01), "P2a1": (14, None, 226, 4.106, 0.63),
@@ -99,42 +93,12 @@ class ProblemResult:
     @property
     def success(self) -> bool:
         """IPOPT reported success (status 0 or 1) and every row and bound holds within tolerance."""
-        return self.status in ipopt.STATUS_OK and not self.violated
+        return self.status in STATUS_OK and not self.violated
 
     def to_dict(self) -> dict:
         out = {k: v for k, v in dataclasses.asdict(self).items() if k != "x"}
         out["x"] = onp.asarray(self.x).tolist()
         return out
-
-
-class Built(typing.NamedTuple):
-    """An IPOPT problem as the planner posed it (to solve again, e.g. in benchmarks and tests)."""
-
-    name: str
-    kind: str
-    """"P#a" or "P#b"."""
-    nlp: object
-    data: object
-    x0: onp.ndarray
-    """The planner's initial guess (P#a: the previous posture, before the IK start)."""
-    lo: onp.ndarray
-    hi: onp.ndarray
-    row_mask: onp.ndarray | None
-    g_scaling: onp.ndarray | None
-
-
-def _timed(fn, *args, **kwargs):
-    """(fn(*args, **kwargs) ready, seconds, compile seconds) for a jitted fn: a call that compiled
-    (its cache grew) is run again for the time."""
-    n = fn._cache_size()
-    t0 = time.perf_counter()
-    out = jax.block_until_ready(fn(*args, **kwargs))
-    t = time.perf_counter() - t0
-    if fn._cache_size() == n:
-        return out, t, 0.0
-    t0 = time.perf_counter()
-    out = jax.block_until_ready(fn(*args, **kwargs))
-    return out, time.perf_counter() - t0, t
 
 
 @dataclasses.dataclass
@@ -276,7 +240,7 @@ def check_options(**opts):
     """Refuse a planner option outside its choices or range, naming it, before any work: preset,
     bounce, collision, start (choices), screen (None or a finite threshold > 0), the flags (True or
     False) and max_refinements, fine_factor, retries (integers)."""
-    choices = {"preset": tuple(ipopt.PRESETS), "bounce": BOUNCE_KINDS, "start": START_METHODS}
+    choices = {"preset": tuple(ipopt.PRESETS), "bounce": BOUNCE_KINDS, "start": S.START_METHODS}
     for name, value in opts.items():
         if name == "collision":
             check_collision(value)
@@ -352,11 +316,6 @@ class TaskPlanner:
             raise ValueError(f"movements = {movements!r}: expected an integer in 1..{n} (plan the "
                              f"first k movements of {self.scene.name})")
         self.movements = n if movements is None else movements
-        self.start = start
-        self.known_optimum = known_optimum
-        """P#b: when θ_b = θ_0 satisfies every row, return it (the global minimum) without IPOPT."""
-        self.least_distance = least_distance
-        """P#b: IPOPT starts from least-distance QP steps (its objective is a distance to θ_0)."""
         self.preset, self.bounce, self.collision = preset, bounce, collision
         exact = collision == "box"
         self.row_scaling_table = {**FAMILY_SCALING, **({f: BOX_SCALING["ipopt"] for f in P.BOX_ROW_FAMILIES}
@@ -364,21 +323,21 @@ class TaskPlanner:
         self.screen_scaling_table = {**SCREEN_SCALING, **({f: BOX_SCALING["screen"] for f in P.BOX_ROW_FAMILIES}
                                                          if exact else {})}
         self.refine, self.max_refinements, self.fine_factor = refine, max_refinements, fine_factor
-        self.ipopt_options = dict(ipopt_options or {})
         check_options(screen=screen, refine=refine, row_scaling=row_scaling, dry=dry,
                       known_optimum=known_optimum, least_distance=least_distance,
                       max_refinements=max_refinements, fine_factor=fine_factor, retries=retries)
-        self.retries = retries
-        """P#a: after a failed solve and the reaching fallback, IPOPT again from the multi-start IK
-        of up to this many further seed sets (each: the previous posture, θ_ref, 6 random draws).
-        P#b: after a failed solve, IPOPT again from x0 with up to this many of BOUNCE_RETRY_OPTIONS."""
-        if not isinstance(self.ipopt_options, dict) or not all(isinstance(k, str) for k in self.ipopt_options):
-            raise ValueError(f"ipopt_options = {ipopt_options!r}: expected a dict of IPOPT option names")
-        self.screen = screen
+        self.solver = ipopt.IpoptSolver(preset, ipopt_options)
+        self.policy = S.SolvePolicy(start=start, known_optimum=known_optimum, least_distance=least_distance,
+                                    screen=screen, screen_scaling=tuple(self.screen_scaling_table.items()),
+                                    retries=retries, dry=dry)
+        """How problems are solved (strategies.SolvePolicy); `retries`: P#a after a failed solve and
+        the reaching fallback, IPOPT again from the multi-start IK of up to this many further seed
+        sets (each: the previous posture, θ_ref, 6 random draws); P#b IPOPT again from x0 with up to
+        this many of ipopt.RETRY_OPTIONS."""
         self.row_scaling = row_scaling
         self.dry = dry
-        self.built = []
-        """`Built` of every IPOPT problem, in solving order (a refined P#b once per solve)."""
+        self.posed = []
+        """`strategies.Posed` of every problem, in solving order (a refined P#b once per solve)."""
         r = self.robot
         self.hands = []  # per side: grasp angle, dHO, closed and open hand vectors
         for side, h in enumerate(self.scene.hands):
@@ -458,7 +417,8 @@ class TaskPlanner:
         return dataclasses.replace(ad, exempt_from=jnp.asarray(first))
 
     # ----------------------------------------------------------------- P#a
-    def solve_final(self, name, stage, p, ad, q_ref, q_hand, x0) -> ProblemResult:
+    def pose_final(self, name, stage, p, ad, q_ref, q_hand, x0) -> S.Posed:
+        """P#a of a stage posed: goals of both hands, parameters p, collision data ad; x0 the start."""
         self.check_reach(stage)
         gp, gx, gz = [], [], []
         for side in (0, 1):
@@ -475,128 +435,24 @@ class TaskPlanner:
             gamma=jnp.asarray(float(p["gamma"])), arm_arm=self.scene.arm_arm,
         )
         lo, hi = P.final_bounds(self.robot, PRESET_SPACER[self.preset])
-        nlp = P.final_nlp(d, lo, hi)
-        b = Built(name, "P#a", nlp, d, onp.asarray(x0, float), lo, hi, None, self._scaling(nlp))
-        self.built.append(b)
-        res, start, fallback = self.solve_built(b)
-        fam = nlp.family_values(res.g)
+        prog = P.final_program(d, lo, hi, self._row_scaling())
+        return S.Posed(name, "P#a", prog, onp.asarray(x0, float))
+
+    def solve_final(self, name, stage, p, ad, q_ref, q_hand, x0):
+        """Generator: yields the posed P#a, receives it solved; returns (ProblemResult, data, θ_f)."""
+        posed = self.pose_final(name, stage, p, ad, q_ref, q_hand, x0)
+        self.posed.append(posed)
+        solved = yield posed
+        prog, sol = posed.program, solved.solution
+        d, x = prog.data, onp.asarray(sol.x)
+        lo, hi = onp.asarray(prog.lower), onp.asarray(prog.upper)
+        fam = prog.layout.family_values(sol.g)
         slack = {k: float(v.min()) for k, v in fam.items() if v.size}
-        slack["joint_limits"] = float(min(onp.min(res.x - lo), onp.min(hi - res.x)))
-        q = onp.asarray(P.final_posture(jnp.asarray(res.x), d))
-        errs = self.hand_errors(q, d)
-        return ProblemResult(name, "P#a", 14, None, 0, nlp.structure.m, res.objective, res.status,
-                             res.message, res.iterations, res.solve_time, res.compile_time,
-                             res.max_violation, slack, res.eval_time, res.x, errs,
-                             rows_passed=res.rows_passed, solves=res.solves, fallback=fallback,
-                             start=start, violated=P.violations(slack, ad.exact_boxes)), d, q
-
-    def solve_built(self, b: "Built"):
-        """Solve a problem as the planner does: (IpoptResult, start info, fallback info or None).
-
-        P#a: the hand-pose IK start (`start="ik"`) and IPOPT warm-started from it when it converged,
-        else IPOPT from x0; if that fails, the reach-then-solve fallback. P#b: θ_b = θ_0 when it
-        satisfies every row (`known_optimum`), else IPOPT, from the point and multipliers of
-        least-distance QP steps (`least_distance`) or from x0 (θ_0 or a solution) with warm options.
-        Times of the IK start and of the fallback are included in the result's solve_time.
-        """
-        nlp, d, lo, hi, scaling = b.nlp, b.data, b.lo, b.hi, b.g_scaling
-        if self.dry:
-            return self._solve(nlp, d, b.x0, lo, hi, scaling), {"method": "dry"}, None
-        if b.kind == "P#b":
-            x_bar = P.x_from_theta(d.boundary.theta_0, d.free_hands)  # f = Σλ(x − x̄)²
-            if self.known_optimum:
-                # f is 0 only at θ_b = θ_0: if that satisfies every row, it is the optimum
-                res = ipopt.known_optimum(nlp, d, x_bar, lo, hi, self.preset, self.ipopt_options, b.row_mask)
-                if res is not None:
-                    return res, {"method": "known_optimum"}, None
-            distance = (onp.asarray(d.lam), x_bar) if self.least_distance else None
-            res = self._solve(nlp, d, b.x0, lo, hi, scaling, warm=ipopt.WARM_START, row_mask=b.row_mask,
-                              screen=self.screen, distance=distance)
-            if res.ldp_steps:
-                start = {"method": "least_distance", "steps": res.ldp_steps}
-            else:
-                start = {"method": "previous"}
-                if distance is not None:
-                    start["least_distance"] = "the linearized rows are inconsistent"
-            if res.success or not self.retries:
-                return res, start, None
-            # Retries: IPOPT from x0 with other barrier strategies (a warm start near an infeasible
-            # region can stall in local infeasibility; adaptive μ or the preset's μ_0 explore more)
-            spent, fallback = [res], {"first_status": res.status, "retries": []}
-            for options in BOUNCE_RETRY_OPTIONS[:self.retries]:
-                res = self._solve(nlp, d, b.x0, lo, hi, scaling, warm=options, row_mask=b.row_mask,
-                                  screen=self.screen)
-                spent.append(res)
-                fallback["retries"].append({"options": options, "status": res.status})
-                if res.success:
-                    break
-            for k in ("iterations", "solve_time", "eval_time", "solves"):
-                setattr(res, k, sum(getattr(r, k) for r in spent))
-            res.compile_time = sum(r.compile_time for r in spent)
-            return res, start, fallback
-        x_start, warm, start = b.x0, {}, {"method": "previous"}
-        if self.start == "ik":
-            x_ik, start = self.ik_start(d, b.x0, lo, hi)
-            if start["converged"]:
-                x_start, warm = x_ik, ipopt.WARM_START
-        # Near the solution (a converged IK start), IPOPT carries only the rows within reach of
-        # activity; not with the L-BFGS Hessian (hump), which then fails Task 1's P2a1 (3000
-        # iterations with its 8 nearest rows, 43 with all 118; measured).
-        exact = ipopt.PRESETS[self.preset]["hessian_approximation"] == "exact"
-        screen = self.screen if start.get("converged") and exact else None
-        res = self._solve(nlp, d, x_start, lo, hi, scaling, warm=warm, screen=screen)
-        res.solve_time += start.get("time_s", 0.0)
-        res.compile_time += start.get("compile_time_s", 0.0)
-        if res.success:
-            return res, start, None
-        # Fallback: reach the goal without the thin hand rows first (a collision-free posture near
-        # the target), then solve P#a from there. Times and iterations add up.
-        reach = P.final_nlp(d, lo, hi, reach=True)
-        r1 = ipopt.solve(reach, d, b.x0, lo, hi, self.preset, self.ipopt_options, self._scaling(reach))
-        r2 = self._solve(nlp, d, r1.x, lo, hi, scaling)
-        fallback = {"first_status": res.status, "reach_status": r1.status, "reach_iterations": r1.iterations}
-        spent = [res, r1, r2]
-        # Retries: IPOPT again from the IK solutions of other seed sets (multi-start IK, seed k)
-        for seed in range(1, self.retries + 1):
-            if r2.success:
-                break
-            x_ik, info = self.ik_start(d, b.x0, lo, hi, seed=seed)
-            r2.solve_time += info["time_s"]
-            if not info["converged"]:
-                fallback.setdefault("retries", []).append({"seed": seed, "ik_converged": False})
-                continue
-            r2 = self._solve(nlp, d, x_ik, lo, hi, scaling, warm=ipopt.WARM_START,
-                             screen=self.screen if exact else None)
-            spent.append(r2)
-            fallback.setdefault("retries", []).append({"seed": seed, "status": r2.status})
-        for k in ("iterations", "solve_time", "eval_time"):
-            setattr(r2, k, sum(getattr(r, k) for r in spent))
-        r2.compile_time = sum(r.compile_time for r in spent[:-1])
-        return r2, start, fallback
-
-    def ik_start(self, d: P.FinalData, x0, lo, hi, seed: int = 0):
-        """Hand-pose IK from x0 (then from several starts when that one does not converge):
-        (x (14,), info with the residuals, whether they are below ik.CONVERGED, and the time spent).
-        seed > 0: the multi-start IK alone, with that seed's random starts (a retry)."""
-        from . import ik
-
-        qref = onp.stack([onp.asarray(d.q_ref)[arm_slice(s)] for s in (0, 1)])
-        args = (d.robot, jnp.asarray(onp.reshape(x0, (2, 7))), jnp.asarray(qref), d.goal_pos, d.goal_x,
-                d.goal_z, d.d_ho, jnp.asarray(onp.reshape(lo, (2, 7))), jnp.asarray(onp.reshape(hi, (2, 7))))
-        info = {"method": "ik", "starts": 1, "time_s": 0.0, "compile_time_s": 0.0}
-        calls = [(ik.multi_start_ik_jit, {"seed": seed})] if seed else [(ik.hand_pose_ik_jit, {}),
-                                                                      (ik.multi_start_ik_jit, {})]
-        for fn, kw in calls:
-            (q, res), t, tc = _timed(fn, *args, **kw)
-            info["time_s"] += t
-            info["compile_time_s"] += tc
-            res = onp.asarray(res)
-            if onp.all(res < ik.CONVERGED):
-                break
-            info["starts"] = 2 + ik.MULTI_START_RANDOM
-        info["residuals"] = res.tolist()
-        info["converged"] = bool(onp.all(res < ik.CONVERGED))
-        return onp.asarray(q).ravel(), info
+        slack["joint_limits"] = float(min(onp.min(x - lo), onp.min(hi - x)))
+        q = onp.asarray(P.final_posture(jnp.asarray(x), d))
+        result = _result(name, "P#a", 14, None, 0, prog.layout.m, solved, int(sol.iterations), solved.stats,
+                         slack, ad.exact_boxes, self.hand_errors(q, d))
+        return result, d, q
 
     def hand_errors(self, q, d: P.FinalData) -> dict:
         """Final hand pose errors of a P#a posture: position (mm), axis errors (norms), and the
@@ -614,19 +470,8 @@ class TaskPlanner:
                        "delta": float(d.delta[side])}
         return out
 
-    def _scaling(self, nlp):
-        return _family_vector(nlp, self.row_scaling_table) if self.row_scaling else None
-
-    def _solve(self, nlp, d, x0, lo, hi, scaling, warm=None, **kw):
-        """IPOPT with the planner's preset and options (`warm` options under the user's)."""
-        if not self.dry:
-            return ipopt.solve(nlp, d, x0, lo, hi, self.preset, self.ipopt_options, scaling, warm=warm,
-                               screen_scaling=_family_vector(nlp, self.screen_scaling_table), **kw)
-        # dry run (problem construction only): the initial guess stands for the solution
-        x = onp.clip(onp.asarray(x0, float), lo, hi)
-        f, g = nlp.values(x, d)
-        return ipopt.IpoptResult(x, float(f), onp.asarray(g), -100, "not solved (dry run)", 0, 0.0, 0.0,
-                                 0.0, float("nan"), onp.zeros(nlp.structure.m), {})
+    def _row_scaling(self) -> dict | None:
+        return self.row_scaling_table if self.row_scaling else None
 
     # ----------------------------------------------------------------- P#b
     def bounce_data(self, p, ad, q0, qf, free_hands, taus, own_schedule, num_real=None):
@@ -647,8 +492,9 @@ class TaskPlanner:
         )
         return d, own_rows
 
-    def solve_bounce(self, name, p, ad, q0, qf, free_hands, own_schedule, check) -> tuple:
-        """P#b with adaptive refinement: re-solve with the sample times where the fine check failed.
+    def solve_bounce(self, name, p, ad, q0, qf, free_hands, own_schedule, check):
+        """Generator: P#b with adaptive refinement, re-posed with the sample times where the fine check
+        failed; yields each posed P#b, receives it solved; returns (ProblemResult, Boundary, added τ).
 
         Sample counts are padded to a multiple of SAMPLE_BUCKET (padding rows are not model rows),
         so a refinement re-uses the compiled functions.
@@ -659,8 +505,8 @@ class TaskPlanner:
         base = onp.arange(1, N_t) / N_t
         extra = []
         x_start = None
-        spent = dict(iterations=0, solve_time=0.0, eval_time=0.0, compile_time=0.0, solves=0)
         fallback = None
+        runs, iterations = [], 0
         for attempt in range(self.max_refinements + 1):
             real = onp.sort(onp.concatenate([base, onp.asarray(extra, dtype=float)]))
             N = int(math.ceil(len(real) / SAMPLE_BUCKET) * SAMPLE_BUCKET)
@@ -668,14 +514,14 @@ class TaskPlanner:
             d, own_rows = self.bounce_data(p, ad, q0, qf, free_hands, taus, own_schedule)
             lo, hi = P.bounce_bounds(d, self.robot)
             x0 = onp.clip(P.x_from_theta(q0, free_hands) if x_start is None else x_start, lo, hi)
-            nlp = P.bounce_nlp(d, lo, hi)
-            mask = P.bounce_row_mask(nlp, len(real), N, own_rows)
-            b = Built(name, "P#b", nlp, d, x0, lo, hi, mask, self._scaling(nlp))
-            self.built.append(b)
-            res, start, fb = self.solve_built(b)
-            fallback = fb or fallback
-            for k in ("iterations", "solve_time", "eval_time", "compile_time", "solves"):
-                spent[k] += getattr(res, k)
+            prog = P.bounce_program(d, lo, hi, len(real), own_rows, self._row_scaling())
+            posed = S.Posed(name, "P#b", prog, x0)
+            self.posed.append(posed)
+            solved = yield posed
+            fallback = solved.fallback or fallback
+            res = solved.solution
+            runs.append(solved.stats)
+            iterations += int(res.iterations)
             bd = P.bounce_boundary(d, res.x)
             worst, where = model_check(self.robot, bd, self.bounce, check, fine_taus(N_t, self.fine_factor), N_t)
             failing = sorted({float(t) for t in where if not onp.any(onp.isclose(real, t))})
@@ -683,19 +529,24 @@ class TaskPlanner:
                 break
             extra += failing
             x_start = res.x
-        fam = nlp.family_values(onp.where(mask, res.g, onp.inf))
+        mask = onp.asarray(prog.row_mask)
+        fam = prog.layout.family_values(onp.where(mask, res.g, onp.inf))
         slack = {k: float(v.min()) for k, v in fam.items() if v.size and onp.isfinite(v.min())}
         Q = P.bounce_samples(d, res.x)[: len(real)]
         slack["joint_limits"] = float(P.joint_limit_slack(self.robot, Q).min())
-        result = ProblemResult(name, "P#b", P.bounce_num_vars(free_hands), N_t, len(extra),
-                               int(mask.sum()), res.objective, res.status, res.message, spent["iterations"],
-                               spent["solve_time"], spent["compile_time"], res.max_violation, slack,
-                               spent["eval_time"], res.x, rows_passed=res.rows_passed, solves=spent["solves"],
-                               start=start, violated=P.violations(slack, ad.exact_boxes), fallback=fallback)
+        solved = dataclasses.replace(solved, fallback=fallback)
+        result = _result(name, "P#b", P.bounce_num_vars(free_hands), N_t, len(extra), int(mask.sum()), solved,
+                         iterations, runs[0].plus(*runs[1:]), slack, ad.exact_boxes)
         return result, bd, sorted(extra)
 
     # ----------------------------------------------------------------- a whole task
     def plan(self) -> Plan:
+        """The task planned serially: every posed problem solved by the policy with IPOPT."""
+        return drive(self.steps(), lambda posed: S.solve(self.policy, self.solver, posed))
+
+    def steps(self):
+        """The planner as a generator: yields `strategies.Posed` problems in solving order, receives
+        each one's `strategies.Solved`, returns the Plan (drive several in lock-step to batch)."""
         sc, r = self.scene, self.robot
         world = {b.name: b for b in sc.objects}
         own_names = [h.object for h in sc.hands]
@@ -751,7 +602,7 @@ class TaskPlanner:
                 if kind == "go-home":
                     qh = q_hand_pre
                 ad_k = self._exempted(ad, obstacles, place_exempt) if stage == "place" else ad
-                res, d, qf = self.solve_final(final_name(mi, k), stage, p, ad_k, q_ref, qh, x_prev)
+                res, d, qf = yield from self.solve_final(final_name(mi, k), stage, p, ad_k, q_ref, qh, x_prev)
                 problems.append(res)
                 solved[stage] = qf
                 q_ref, x_prev = qf, res.x
@@ -786,7 +637,7 @@ class TaskPlanner:
             chk = CheckContext(arms=ad_b, own_schedule=own_schedule, boxes=self._boxes(world, carrying),
                                exempt=(),
                                carried_names=tuple(own_names) if carrying else (), **ctx_base)
-            res, bd, extra = self.solve_bounce(bounce_name(mi), p, ad_b, q_plan0, q_plan_end,
+            res, bd, extra = yield from self.solve_bounce(bounce_name(mi), p, ad_b, q_plan0, q_plan_end,
                                                free_hands=not carrying, own_schedule=own_schedule,
                                                check=chk)
             problems.append(res)
@@ -828,13 +679,48 @@ class TaskPlanner:
                       pl_t.position)
 
 
-def _family_vector(nlp, values: dict) -> onp.ndarray:
-    """(m,) per-row factors from a family -> factor table (1 for families not in it)."""
-    g = onp.ones(nlp.structure.m)
-    for fam, ranges in nlp.structure.family_slices.items():
-        for a, b in ranges:
-            g[a:b] = values.get(fam, 1.0)
-    return g
+def drive(steps, solve):
+    """Run a planner generator to its end, solving each problem it yields with `solve(posed) ->
+    Solved`; returns the generator's result (the Plan)."""
+    try:
+        posed = next(steps)
+        while True:
+            posed = steps.send(solve(posed))
+    except StopIteration as stop:
+        return stop.value
+
+
+def drive_many(steps, solve_many):
+    """Run several planner generators in lock-step: each round, the problems that every unfinished
+    generator yields are solved together by `solve_many([Posed, ...]) -> [Solved, ...]` (a batched
+    backend stacks them) and sent back; returns the Plans in the order of `steps`."""
+    steps = list(steps)
+    plans = [None] * len(steps)
+    pending = {}
+    for i, gen in enumerate(steps):
+        try:
+            pending[i] = next(gen)
+        except StopIteration as stop:
+            plans[i] = stop.value
+    while pending:
+        order = list(pending)
+        for i, solved in zip(order, solve_many([pending[i] for i in order])):
+            try:
+                pending[i] = steps[i].send(solved)
+            except StopIteration as stop:
+                plans[i] = stop.value
+                del pending[i]
+    return plans
+
+
+def _result(name, kind, N, N_t, added, M, solved, iterations, stats, slack, exact_boxes, hand_errors=None):
+    """The ProblemResult of a solved problem (iterations and stats of all its solves)."""
+    sol = solved.solution
+    return ProblemResult(name, kind, N, N_t, added, M, float(sol.f), int(sol.status), stats.message, iterations,
+                         stats.solve_time, stats.compile_time, float(sol.max_violation), slack, stats.eval_time,
+                         onp.asarray(sol.x), hand_errors, rows_passed=stats.rows_passed, solves=stats.solves,
+                         fallback=solved.fallback, start=solved.start,
+                         violated=P.violations(slack, exact_boxes))
 
 
 def _overlaps(box: Box, obj: Box) -> bool:

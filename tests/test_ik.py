@@ -3,9 +3,9 @@
 import jax.numpy as jnp
 import numpy as onp
 
-from jaxplan import ik, ipopt
+from jaxplan import ik, ipopt, strategies
 from jaxplan import kinematics as K
-from jaxplan.nlp import NLP, Group
+from jaxplan.nlp import Group, program
 from jaxplan.robot import arm_slice, load_robot
 
 
@@ -57,25 +57,26 @@ def test_ik_stays_near_the_reference_when_the_goal_is_at_it():
     assert onp.abs(onp.asarray(q) - q_ref).max() < 0.02
 
 
-def _toy(lower):
-    """min (x − 1)² s.t. x − lower >= 0 (one variable)."""
+def _toy(lower, lo=-5.0, hi=5.0):
+    """min (x − 1)² s.t. x − lower >= 0 (one variable), posed with its distance objective."""
     def fn(x, data):
         return jnp.sum((x - 1.0) ** 2), (x - lower,)
 
-    return NLP(1, [Group((0,), fn, ("c",))], jnp.zeros(0), [onp.array([0.5]), onp.array([2.0])])
+    return program(1, [Group((0,), fn, ("c",))], jnp.zeros(0), [lo], [hi], distance=([1.0], [1.0]))
 
 
 def test_known_optimum_only_when_feasible():
-    res = ipopt.known_optimum(_toy(0.0), jnp.zeros(0), onp.array([1.0]), onp.array([-5.0]), onp.array([5.0]))
-    assert res is not None and res.status == 0 and res.iterations == 0 and res.objective == 0.0
-    assert res.message == ipopt.KNOWN_OPTIMUM
+    sol, stats = strategies.known_optimum(_toy(0.0), onp.array([1.0]))
+    assert sol.status == 0 and sol.iterations == 0 and sol.f == 0.0
+    assert stats.message == strategies.KNOWN_OPTIMUM
     # the row x >= 2 is violated at the unconstrained minimum: no shortcut; IPOPT finds x = 2
-    nlp = _toy(2.0)
-    assert ipopt.known_optimum(nlp, jnp.zeros(0), onp.array([1.0]), onp.array([-5.0]), onp.array([5.0])) is None
-    sol = ipopt.solve(nlp, jnp.zeros(0), onp.array([1.0]), onp.array([-5.0]), onp.array([5.0]))
+    p = _toy(2.0)
+    assert strategies.known_optimum(p, onp.array([1.0])) is None
+    sol, _ = ipopt.IpoptSolver().solve(p, onp.array([1.0]))
     assert sol.status == 0 and abs(sol.x[0] - 2.0) < 1e-6
+    assert abs(sol.mult_g[0] - 2.0) < 1e-6  # 2(x − 1) = λ, λ ≥ 0
     # outside the bounds: no shortcut
-    assert ipopt.known_optimum(_toy(0.0), jnp.zeros(0), onp.array([1.0]), onp.array([2.0]), onp.array([5.0])) is None
+    assert strategies.known_optimum(_toy(0.0, lo=2.0), onp.array([1.0])) is None
 
 
 def test_scaled_residuals_and_ik_with_scales():

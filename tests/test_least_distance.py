@@ -5,9 +5,9 @@ import jax.numpy as jnp
 import numpy as onp
 import pytest
 
-from jaxplan import ipopt
+from jaxplan import ipopt, strategies
 from jaxplan.least_distance import ldp_step, sequential_ldp
-from jaxplan.nlp import NLP, Group
+from jaxplan.nlp import Group, program
 
 
 @pytest.mark.parametrize("seed", range(6))
@@ -46,17 +46,18 @@ def test_ldp_step_reports_inconsistent_rows():
                     onp.array([-5.0]), onp.array([5.0])) is None
 
 
-def _outside_circle():
-    """min Σ (x − x̄)² s.t. ‖x‖² − 1 >= 0, x̄ = data (inside the circle): solution x̄/‖x̄‖."""
-    def fn(x, xbar):
-        return jnp.sum((x - xbar) ** 2), (jnp.atleast_1d(jnp.dot(x, x) - 1.0),)
+def _outside_circle(xbar):
+    """min Σ (x − x̄)² s.t. ‖x‖² − 1 >= 0, x̄ inside the circle: solution x̄/‖x̄‖."""
+    def fn(x, xb):
+        return jnp.sum((x - xb) ** 2), (jnp.atleast_1d(jnp.dot(x, x) - 1.0),)
 
-    return NLP(2, [Group((0, 1), fn, ("c",))], jnp.zeros(2), [onp.array([0.3, 0.1]), onp.array([-0.5, 0.7])])
+    return program(2, [Group((0, 1), fn, ("c",))], jnp.asarray(xbar), -3.0 * onp.ones(2), 3.0 * onp.ones(2),
+                   distance=(onp.ones(2), xbar))
 
 
 def test_sequential_ldp_converges_on_a_curved_row_and_ipopt_starts_there():
-    nlp, xbar = _outside_circle(), onp.array([0.5, 0.2])
-    lo, hi = -3.0 * onp.ones(2), 3.0 * onp.ones(2)
+    xbar = onp.array([0.5, 0.2])
+    p, lo, hi = _outside_circle(xbar), -3.0 * onp.ones(2), 3.0 * onp.ones(2)
 
     def linearize(z):
         return onp.array([z @ z - 1.0]), 2.0 * z[None, :]
@@ -65,19 +66,22 @@ def test_sequential_ldp_converges_on_a_curved_row_and_ipopt_starts_there():
     exact = xbar / onp.linalg.norm(xbar)
     assert 1 < start.steps < 10 and onp.abs(start.x - exact).max() < 1e-5
     assert abs(start.step.mult_g[0] - (1.0 - onp.linalg.norm(xbar))) < 1e-4  # 2(x − x̄) = μ·2x
-    plain = ipopt.solve(nlp, jnp.asarray(xbar), xbar, lo, hi)
-    fast = ipopt.solve(nlp, jnp.asarray(xbar), xbar, lo, hi, distance=(onp.ones(2), xbar))
-    assert plain.status == 0 and fast.status == 0 and fast.ldp_steps == start.steps
+    solver, ones = ipopt.IpoptSolver(), onp.ones(1)
+    plain, _ = strategies.screened(solver, p, xbar, None, ones)
+    fast, stats = strategies.screened(solver, p, xbar, None, ones, least_distance=True)
+    assert plain.status == 0 and fast.status == 0 and stats.ldp_steps == start.steps
     assert onp.abs(fast.x - exact).max() < 1e-7 and onp.abs(plain.x - exact).max() < 1e-7
     assert fast.iterations <= 2 < plain.iterations
-    assert fast.options["warm_start_init_point"] == "yes"
+    assert stats.options["warm_start_init_point"] == "yes"
+    assert abs(fast.mult_g[0] - start.step.mult_g[0]) < 1e-6  # one multiplier convention (λ ≥ 0)
 
 
 def test_an_infeasible_linearization_falls_back_to_the_plain_start():
     # from the centre of the circle the linearized row reads −1 >= 0: no QP step, IPOPT from x0
-    nlp, xbar = _outside_circle(), onp.zeros(2)
-    lo, hi = -3.0 * onp.ones(2), 3.0 * onp.ones(2)
-    res = ipopt.solve(nlp, jnp.asarray(xbar), onp.array([1e-3, 0.0]), lo, hi, distance=(onp.ones(2), xbar),
-                      warm=ipopt.WARM_START)
-    assert res.status == 0 and abs(onp.linalg.norm(res.x) - 1.0) < 1e-7
-    assert res.options["mu_init"] == ipopt.WARM_START["mu_init"] and "warm_start_init_point" not in res.options
+    xbar = onp.zeros(2)
+    solver = ipopt.IpoptSolver()
+    res, stats = strategies.screened(solver, _outside_circle(xbar), onp.array([1e-3, 0.0]), None, onp.ones(1),
+                                     warm=solver.warm_options, least_distance=True)
+    assert res.status == 0 and abs(onp.linalg.norm(res.x) - 1.0) < 1e-7 and stats.ldp_steps == 0
+    assert stats.options["mu_init"] == ipopt.WARM_START["mu_init"]
+    assert "warm_start_init_point" not in stats.options
