@@ -18,6 +18,7 @@ limits" (the perturbed goal itself is infeasible; no solver can meet it).
 """
 
 import argparse
+import dataclasses
 import collections
 import csv
 import math
@@ -111,7 +112,7 @@ def run_case(robot, scene, task_index, case, retries):
     try:
         planner = TaskPlanner(scene, robot, retries=retries)
         plan = planner.plan()
-        plan.verification = verify_plan(robot, plan)
+        plan = dataclasses.replace(plan, verification=verify_plan(robot, plan))
         ok = plan.all_solved and plan.verification["passed"]
         failure = "" if ok else classify(plan)
         first = next((r for r in plan.problems if not r.success), None)

@@ -21,7 +21,8 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 from jaxplan import ipopt  # noqa: E402
 from jaxplan.report import machine  # noqa: E402
 from jaxplan.strategies import solve  # noqa: E402
-from jaxplan.tasks import PAPER, TaskPlanner  # noqa: E402
+from jaxplan.paper import PAPER  # noqa: E402
+from jaxplan.tasks import TaskPlanner  # noqa: E402
 
 
 def _start(info) -> str:

@@ -21,10 +21,8 @@ CONVERGED = 1e-3  # residual norm (`hand_residuals` units) below which an IK sol
 def hand_residuals(robot, q_arms, goal_pos, goal_x, goal_z, d_ho, pos_scale=POSITION_SCALE, ori_scale=1.0):
     """(2, 9) residuals [e/s, (x_H − x_t)/o, (z_H − z_t)/o] of both hands; q_arms (2, 7) rad;
     s = pos_scale mm, o = ori_scale (scalars or (2, 1))."""
-    pts = K.both_arm_points(robot, q_arms)
-    z = pts.R_hand[:, :, 2]
-    e = (pts.hand + d_ho[:, None] * z - goal_pos) / pos_scale
-    return jnp.concatenate([e, (pts.R_hand[:, :, 0] - goal_x) / ori_scale, (z - goal_z) / ori_scale], axis=1)
+    e, ex, ez = K.hand_pose_error(K.both_arm_points(robot, q_arms), goal_pos, goal_x, goal_z, d_ho)
+    return jnp.concatenate([e / pos_scale, ex / ori_scale, ez / ori_scale], axis=1)
 
 
 def hand_pose_ik(robot, q_start, q_ref, goal_pos, goal_x, goal_z, d_ho, lo, hi, steps: int = 60,

@@ -35,12 +35,20 @@ steps' point and multipliers): start there, not pushed into the interior, with a
 at the level of the tolerance, and the zero multipliers of inactive rows kept near 0 (with 1e-9
 instead of 1e-12, Task 2's P1b and P2b took one more IPOPT iteration; measured)."""
 
+def check_preset(preset: str) -> str:
+    """`preset` if it is one of PRESETS, else a ValueError naming it."""
+    if preset not in PRESETS:
+        raise ValueError(f"preset: expected one of {sorted(PRESETS)}, got {preset!r}")
+    return preset
+
+
 RETRY_OPTIONS = ({"mu_strategy": "adaptive"}, {})
 """Option sets tried after a failed warm-started solve (`strategies`: P#b retries take the first k):
 IPOPT from x0 with adaptive μ, then with the preset alone (μ_0 = 0.1, the start pushed into the
 interior), instead of WARM_START."""
 
-__all__ = ["INF", "PRESETS", "WARM_START", "PRIMAL_DUAL_START", "RETRY_OPTIONS", "STATUS_OK", "IpoptSolver"]
+__all__ = ["INF", "PRESETS", "WARM_START", "PRIMAL_DUAL_START", "RETRY_OPTIONS", "STATUS_OK", "IpoptSolver",
+           "check_preset"]
 
 
 class _Callbacks:
@@ -118,8 +126,7 @@ class IpoptSolver:
     start-dependent options)."""
 
     def __init__(self, preset: str = "default", options=None):
-        if preset not in PRESETS:
-            raise ValueError(f"preset: expected one of {sorted(PRESETS)}, got {preset!r}")
+        check_preset(preset)
         if options is not None and (not isinstance(options, dict) or not all(isinstance(k, str) for k in options)):
             raise ValueError(f"ipopt_options = {options!r}: expected a dict of IPOPT option names")
         self.preset, self.options = preset, dict(options or {})

@@ -55,13 +55,17 @@ def dh_link(alpha, a, d, theta):
     )
 
 
-def arm_frames(robot: Robot, side: int, q_arm):
-    """World poses of DH frames 0..7 of arm `side` (0 = right, 1 = left), (8, 4, 4); q_arm (7,) rad."""
-    dh = robot.dh[side]
-    frames = [robot.T_world_base[side]]
+def _frames(dh, T_world_base, q_arm):
+    """World poses of DH frames 0..7 of an arm with DH table dh (7, 4) and base pose, [(4, 4)] × 8."""
+    frames = [T_world_base]
     for i in range(ARM_DOF):
         frames.append(mm(frames[-1], dh_link(dh[i, 0], dh[i, 1], dh[i, 2], q_arm[i])))
-    return jnp.stack(frames)
+    return frames
+
+
+def arm_frames(robot: Robot, side: int, q_arm):
+    """World poses of DH frames 0..7 of arm `side` (0 = right, 1 = left), (8, 4, 4); q_arm (7,) rad."""
+    return jnp.stack(_frames(robot.dh[side], robot.T_world_base[side], q_arm))
 
 
 @pytree_dataclass
@@ -77,17 +81,22 @@ class ArmPoints:
     """Hand axes as columns (x_H, y_H, z_H), (3, 3); z_H is the approach direction."""
 
 
+def _points(point_frames, dh, T_world_base, q_arm) -> ArmPoints:
+    frames = _frames(dh, T_world_base, q_arm)
+    s, e, w, h = point_frames
+    return ArmPoints(frames[s][:3, 3], frames[e][:3, 3], frames[w][:3, 3], frames[h][:3, 3], frames[h][:3, :3])
+
+
 def arm_points(robot: Robot, side: int, q_arm) -> ArmPoints:
     """Shoulder, elbow, wrist and hand points and hand axes of arm `side` at q_arm (7,) rad."""
-    frames = arm_frames(robot, side, q_arm)
-    s, e, w, h = robot.point_frames
-    return ArmPoints(
-        shoulder=frames[s, :3, 3],
-        elbow=frames[e, :3, 3],
-        wrist=frames[w, :3, 3],
-        hand=frames[h, :3, 3],
-        R_hand=frames[h, :3, :3],
-    )
+    return _points(robot.point_frames, robot.dh[side], robot.T_world_base[side], q_arm)
+
+
+def hand_pose_error(pts: ArmPoints, goal_pos, goal_x, goal_z, d_ho):
+    """The hand pose errors of P#a: e = Hand + dHO·z_H − p_goal (mm), x_H − x_t, z_H − z_t; each
+    (..., 3) for points with leading axes (...) (e.g. both arms: (2, 3), d_ho (2,))."""
+    z = pts.R_hand[..., :, 2]
+    return pts.hand + d_ho[..., None] * z - goal_pos, pts.R_hand[..., :, 0] - goal_x, z - goal_z
 
 
 def hand_transform(points: ArmPoints):
@@ -146,15 +155,8 @@ def spheres_from_points(hand: BarrettHand, pts: ArmPoints, q_hand, radii: Sphere
 def both_arm_points(robot: Robot, q_arms) -> ArmPoints:
     """ArmPoints of both arms at once (leaves with a leading axis 2); q_arms (2, 7) rad."""
 
-    def one(dh, T0, q):
-        frames = [T0]
-        for i in range(ARM_DOF):
-            frames.append(mm(frames[-1], dh_link(dh[i, 0], dh[i, 1], dh[i, 2], q[i])))
-        s, e, w, h = robot.point_frames
-        return ArmPoints(frames[s][:3, 3], frames[e][:3, 3], frames[w][:3, 3], frames[h][:3, 3],
-                         frames[h][:3, :3])
-
-    return jax.vmap(one)(robot.dh, robot.T_world_base, q_arms)
+    return jax.vmap(lambda dh, T0, q: _points(robot.point_frames, dh, T0, q))(robot.dh, robot.T_world_base,
+                                                                             q_arms)
 
 
 def both_arm_spheres(robot: Robot, q_arms, q_hands, radii: SphereRadii):

@@ -31,7 +31,7 @@ from ._pytree import pytree_dataclass, static
 from .geometry import Boxes, sphere_solid_clearance, sphere_sphere_clearance, torso_clearance
 from .nlp import Group, Program, program
 from .robot import Robot, SphereRadii, arm_slice
-from .trajectory import Boundary, _basis, bounce_profile, evaluate
+from .trajectory import Boundary, basis, bounce_profile, coefficients, evaluate
 
 ARM_ARM_FIRST, ARM_ARM_LAST = 3, 9  # spheres 4..9 (wrist, two hand points, three knuckles)
 EXEMPT_ROW = 1e4
@@ -47,7 +47,7 @@ class ArmsData:
     radii: SphereRadii
     """(2, 4) and (2, 4, 3) mm."""
     obstacles: Boxes
-    """(K,) every obstacle of either arm; `obstacle_rows` says which arm keeps which."""
+    """(K,) every obstacle of either arm; `obstacle_index` says which arm keeps which."""
     other_target: Boxes
     """(2,) the object the other hand goes for (ignored unless `other_target_on`)."""
     own_target: Boxes
@@ -60,11 +60,14 @@ class ArmsData:
     """(2, n_s, 3) mm: carried sphere centres in the object frame; n_s = 0 if nothing is held."""
     carried_radius: jnp.ndarray
     """(2,) mm."""
-    exempt_from: jnp.ndarray = None
+    obstacle_index: jnp.ndarray
+    """(2, K_b) int: each arm's obstacle slots, indices into `obstacles` (the reach filter's
+    choice; K_b, the bucketed count, fixes the shape, the choice is a value)."""
+    obstacle_on: jnp.ndarray
+    """(2, K_b) bool: slots in use (padding slots: rows EXEMPT_ROW, off the row mask)."""
+    exempt_from: jnp.ndarray
     """(2, K) int: spheres of that arm with index ≥ this are not checked against that obstacle (a
-    carried column standing in a hole of the plate it is placed into or lifted out of); None: none."""
-    obstacle_rows: tuple = static(default=((), ()))
-    """Indices into `obstacles` kept by the right and by the left arm (reach filter)."""
+    carried column standing in a hole of the plate it is placed into or lifted out of)."""
     other_target_on: bool = static(default=False)
     own_target_on: bool = static(default=False)
     exact_boxes: bool = static(default=True)
@@ -136,13 +139,11 @@ def clearance_families(robot: Robot, S, body_p, body_r, ad: ArmsData, eps_obs, e
     """obstacles, other_target and body rows at one posture (flattened, right arm first)."""
     obs = []
     for side in (0, 1):
-        idx = onp.asarray(ad.obstacle_rows[side], dtype=int)
+        idx = ad.obstacle_index[side]
         ell = jax.tree_util.tree_map(lambda a: a[idx], ad.obstacles)
         rows = vs_boxes(S[side], ell, eps_obs, ad.exact_boxes)
-        if ad.exempt_from is not None:
-            keep = jnp.arange(S.shape[1])[None, :] < ad.exempt_from[side][idx][:, None]
-            rows = jnp.where(keep, rows, EXEMPT_ROW)
-        obs.append(rows.ravel())
+        keep = ad.obstacle_on[side][:, None] & (jnp.arange(S.shape[1])[None, :] < ad.exempt_from[side][idx][:, None])
+        obs.append(jnp.where(keep, rows, EXEMPT_ROW).ravel())
     if ad.other_target_on:
         tar = jax.vmap(lambda s, e: vs_box(s, e, eps_tar, ad.exact_boxes))(S, ad.other_target).ravel()
     else:
@@ -150,6 +151,22 @@ def clearance_families(robot: Robot, S, body_p, body_r, ad: ArmsData, eps_obs, e
     torso = lambda p, r: torso_clearance(p, r, robot.torso_center, robot.torso_size)  # noqa: E731
     body = jax.vmap(jax.vmap(torso))(body_p, body_r).ravel()
     return jnp.concatenate(obs), tar, body
+
+
+def posture_rows(robot: Robot, q, ad: ArmsData, eps_obs, eps_tar, gamma, arm_arm: bool, geometry=None):
+    """The model's rows at one posture q (22,): (obstacles, other_target, body, arm_arm) with margins
+    ε_obs, ε_tar and arm–arm clearance γ (or ψ(t_i)), and the spheres (2, n, 4). `geometry`: the
+    posture's (S, body points, body radii) when already computed."""
+    S, bp, br = posture_geometry(robot, q, ad)[:3] if geometry is None else geometry
+    obs, tar, body = clearance_families(robot, S, bp, br, ad, eps_obs, eps_tar)
+    aa = arm_arm_rows(S, gamma).ravel() if arm_arm else jnp.zeros(0)
+    return (obs, tar, body, aa), S
+
+
+def own_target_rows(S, ad: ArmsData, eps):
+    """Spheres 4..15 of each arm vs its own target object, margin ε_own; S (2, n, 4) -> (2, 12)."""
+    lo, hi = OWN_TARGET_SPHERES
+    return jax.vmap(lambda s, box: vs_box(s[lo:hi], box, eps, ad.exact_boxes))(S, ad.own_target)
 
 
 # =========================================================================== P#a
@@ -193,18 +210,23 @@ def final_posture(x, d: FinalData):
     return jnp.concatenate([x[:7], d.q_hand[0], x[7:], d.q_hand[1]])
 
 
-def _final_fn(x, d: FinalData):
+def _final_terms(x, d: FinalData):
+    """P#a's objective, rows and hand pose errors (e, x_H − x_t, z_H − z_t), each (2, 3)."""
     q = final_posture(x, d)
     S, bp, br, pts = posture_geometry(d.robot, q, d.arms)
-    e = pts.hand + d.d_ho[:, None] * pts.R_hand[:, :, 2] - d.goal_pos
+    e, ex, ez = K.hand_pose_error(pts, d.goal_pos, d.goal_x, d.goal_z, d.d_ho)
     pos = d.beta - jnp.sum(e * e, axis=1)
-    ex, ez = pts.R_hand[:, :, 0] - d.goal_x, pts.R_hand[:, :, 2] - d.goal_z
     ori = d.delta - jnp.sum(ex * ex, axis=1) - jnp.sum(ez * ez, axis=1)
-    obs, tar, body = clearance_families(d.robot, S, bp, br, d.arms, d.zeta_obs, d.zeta_tar)
-    aa = arm_arm_rows(S, d.gamma).ravel() if d.arm_arm else jnp.zeros(0)
+    (obs, tar, body, aa), _ = posture_rows(d.robot, q, d.arms, d.zeta_obs, d.zeta_tar, d.gamma, d.arm_arm,
+                                           geometry=(S, bp, br))
     ref = jnp.concatenate([d.q_ref[arm_slice(0)], d.q_ref[arm_slice(1)]])
     f = jnp.sum(d.lam * (ref - x) ** 2)
-    return f, (pos, ori, obs, tar, body, aa)
+    return f, (pos, ori, obs, tar, body, aa), (e, ex, ez)
+
+
+def _final_fn(x, d: FinalData):
+    f, rows, _ = _final_terms(x, d)
+    return f, rows
 
 
 REACH_FAMILIES = ("obstacles", "other_target", "body", "arm_arm")
@@ -214,11 +236,8 @@ REACH_POSITION_SCALE = 100.0  # mm: hand position errors enter the reach objecti
 def _reach_fn(x, d: FinalData):
     """Reaching problem used to find a start for P#a: min Σ_A ‖e_A/100 mm‖² + ‖x_H − x_t‖² +
     ‖z_H − z_t‖² + 1e-3·Σλ(θ_ref − θ)² subject to the clearance families of P#a (no hand rows)."""
-    f_pa, rows = _final_fn(x, d)
-    q = final_posture(x, d)
-    pts = K.both_arm_points(d.robot, split_posture(q)[0])
-    e = (pts.hand + d.d_ho[:, None] * pts.R_hand[:, :, 2] - d.goal_pos) / REACH_POSITION_SCALE
-    ex, ez = pts.R_hand[:, :, 0] - d.goal_x, pts.R_hand[:, :, 2] - d.goal_z
+    f_pa, rows, (e, ex, ez) = _final_terms(x, d)
+    e = e / REACH_POSITION_SCALE
     f = jnp.sum(e * e) + jnp.sum(ex * ex) + jnp.sum(ez * ez) + 1e-3 * f_pa
     return f, rows[2:]
 
@@ -228,10 +247,20 @@ REACH_GROUP = Group(tuple(range(14)), _reach_fn, REACH_FAMILIES)
 
 
 def final_program(d: FinalData, lo, hi, row_scaling: dict | None = None) -> Program:
-    """P#a posed: f = Σλ(θ_ref − x)², its rows, bounds (lo, hi) and per-family row scale factors."""
+    """P#a posed: f = Σλ(θ_ref − x)², its rows (the obstacle slots in use), bounds (lo, hi) and
+    per-family row scale factors."""
     ref = jnp.concatenate([d.q_ref[arm_slice(0)], d.q_ref[arm_slice(1)]])
     p = program(14, [FINAL_GROUP], d, lo, hi, distance=(d.lam, ref))
-    return _scaled(p, row_scaling)
+    mask = onp.ones(p.m, bool)
+    for a, b in p.layout.family_slices["obstacles"]:
+        mask[a:b] = obstacle_row_on(d.arms)
+    return _scaled(dataclasses.replace(p, row_mask=jnp.asarray(mask)), row_scaling)
+
+
+def obstacle_row_on(ad: ArmsData) -> onp.ndarray:
+    """(2·K_b·n,) bool: the obstacle rows of one posture that are in use, in row order (arm, slot,
+    sphere)."""
+    return onp.repeat(onp.asarray(ad.obstacle_on, bool).ravel(), ad.num_spheres)
 
 
 def reach_program(p: Program) -> Program:
@@ -250,8 +279,8 @@ def _scaled(p: Program, table: dict | None) -> Program:
 
 def final_bounds(robot: Robot, spacer: float = 0.0):
     """Bounds of the 14 P#a variables: the arm joint limits shrunk by `spacer` rad."""
-    lo = onp.concatenate([onp.asarray(robot.q_min)[arm_slice(s)] for s in (0, 1)]) + spacer
-    hi = onp.concatenate([onp.asarray(robot.q_max)[arm_slice(s)] for s in (0, 1)]) - spacer
+    lo = jnp.concatenate([robot.q_min[arm_slice(s)] for s in (0, 1)]) + spacer
+    hi = jnp.concatenate([robot.q_max[arm_slice(s)] for s in (0, 1)]) - spacer
     return lo, hi
 
 
@@ -310,10 +339,8 @@ def x_from_theta(theta, free_hands: bool):
 def _samples_min_jerk(d: BounceData):
     """Min-jerk + boundary part m_i (N, 22) and bounce weights b_i (N,) at the sample times."""
     bd = d.boundary
-    T = bd.T
-    coef = jnp.stack([bd.theta_f - bd.theta_0, bd.omega_0 * T, bd.omega_f * T, bd.alpha_0 * T**2,
-                      bd.alpha_f * T**2])
-    P = jax.vmap(lambda t: _basis(t)[0])(d.taus)
+    coef = coefficients(bd)
+    P = jax.vmap(lambda t: basis(t)[0])(d.taus)
     b = jax.vmap(lambda t: bounce_profile(t, bd.t_b, d.bounce)[0])(d.taus)
     return bd.theta_0 + P @ coef, b
 
@@ -324,19 +351,10 @@ def _bounce_fn(x, d: BounceData):
     m, b = _samples_min_jerk(d)
     Q = m + b[:, None] * (th_b - th0)
 
-    def at(q, eo, et, psi):
-        S, bp, br, _ = posture_geometry(d.robot, q, d.arms)
-        obs, tar, body = clearance_families(d.robot, S, bp, br, d.arms, eo, et)
-        aa = arm_arm_rows(S, psi).ravel() if d.arm_arm else jnp.zeros(0)
-        return (obs, tar, body, aa), S
-
+    at = lambda q, eo, et, psi: posture_rows(d.robot, q, d.arms, eo, et, psi, d.arm_arm)  # noqa: E731
     (obs, tar, body, aa), S = jax.vmap(at)(Q, d.eps_obs, d.eps_tar, d.psi)
-    if d.arms.own_target_on:
-        lo, hi = OWN_TARGET_SPHERES
-        own = jax.vmap(lambda Ss, e: jax.vmap(lambda s, box: vs_box(s[lo:hi], box, e, d.arms.exact_boxes))(
-            Ss, d.arms.own_target))(S, d.eps_own)
-    else:
-        own = jnp.zeros(0)
+    own = jax.vmap(lambda Ss, e: own_target_rows(Ss, d.arms, e))(S, d.eps_own) if d.arms.own_target_on \
+        else jnp.zeros(0)
     x0 = x_from_theta_jnp(th0, d.free_hands)
     f = jnp.sum(d.lam * (x0 - x) ** 2)
     return f, (obs, tar, own, body, aa)
@@ -369,10 +387,10 @@ def own_margin(taus, N_t: int, zeta: float, schedule: str):
     return onp.where(i <= a * (N_t + 1), zeta, onp.where(i < b * (N_t + 1), zeta / 100.0, 0.0))
 
 
-def bounce_row_mask(layout, num_real: int, num_samples: int, own_rows) -> onp.ndarray:
+def bounce_row_mask(layout, ad: ArmsData, num_real: int, num_samples: int, own_rows) -> onp.ndarray:
     """Model rows of a P#b whose samples were padded: rows of samples >= num_real are not model
     rows; own-target rows only where `own_rows` (N,) is True (all or none: whether the movement has an
-    own-target schedule). Rows are sample-major per family."""
+    own-target schedule); obstacle rows of the slots in use. Rows are sample-major per family."""
     mask = onp.zeros(layout.m, bool)
     for fam, ranges in layout.families:
         for a, b in ranges:
@@ -381,6 +399,8 @@ def bounce_row_mask(layout, num_real: int, num_samples: int, own_rows) -> onp.nd
             if fam == "own_target":
                 ok &= onp.asarray(own_rows, bool)
             mask[a:b] = onp.repeat(ok, per)
+            if fam == "obstacles":
+                mask[a:b] &= onp.tile(obstacle_row_on(ad), num_samples)
     return mask
 
 
@@ -393,28 +413,30 @@ def bounce_program(d: BounceData, lo, hi, num_real: int, own_rows, row_scaling: 
     n = bounce_num_vars(d.free_hands)
     x_bar = x_from_theta_jnp(d.boundary.theta_0, d.free_hands)
     p = program(n, [BOUNCE_GROUPS[n]], d, lo, hi, distance=(d.lam, x_bar))
-    p = dataclasses.replace(p, row_mask=jnp.asarray(bounce_row_mask(p.layout, num_real, len(d.taus), own_rows)))
+    p = dataclasses.replace(p, row_mask=jnp.asarray(bounce_row_mask(p.layout, d.arms, num_real, len(d.taus),
+                                                                    own_rows)))
     return _scaled(p, row_scaling)
 
 
 def bounce_bounds(d: BounceData, robot: Robot):
     """Bounds of the P#b variables: θ_m ≤ θ_b ≤ θ_M (eq. 7) intersected with the joint limits of
     θ(t_i) at every sample (eq. 3), linear in one variable each: θ_m ≤ m_i + b_i(θ_b − θ_0) ≤ θ_M
-    with b_i > 0. Host side; returns (lo, hi) of the n variables."""
-    m, b = (onp.asarray(a) for a in _samples_min_jerk(d))
-    th0 = onp.asarray(d.boundary.theta_0)
-    q_min, q_max = onp.asarray(robot.q_min), onp.asarray(robot.q_max)
-    lo = onp.maximum(onp.max(th0 + (q_min - m) / b[:, None], axis=0), q_min)
-    hi = onp.minimum(onp.min(th0 + (q_max - m) / b[:, None], axis=0), q_max)
+    with b_i > 0. Pure JAX (differentiable in T, t_b and θ_0, θ_f); returns (lo, hi) of the n
+    variables."""
+    m, b = _samples_min_jerk(d)
+    th0 = d.boundary.theta_0
+    q_min, q_max = robot.q_min, robot.q_max
+    lo = jnp.maximum(jnp.max(th0 + (q_min - m) / b[:, None], axis=0), q_min)
+    hi = jnp.minimum(jnp.min(th0 + (q_max - m) / b[:, None], axis=0), q_max)
     if not d.free_hands:
         sel = onp.r_[0:7, 11:18]
         return lo[sel], hi[sel]
     out_lo, out_hi = [], []
     for s in (0, 1):
         o = 11 * s
-        out_lo += [lo[o:o + 7], [max(lo[o + 8], lo[o + 9])], [lo[o + 10]]]
-        out_hi += [hi[o:o + 7], [min(hi[o + 8], hi[o + 9])], [hi[o + 10]]]
-    return onp.concatenate(out_lo), onp.concatenate(out_hi)
+        out_lo += [lo[o:o + 7], jnp.maximum(lo[o + 8], lo[o + 9])[None], lo[o + 10:o + 11]]
+        out_hi += [hi[o:o + 7], jnp.minimum(hi[o + 8], hi[o + 9])[None], hi[o + 10:o + 11]]
+    return jnp.concatenate(out_lo), jnp.concatenate(out_hi)
 
 
 def bounce_boundary(d: BounceData, x) -> Boundary:

@@ -16,7 +16,7 @@ import numpy as onp
 
 from . import kinematics as K
 from .plan_metrics import stage_table
-from .tasks import PAPER
+from .paper import PAPER
 
 
 def machine() -> str:

@@ -28,6 +28,15 @@ from .solution import NOT_SOLVED, Solution, SolveStats, max_violation
 START_METHODS = ("ik", "previous")
 """P#a initial guess: "ik" (hand-pose IK from the previous posture, then the solver warm-started from
 it when it puts both hands on their goals) or "previous" (the previous posture, as HUMP)."""
+
+
+def check_start(start: str) -> str:
+    """`start` if it is one of START_METHODS, else a ValueError naming it."""
+    if start not in START_METHODS:
+        raise ValueError(f"start: expected one of {list(START_METHODS)}, got {start!r}")
+    return start
+
+
 SCREEN_ROUNDS = 10  # row screening: at most this many solves
 KNOWN_OPTIMUM = "Solve_Succeeded: the start is feasible and a known global minimum (no solver run)"
 

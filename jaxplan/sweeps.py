@@ -1,7 +1,7 @@
 """Parameter sweeps: many planning cases, one table row each, written to disk as each case finishes.
 
 A sweep runs a target (a task, or its first k movements: "task1:m1") over cases: a full grid of
-parameter values or a list of cases. Case keys are movement parameters (tasks.movement_params
+parameter values or a list of cases. Case keys are movement parameters (params.movement_params
 names, for every movement or one with an "mK." prefix) and scene offsets "offset.NAME.x|y|z" (mm,
 world frame) of an object or a target. The backend solves cases and yields rows; the driver appends
 each row to `DIR/results.csv` (the journal: a case is done when its line is there) and writes it as
@@ -27,7 +27,8 @@ import numpy as onp
 from .plan_metrics import HAND_METRICS, SCOPES, SYNC_METRICS, flatten, plan_metrics
 from .robot import SIDES, load_robot
 from .scene import Scene, load_scene, with_offsets
-from .tasks import TaskPlanner, check_options, movement_params, problem_names
+from .params import check_options, movement_params, problem_names
+from .tasks import TaskPlanner
 
 TIME_SUFFIX = "_time_s"
 """Columns ending in this hold wall times: the only columns that differ between identical runs."""
@@ -234,7 +235,7 @@ class IpoptBackend:
                                       least_distance=o["least_distance"])
                 plan = planner.plan()
                 if o["verify"]:
-                    plan.verification = verify_plan(self.robot, plan)
+                    plan = dataclasses.replace(plan, verification=verify_plan(self.robot, plan))
                 row = plan_row(self.robot, plan, scope)
             except KeyboardInterrupt:
                 raise

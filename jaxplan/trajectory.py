@@ -40,7 +40,20 @@ def static_boundary(theta_0, theta_f, theta_b, T=1.0, t_b=0.5) -> Boundary:
     )
 
 
-def _basis(tau):
+def coefficients(bd: Boundary):
+    """(5, n) coefficients of the basis of eq. (1): θf − θ0, ω0·T, ωf·T, α0·T², αf·T²."""
+    T = bd.T
+    return jnp.stack([bd.theta_f - bd.theta_0, bd.omega_0 * T, bd.omega_f * T, bd.alpha_0 * T**2,
+                      bd.alpha_f * T**2])
+
+
+def check_bounce(bounce: str):
+    """Refuse an unknown bounce kind (BOUNCE_KINDS), naming it."""
+    if bounce not in BOUNCE_KINDS:
+        raise ValueError(f"bounce: expected one of {list(BOUNCE_KINDS)}, got {bounce!r}")
+
+
+def basis(tau):
     """Polynomial basis values and first/second τ-derivatives, each (5,): mj, ω0, ωf, α0, αf."""
     t2, t3, t4, t5 = tau**2, tau**3, tau**4, tau**5
     p = jnp.stack([10 * t3 - 15 * t4 + 6 * t5, tau - 6 * t3 + 8 * t4 - 3 * t5,
@@ -57,8 +70,7 @@ def _basis(tau):
 
 def bounce_profile(tau, t_b, bounce: str = "paper"):
     """b(τ), b'(τ), b''(τ) (τ-derivatives) of the bounce term; τ scalar in [0, 1], t_b in (0, 1)."""
-    if bounce not in BOUNCE_KINDS:
-        raise ValueError(f"bounce: expected one of {BOUNCE_KINDS}, got {bounce!r}")
+    check_bounce(bounce)
     vt = -jnp.log(2.0) / jnp.log(t_b)
     ts = jnp.clip(tau, _TINY, 1.0)
     u = ts**vt
@@ -82,11 +94,10 @@ def evaluate(bd: Boundary, t, bounce: str = "paper"):
 
     def one(ti):
         tau = ti / bd.T
-        p, dp, ddp = _basis(tau)
+        p, dp, ddp = basis(tau)
         b, db, ddb = bounce_profile(tau, bd.t_b, bounce)
         T = bd.T
-        coef = jnp.stack([bd.theta_f - bd.theta_0, bd.omega_0 * T, bd.omega_f * T,
-                          bd.alpha_0 * T**2, bd.alpha_f * T**2])  # (5, n)
+        coef = coefficients(bd)  # (5, n)
         db_ = bd.theta_b - bd.theta_0
         pos = bd.theta_0 + p @ coef + b * db_
         vel = (dp @ coef + db * db_) / T

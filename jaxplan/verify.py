@@ -13,7 +13,7 @@ import jax.numpy as jnp
 import numpy as onp
 
 from . import problems as P
-from .ipopt import STATUS_OK
+from .solution import STATUS_OK
 from .meshes import sphere_box_distance
 from .trajectory import evaluate
 
@@ -27,11 +27,8 @@ def fine_taus(N_t: int, factor: int = 10):
 @jax.jit
 def _model_rows(robot, Q, ad, eps_obs, eps_tar, psi, eps_own):
     def at(q, eo, et, ps, ew):
-        S, bp, br, _ = P.posture_geometry(robot, q, ad)
-        obs, tar, body = P.clearance_families(robot, S, bp, br, ad, eo, et)
-        aa = P.arm_arm_rows(S, ps).ravel()
-        lo, hi = P.OWN_TARGET_SPHERES
-        own = jax.vmap(lambda s, e: P.vs_box(s[lo:hi], e, ew, ad.exact_boxes))(S, ad.own_target).ravel()
+        (obs, tar, body, aa), S = P.posture_rows(robot, q, ad, eo, et, ps, True)
+        own = P.own_target_rows(S, ad, ew).ravel()
         return {"obstacles": obs, "other_target": tar, "body": body, "arm_arm": aa, "own_target": own}, S
 
     return jax.vmap(at)(Q, eps_obs, eps_tar, psi, eps_own)

@@ -87,7 +87,7 @@ def test_ldp_step_without_any_row_or_finite_bound_returns_the_target():
 
 
 def test_violated_rows_make_a_status_0_result_a_failure():
-    from jaxplan.tasks import ProblemResult
+    from jaxplan.plan import ProblemResult
 
     base = dict(name="P1a1", kind="P#a", N=14, N_t=None, added_samples=0, M=10, objective=1.0, status=0,
                 message="Solve_Succeeded", iterations=3, solve_time=0.1, compile_time=0.0,

@@ -10,7 +10,9 @@ import trimesh
 import jaxplan
 from jaxplan.cli import main
 from jaxplan.report import paper_table, save_plan, verification_summary
-from jaxplan.tasks import PAPER, TaskPlanner, UnreachableTarget, plan_task
+from jaxplan.paper import PAPER
+from jaxplan.tasks import TaskPlanner, plan_task
+from jaxplan.world import UnreachableTarget
 
 _PLANS = {}
 
