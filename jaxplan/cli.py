@@ -101,7 +101,7 @@ def _plan(args) -> int:
     plan = plan_task(scene, robot, overrides=_parse_set(args.set), preset=args.preset,
                      bounce=args.bounce, collision=args.collision, refine=not args.no_refine,
                      screen=args.screen, start=args.start, known_optimum=not args.no_known_optimum,
-                     least_distance=not args.no_least_distance)
+                     least_distance=not args.no_least_distance, solver=args.solver)
     print(paper_table(plan))
     print()
     print(verification_summary(plan.verification))
@@ -231,6 +231,8 @@ def main(argv=None) -> int:
     p.add_argument("--set", action="append", metavar="NAME=VALUE",
                    help="override a parameter for every movement (zeta_obs=5) or one (m2.N_t=15)")
     p.add_argument("--preset", default="default", choices=["default", "hump"], help="IPOPT options")
+    p.add_argument("--solver", default="ipopt", choices=["ipopt", "ipm"],
+                   help="IPOPT (default) or the pure-JAX interior-point method (experimental, see README)")
     p.add_argument("--bounce", default="paper", choices=["paper", "hump"])
     p.add_argument("--collision", default="box", choices=["box", "inscribed", "enclosing"],
                    help="boxes by their exact distance (default) or by the paper's inscribed ellipsoids "

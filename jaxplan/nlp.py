@@ -229,6 +229,20 @@ def compilations() -> int:
     return sum(f._cache_size() for f in EVALUATORS.values())
 
 
+def timed(fn, *args, **kwargs):
+    """(fn(*args, **kwargs) ready, seconds, compile seconds) for a jitted fn: a call that compiled
+    (its cache grew) is run again for the time."""
+    n = fn._cache_size()
+    t0 = time.perf_counter()
+    out = jax.block_until_ready(fn(*args, **kwargs))
+    t = time.perf_counter() - t0
+    if fn._cache_size() == n:
+        return out, t, 0.0
+    t0 = time.perf_counter()
+    out = jax.block_until_ready(fn(*args, **kwargs))
+    return out, time.perf_counter() - t0, t
+
+
 def _x(x):
     return jnp.asarray(x, dtype=jnp.float64)
 

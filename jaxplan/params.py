@@ -15,6 +15,18 @@ from .strategies import check_start
 from .trajectory import check_bounce
 
 
+SOLVERS = ("ipopt", "ipm")
+"""`ipopt`: IPOPT through cyipopt (host callbacks, sparse); `ipm`: the pure-JAX interior-point method
+(jaxplan.ipm: one compiled loop per problem layout)."""
+
+
+def check_solver(solver: str) -> str:
+    """`solver` if it is one of SOLVERS, else a ValueError naming it."""
+    if solver not in SOLVERS:
+        raise ValueError(f"solver: expected one of {list(SOLVERS)}, got {solver!r}")
+    return solver
+
+
 def movement_params(scene: Scene, overrides: dict | None = None) -> list:
     """Per-movement parameter dicts from the scene, with overrides applied.
 
@@ -78,7 +90,7 @@ def check_options(**opts):
     bounce, collision, start (choices), screen (None or a finite threshold > 0), the flags (True or
     False) and max_refinements, fine_factor, retries (integers)."""
     choices = {"preset": check_preset, "bounce": check_bounce, "start": check_start,
-               "collision": check_collision}
+               "collision": check_collision, "solver": check_solver}
     for name, value in opts.items():
         if name in choices:
             choices[name](value)

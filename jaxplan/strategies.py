@@ -16,7 +16,6 @@ One frozen `SolvePolicy` holds the choices; the outcome is a `Solved` record.
 import dataclasses
 import time
 
-import jax
 import jax.numpy as jnp
 import numpy as onp
 
@@ -143,20 +142,6 @@ def least_distance_start(program, x, row_scale):
                         mult_upper=st.step.mult_hi, status=NOT_SOLVED, iterations=0, max_violation=0.0)
 
 
-def timed(fn, *args, **kwargs):
-    """(fn(*args, **kwargs) ready, seconds, compile seconds) for a jitted fn: a call that compiled
-    (its cache grew) is run again for the time."""
-    n = fn._cache_size()
-    t0 = time.perf_counter()
-    out = jax.block_until_ready(fn(*args, **kwargs))
-    t = time.perf_counter() - t0
-    if fn._cache_size() == n:
-        return out, t, 0.0
-    t0 = time.perf_counter()
-    out = jax.block_until_ready(fn(*args, **kwargs))
-    return out, time.perf_counter() - t0, t
-
-
 def ik_start(program, x0, seed: int = 0):
     """Hand-pose IK of a posed P#a from x0 (then from several starts when that one does not
     converge): (x (14,), info with the residuals, whether they are below ik.CONVERGED, and the time
@@ -170,7 +155,7 @@ def ik_start(program, x0, seed: int = 0):
     calls = [(ik.multi_start_ik_jit, {"seed": seed})] if seed else [(ik.hand_pose_ik_jit, {}),
                                                                   (ik.multi_start_ik_jit, {})]
     for fn, kw in calls:
-        (q, res), t, tc = timed(fn, *args, **kw)
+        (q, res), t, tc = nlp.timed(fn, *args, **kw)
         info["time_s"] += t
         info["compile_time_s"] += tc
         res = onp.asarray(res)

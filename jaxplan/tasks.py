@@ -17,7 +17,7 @@ import time
 import jax.numpy as jnp
 import numpy as onp
 
-from . import ipopt
+from . import ipm, ipopt
 from . import kinematics as K
 from . import problems as P
 from . import strategies as S
@@ -85,15 +85,16 @@ PRESET_SPACER = {"default": 0.0, "hump": math.radians(1.0)}
 
 
 class TaskPlanner:
-    """Plans a task of a scene with IPOPT; keeps the world state (object poses) between movements."""
+    """Plans a task of a scene (IPOPT, or `solver="ipm"`); keeps the world state (object poses)
+    between movements."""
 
     def __init__(self, scene, robot=None, overrides=None, preset="default", bounce="paper",
                  collision="box", refine=True, max_refinements=10, fine_factor=10,
                  ipopt_options=None, screen=10.0, row_scaling=True, dry=False, movements=None,
-                 start="ik", known_optimum=True, least_distance=True, retries=0):
+                 start="ik", known_optimum=True, least_distance=True, retries=0, solver="ipopt"):
         self.scene = load_scene(scene) if isinstance(scene, str) else scene
         self.robot = load_robot("aros") if robot is None else robot
-        check_options(preset=preset, bounce=bounce, collision=collision, start=start)
+        check_options(preset=preset, bounce=bounce, collision=collision, start=start, solver=solver)
         self.params = movement_params(self.scene, overrides)
         n = len(self.params)
         if movements is not None and (isinstance(movements, bool) or not isinstance(movements, int)
@@ -111,7 +112,9 @@ class TaskPlanner:
         check_options(screen=screen, refine=refine, row_scaling=row_scaling, dry=dry,
                       known_optimum=known_optimum, least_distance=least_distance,
                       max_refinements=max_refinements, fine_factor=fine_factor, retries=retries)
-        self.solver = ipopt.IpoptSolver(preset, ipopt_options)
+        self.solver = ipopt.IpoptSolver(preset, ipopt_options) if solver == "ipopt" else \
+            ipm.IpmSolver(options=ipopt_options)
+        """The solver of every problem (params.SOLVERS): IPOPT, or the pure-JAX IPM."""
         self.policy = S.SolvePolicy(start=start, known_optimum=known_optimum, least_distance=least_distance,
                                     screen=screen, screen_scaling=tuple(self.screen_scaling_table.items()),
                                     retries=retries, dry=dry)
@@ -377,6 +380,7 @@ class TaskPlanner:
                     world[own_names[s]] = self.world.placed(s)
         params = {"movements": self.params, "preset": self.preset, "bounce": self.bounce,
                   "collision": self.collision, "ipopt_options": ipopt.PRESETS[self.preset],
+                  "solver": type(self.solver).__name__,
                   "row_scaling": self.row_scaling_table, "refine": self.refine, "planned_movements": self.movements}
         return Plan(sc.name, problems, stages, params, None, refinements)
 

@@ -1,0 +1,412 @@
+"""A primal–dual interior-point method in pure JAX for any `nlp.Program`: one compiled
+`lax.while_loop` over a state pytree, `jax.vmap` over stacked programs, no host callbacks.
+
+    min f(x)  s.t.  c_i g_i(x) ≥ 0 (rows of the mask, c = row_scale),  lower ≤ x ≤ upper.
+
+Slacks s (c∘g − s = 0, s > 0), multipliers z ≥ 0 of the rows and z_l, z_u ≥ 0 of the finite bounds;
+L = f − zᵀ(c∘g) − z_lᵀ(x − lower) − z_uᵀ(upper − x). Each iteration solves the primal–dual Newton
+system of the barrier problem condensed to n × n,
+
+    K dx = −r_d − J̃ᵀ(r_c/s + D r_p) − r_l/(x − lower) + r_u/(upper − x),
+    K = ∇²L + Σ_x + J̃ᵀ D J̃,   D = z/s,   Σ_x = z_l/(x − lower) + z_u/(upper − x),
+
+(J̃ = diag(c) J; r_d = ∇f − J̃ᵀz − z_l + z_u, r_p = c∘g − s, r_c = s∘z − μ, r_l, r_u likewise), by
+Cholesky with inertia correction (K + δI until the factor is finite with a positive diagonal, δ by
+IPOPT's schedule); steps keep s, x − lower, upper − x, z, z_l, z_u positive by the fraction to the
+boundary τ = max(τ_min, 1 − μ), primal and dual step lengths apart; the primal step backtracks (a
+bounded inner loop) until IPOPT's filter accepts it: with θ = ‖c∘g − s‖₁ and the barrier objective
+φ_μ = f − μ Σ ln s − μ Σ ln(x − lower) − μ Σ ln(upper − x), Armijo on φ_μ when the switching
+condition holds and θ ≤ θ_min, else a sufficient decrease of θ or φ_μ; θ ≤ θ_max; not dominated
+by the filter (a fixed-size buffer, cleared when μ changes, augmented after non-Armijo steps); μ
+decreases monotonically (Fiacco–McCormick: when the barrier problem's error is below
+κ_ε μ, μ ← max(tol/10, min(κ_μ μ, μ^θ_μ)), as IPOPT's monotone mode). The stopping test is
+IPOPT's scaled KKT error (s_max = 100) ≤ tol, or ≤ acceptable_tol for `acceptable_iter`
+iterations in a row. Every lane ends with a status of `solution.STATUS`: 0 optimal, 1 acceptable,
+−1 iteration limit, 3 stalled (no acceptable step), −13 non-finite values; never an exception.
+Masked rows carry s = 1, z = 0 and never constrain. Float64.
+"""
+
+import dataclasses
+
+import jax
+import jax.numpy as jnp
+
+from . import nlp
+from ._pytree import pytree_dataclass
+from .solution import Solution
+
+RUNNING = -2  # a lane's status while it iterates
+FILTER = 32  # entries of the line search's filter (a ring buffer)
+S_MAX = 100.0  # IPOPT's s_max of the scaled stopping test
+
+
+@dataclasses.dataclass(frozen=True)
+class IpmConfig:
+    """Options of the interior-point method (static: part of the compiled loop)."""
+
+    tol: float = 1e-8
+    acceptable_tol: float = 1e-6
+    acceptable_iter: int = 15
+    max_iter: int = 300
+    mu_init: float = 0.1
+    kappa_eps: float = 10.0
+    kappa_mu: float = 0.2
+    theta_mu: float = 1.5
+    tau_min: float = 0.99
+    bound_push: float = 1e-2
+    bound_frac: float = 1e-2
+    max_backtracks: int = 40
+    armijo: float = 1e-4
+    kappa_sigma: float = 1e10
+    """Multiplier safeguard: z ∈ [μ/(κ_Σ s), κ_Σ μ/s] after each step (IPOPT)."""
+    max_inertia_tries: int = 30
+    bound_relax_factor: float = 1e-8
+    """Rows g ≥ −f and bounds widened by f·max(1, |bound|), as IPOPT's option of this name (its
+    default): Task 1's P1a1 ends 2.2e-6 in f and 1.8e-6 rad in x from IPOPT without it, 4.6e-15 rad
+    with it (tol 1e-10; measured)."""
+    mult_init_max: float = 1.0
+    """Row multipliers start centred, z = μ/s, but at most this (IPOPT starts the slacks' bound
+    multipliers at 1): rows violated at the start (s pushed to its floor) do not start with large
+    multipliers, whose curvature would dominate the first steps."""
+
+
+@pytree_dataclass
+class IpmState:
+    x: jnp.ndarray
+    s: jnp.ndarray
+    z: jnp.ndarray
+    zl: jnp.ndarray
+    zu: jnp.ndarray
+    mu: jnp.ndarray
+    filter_theta: jnp.ndarray
+    """(FILTER,) θ of the filter's entries (inf: empty)."""
+    filter_phi: jnp.ndarray
+    filter_next: jnp.ndarray
+    theta_max: jnp.ndarray
+    theta_min: jnp.ndarray
+    delta: jnp.ndarray
+    """Last inertia correction (0 when none was needed)."""
+    it: jnp.ndarray
+    status: jnp.ndarray
+    acceptable: jnp.ndarray
+    """Consecutive iterations within acceptable_tol."""
+    error: jnp.ndarray
+    """Scaled KKT error (μ = 0) at x."""
+    alpha_p: jnp.ndarray
+    """Last primal step length (after the line search)."""
+    alpha_d: jnp.ndarray
+    """Last dual step length."""
+
+
+def _bound_masks(p):
+    lo, up = p.lower, p.upper
+    return jnp.isfinite(lo), jnp.isfinite(up)
+
+
+def _gaps(p, x):
+    """(x − lower, upper − x) with 1 where a bound is infinite."""
+    bl, bu = _bound_masks(p)
+    return jnp.where(bl, x - jnp.where(bl, p.lower, 0.0), 1.0), jnp.where(bu, jnp.where(bu, p.upper, 0.0) - x, 1.0)
+
+
+def _scaled_rows(p, g):
+    """c∘g + r: the rows as the method sees them (relaxed by r = the program's `relax`)."""
+    return p.row_scale * g + p.relax
+
+
+@pytree_dataclass
+class _Relaxed:
+    """A program with its scaled rows relaxed by `relax` (m,) and its bounds widened (IPOPT's
+    bound_relax_factor)."""
+
+    program: object
+    relax: jnp.ndarray
+
+    def __getattr__(self, name):
+        return getattr(self.program, name)
+
+
+def relaxed(p, factor):
+    """p with bounds lower − f·max(1, |lower|), upper + f·max(1, |upper|) and rows g ≥ −f (in the
+    rows' own units, as IPOPT relaxes the bounds of the unscaled problem)."""
+    lo = p.lower - factor * jnp.maximum(1.0, jnp.abs(p.lower))
+    up = p.upper + factor * jnp.maximum(1.0, jnp.abs(p.upper))
+    return _Relaxed(dataclasses.replace(p, lower=lo, upper=up), factor * p.row_scale)
+
+
+def _theta_phi(p, x, s, mu):
+    """(θ = ‖c∘g − s‖₁ over the masked rows, φ_μ barrier objective); φ_μ = inf where a log argument
+    is not positive or a value is not finite."""
+    f, g = nlp.objective_and_rows(p, x)
+    m = p.row_mask
+    bl, bu = _bound_masks(p)
+    dl, du = _gaps(p, x)
+    gt = _scaled_rows(p, g)
+    ok = jnp.all(jnp.where(bl, dl > 0, True)) & jnp.all(jnp.where(bu, du > 0, True)) & jnp.all(s > 0)
+    barrier = (jnp.sum(jnp.where(m, jnp.log(jnp.where(m, s, 1.0)), 0.0))
+               + jnp.sum(jnp.where(bl, jnp.log(jnp.where(bl & (dl > 0), dl, 1.0)), 0.0))
+               + jnp.sum(jnp.where(bu, jnp.log(jnp.where(bu & (du > 0), du, 1.0)), 0.0)))
+    phi = f - mu * barrier
+    theta = jnp.sum(jnp.where(m, jnp.abs(gt - s), 0.0))
+    good = ok & jnp.isfinite(phi) & jnp.isfinite(theta)
+    return jnp.where(good, theta, jnp.inf), jnp.where(good, phi, jnp.inf)
+
+
+def _error(p, grad, gt, Jt, st: IpmState, mu):
+    """IPOPT's scaled KKT error of the barrier problem with parameter mu."""
+    m = p.row_mask
+    bl, bu = _bound_masks(p)
+    dl, du = _gaps(p, st.x)
+    zl, zu = jnp.where(bl, st.zl, 0.0), jnp.where(bu, st.zu, 0.0)
+    z = jnp.where(m, st.z, 0.0)
+    r_d = grad - Jt.T @ z - zl + zu
+    r_p = jnp.where(m, gt - st.s, 0.0)
+    r_c = jnp.concatenate([jnp.where(m, st.s * z - mu, 0.0), jnp.where(bl, dl * zl - mu, 0.0),
+                           jnp.where(bu, du * zu - mu, 0.0)])
+    count = jnp.sum(m) + jnp.sum(bl) + jnp.sum(bu)
+    total = jnp.sum(jnp.abs(z)) + jnp.sum(jnp.abs(zl)) + jnp.sum(jnp.abs(zu))
+    s_d = jnp.maximum(S_MAX, total / jnp.maximum(count, 1)) / S_MAX
+    bound_total = jnp.sum(jnp.abs(zl)) + jnp.sum(jnp.abs(zu))
+    s_c = jnp.maximum(S_MAX, bound_total / jnp.maximum(jnp.sum(bl) + jnp.sum(bu), 1)) / S_MAX
+    return jnp.maximum(jnp.maximum(jnp.max(jnp.abs(r_d)) / s_d, jnp.max(jnp.abs(r_p), initial=0.0)),
+                       jnp.max(jnp.abs(r_c), initial=0.0) / s_c)
+
+
+def _cholesky(K, delta_last, cfg: IpmConfig):
+    """(Cholesky factor of K + δI, δ): δ = 0 if K is positive definite, else IPOPT's schedule from
+    max(1e-4, δ_last/3) (×100 the first time, ×8 after) until the factor is finite and positive."""
+    n = K.shape[0]
+    eye = jnp.eye(n, dtype=K.dtype)
+
+    def ok(L):
+        d = jnp.diagonal(L)
+        return jnp.all(jnp.isfinite(L)) & jnp.all(d > 0)
+
+    L0 = jnp.linalg.cholesky(K)
+    first = jnp.where(delta_last > 0, jnp.maximum(1e-20, delta_last / 3.0), 1e-4)
+
+    def cond(c):
+        L, delta, k, good = c
+        return (~good) & (k < cfg.max_inertia_tries)
+
+    def body(c):
+        L, delta, k, good = c
+        d = jnp.where(k == 0, first, delta * jnp.where(delta_last > 0, 8.0, jnp.where(k == 1, 100.0, 8.0)))
+        L = jnp.linalg.cholesky(K + d * eye)
+        return L, d, k + 1, ok(L)
+
+    L, delta, _, good = jax.lax.while_loop(cond, body, (L0, jnp.asarray(0.0, K.dtype), 0, ok(L0)))
+    return L, delta, good
+
+
+def _chol_solve(L, b):
+    y = jax.scipy.linalg.solve_triangular(L, b, lower=True)
+    return jax.scipy.linalg.solve_triangular(L.T, y, lower=False)
+
+
+def _max_step(v, dv, tau, mask):
+    """Largest α ∈ (0, 1] with v + α dv ≥ (1 − τ) v on the masked entries (v > 0)."""
+    ratio = jnp.where(mask & (dv < 0), -tau * v / jnp.where(dv < 0, dv, -1.0), jnp.inf)
+    return jnp.minimum(1.0, jnp.min(ratio, initial=jnp.inf))
+
+
+def init_state(p, x0, cfg: IpmConfig, mu_init=None, z0=None) -> IpmState:
+    """The start: x0 pushed into the bounds' interior (IPOPT's bound_push / bound_frac), slacks
+    s = max(c∘g(x), push), multipliers centred (z = min(μ/s, mult_init_max), z_l = μ/(x − lower),
+    z_u = μ/(upper − x))
+    or z0 (m,) when given (unscaled row multipliers ≥ 0)."""
+    mu = jnp.asarray(cfg.mu_init if mu_init is None else mu_init, jnp.float64)
+    lo, up = p.lower, p.upper
+    bl, bu = _bound_masks(p)
+    lo0, up0 = jnp.where(bl, lo, -1e300), jnp.where(bu, up, 1e300)
+    width = jnp.where(bl & bu, up0 - lo0, jnp.inf)
+    pl = jnp.minimum(cfg.bound_push * jnp.maximum(1.0, jnp.abs(jnp.where(bl, lo, 0.0))), cfg.bound_frac * width)
+    pu = jnp.minimum(cfg.bound_push * jnp.maximum(1.0, jnp.abs(jnp.where(bu, up, 0.0))), cfg.bound_frac * width)
+    x = jnp.clip(jnp.asarray(x0, jnp.float64), jnp.where(bl, lo0 + pl, -jnp.inf), jnp.where(bu, up0 - pu, jnp.inf))
+    _, g = nlp.objective_and_rows(p, x)
+    gt = _scaled_rows(p, g)
+    m = p.row_mask
+    s = jnp.where(m, jnp.maximum(gt, cfg.bound_push * jnp.maximum(1.0, jnp.abs(gt))), 1.0)
+    dl, du = _gaps(p, x)
+    if z0 is None:
+        z = jnp.where(m, jnp.minimum(mu / s, cfg.mult_init_max), 0.0)
+    else:
+        z = jnp.where(m, jnp.maximum(jnp.asarray(z0) / p.row_scale, mu / s * 1e-3), 0.0)
+    zl, zu = jnp.where(bl, mu / dl, 0.0), jnp.where(bu, mu / du, 0.0)
+    zero = jnp.asarray(0.0, jnp.float64)
+    theta0 = jnp.sum(jnp.where(m, jnp.abs(gt - s), 0.0))
+    empty = jnp.full(FILTER, jnp.inf)
+    return IpmState(x=x, s=s, z=z, zl=zl, zu=zu, mu=mu, filter_theta=empty, filter_phi=empty,
+                    filter_next=jnp.asarray(0), theta_max=1e4 * jnp.maximum(1.0, theta0),
+                    theta_min=1e-4 * jnp.maximum(1.0, theta0), delta=zero,
+                    it=jnp.asarray(0), status=jnp.asarray(RUNNING), acceptable=jnp.asarray(0),
+                    error=jnp.asarray(jnp.inf, jnp.float64), alpha_p=zero, alpha_d=zero)
+
+
+def _iteration(p, st: IpmState, cfg: IpmConfig) -> IpmState:
+    m = p.row_mask
+    bl, bu = _bound_masks(p)
+    f, grad, g, J = nlp.first_order(p, st.x)
+    c = p.row_scale
+    gt, Jt = c * g + p.relax, c[:, None] * J
+    finite = jnp.isfinite(f) & jnp.all(jnp.isfinite(grad)) & jnp.all(jnp.where(m, jnp.isfinite(gt), True)) \
+        & jnp.all(jnp.where(m[:, None], jnp.isfinite(Jt), True))
+    gt = jnp.where(m, gt, 0.0)
+    Jt = jnp.where(m[:, None], Jt, 0.0)
+    err0 = _error(p, grad, gt, Jt, st, 0.0)
+    # μ update (monotone): the barrier problem solved well enough
+    err_mu = _error(p, grad, gt, Jt, st, st.mu)
+    mu = jnp.where(err_mu <= cfg.kappa_eps * st.mu,
+                   jnp.maximum(cfg.tol / 10.0, jnp.minimum(cfg.kappa_mu * st.mu, st.mu ** cfg.theta_mu)), st.mu)
+    # the Newton system, condensed
+    z = jnp.where(m, st.z, 0.0)
+    s = jnp.where(m, st.s, 1.0)
+    dl, du = _gaps(p, st.x)
+    zl, zu = jnp.where(bl, st.zl, 0.0), jnp.where(bu, st.zu, 0.0)
+    r_d = grad - Jt.T @ z - zl + zu
+    r_p = jnp.where(m, gt - s, 0.0)
+    r_c = jnp.where(m, s * z - mu, 0.0)
+    r_l = jnp.where(bl, dl * zl - mu, 0.0)
+    r_u = jnp.where(bu, du * zu - mu, 0.0)
+    D = jnp.where(m, z / s, 0.0)
+    sigma_x = jnp.where(bl, zl / dl, 0.0) + jnp.where(bu, zu / du, 0.0)
+    H = nlp.lagrangian_hessian(p, st.x, -c * z, jnp.asarray(1.0, jnp.float64))
+    K = H + (Jt * D[:, None]).T @ Jt + jnp.diag(sigma_x)
+    rhs = -r_d - Jt.T @ (r_c / s + D * r_p) - jnp.where(bl, r_l / dl, 0.0) + jnp.where(bu, r_u / du, 0.0)
+    L, delta, factored = _cholesky(0.5 * (K + K.T), st.delta, cfg)
+    dx = _chol_solve(L, rhs)
+    ds = jnp.where(m, Jt @ dx + r_p, 0.0)
+    dz = jnp.where(m, -(r_c + z * ds) / s, 0.0)
+    dzl = jnp.where(bl, -(r_l + zl * dx) / dl, 0.0)
+    dzu = jnp.where(bu, -(r_u - zu * dx) / du, 0.0)
+    tau = jnp.maximum(cfg.tau_min, 1.0 - mu)
+    a_p = jnp.minimum(jnp.minimum(_max_step(s, ds, tau, m), _max_step(dl, dx, tau, bl)),
+                      _max_step(du, -dx, tau, bu))
+    a_d = jnp.minimum(jnp.minimum(_max_step(z, dz, tau, m), _max_step(zl, dzl, tau, bl)),
+                      _max_step(zu, dzu, tau, bu))
+    # filter line search (IPOPT's: switching condition, Armijo or sufficient decrease, filter)
+    reset = mu != st.mu
+    f_theta = jnp.where(reset, jnp.inf, st.filter_theta)
+    f_phi = jnp.where(reset, jnp.inf, st.filter_phi)
+    theta0, phi0 = _theta_phi(p, st.x, s, mu)
+    grad_phi = grad - mu * jnp.where(bl, 1.0 / dl, 0.0) + mu * jnp.where(bu, 1.0 / du, 0.0)
+    dphi = grad_phi @ dx - mu * jnp.sum(jnp.where(m, ds / s, 0.0))
+
+    def acceptable(alpha):
+        theta_t, phi_t = _theta_phi(p, st.x + alpha * dx, s + alpha * ds, mu)
+        switching = (dphi < 0) & (alpha * (-dphi) ** 2.3 > theta0 ** 1.1)
+        armijo = phi_t <= phi0 + cfg.armijo * alpha * dphi
+        f_type = switching & (theta0 <= st.theta_min)
+        decrease = (theta_t <= (1.0 - 1e-5) * theta0) | (phi_t <= phi0 - 1e-8 * theta0)
+        dominated = jnp.any((theta_t >= f_theta) & (phi_t >= f_phi))
+        ok = jnp.isfinite(phi_t) & (theta_t <= st.theta_max) & ~dominated & jnp.where(f_type, armijo, decrease)
+        return ok, f_type & armijo
+
+    def ls_cond(c_):
+        alpha, k, accepted, _ = c_
+        return (~accepted) & (k < cfg.max_backtracks)
+
+    def ls_body(c_):
+        alpha, k, _, _ = c_
+        ok, armijo_step = acceptable(alpha)
+        return jnp.where(ok, alpha, 0.5 * alpha), k + 1, ok, armijo_step
+
+    alpha, _, accepted, armijo_step = jax.lax.while_loop(ls_cond, ls_body,
+                                                         (a_p, 0, jnp.asarray(False), jnp.asarray(False)))
+    augment = accepted & ~armijo_step
+    slot = st.filter_next % FILTER
+    f_theta = jnp.where(augment, f_theta.at[slot].set((1.0 - 1e-5) * theta0), f_theta)
+    f_phi = jnp.where(augment, f_phi.at[slot].set(phi0 - 1e-8 * theta0), f_phi)
+    x = st.x + alpha * dx
+    s_new = jnp.where(m, s + alpha * ds, 1.0)
+    z_new = jnp.where(m, z + a_d * dz, 0.0)
+    # IPOPT's safeguard keeps each multiplier within a factor κ_Σ of its centred value μ/s
+    z_new = jnp.where(m, jnp.clip(z_new, mu / (cfg.kappa_sigma * s_new), cfg.kappa_sigma * mu / s_new), 0.0)
+    dl_n, du_n = _gaps(p, x)
+    zl_new = jnp.where(bl, jnp.clip(zl + a_d * dzl, mu / (cfg.kappa_sigma * dl_n), cfg.kappa_sigma * mu / dl_n), 0.0)
+    zu_new = jnp.where(bu, jnp.clip(zu + a_d * dzu, mu / (cfg.kappa_sigma * du_n), cfg.kappa_sigma * mu / du_n), 0.0)
+    step_ok = accepted & factored & jnp.all(jnp.isfinite(dx))
+    new = IpmState(x=x, s=s_new, z=z_new, zl=zl_new, zu=zu_new, mu=mu, filter_theta=f_theta, filter_phi=f_phi,
+                   filter_next=st.filter_next + augment.astype(st.filter_next.dtype), theta_max=st.theta_max,
+                   theta_min=st.theta_min, delta=delta, it=st.it + 1,
+                   status=st.status, acceptable=st.acceptable, error=err0, alpha_p=alpha, alpha_d=a_d)
+    # status at x (before the step): optimal / acceptable / non-finite; a failed step: stalled
+    acc = jnp.where(err0 <= cfg.acceptable_tol, st.acceptable + 1, 0)
+    status = jnp.where(~finite, -13, jnp.where(err0 <= cfg.tol, 0,
+                       jnp.where(acc >= cfg.acceptable_iter, 1, jnp.where(~step_ok, 3, RUNNING))))
+    stop = status != RUNNING
+    kept = dataclasses.replace(st, status=status, error=err0, acceptable=acc)
+    stepped = dataclasses.replace(new, acceptable=acc)
+    return jax.tree_util.tree_map(lambda a, b: jnp.where(stop, a, b), kept, stepped)
+
+
+def solve_state(p, x0, cfg: IpmConfig = IpmConfig(), mu_init=None, z0=None) -> IpmState:
+    """The final IpmState of the method from x0 (pure; jit and vmap apply)."""
+    q = relaxed(p, cfg.bound_relax_factor)
+    st = init_state(q, x0, cfg, mu_init, z0)
+
+    def cond(st):
+        return (st.status == RUNNING) & (st.it < cfg.max_iter)
+
+    st = jax.lax.while_loop(cond, lambda s_: _iteration(q, s_, cfg), st)
+    return dataclasses.replace(st, status=jnp.where(st.status == RUNNING, -1, st.status))
+
+
+def solution(p, st: IpmState) -> Solution:
+    """The Solution of a final state: unscaled row multipliers λ = c∘z, violation over the masked rows."""
+    f, g = nlp.objective_and_rows(p, st.x)
+    bl, bu = _bound_masks(p)
+    viol = jnp.maximum(jnp.max(jnp.where(p.row_mask, -g, 0.0), initial=0.0),
+                       jnp.maximum(jnp.max(jnp.where(bl, p.lower - st.x, 0.0)),
+                                   jnp.max(jnp.where(bu, st.x - p.upper, 0.0))))
+    return Solution(x=st.x, f=f, g=g, mult_g=jnp.where(p.row_mask, p.row_scale * st.z, 0.0), mult_lower=st.zl,
+                    mult_upper=st.zu, status=st.status, iterations=st.it, max_violation=jnp.maximum(viol, 0.0))
+
+
+def solve(p, x0, cfg: IpmConfig = IpmConfig(), mu_init=None, z0=None) -> Solution:
+    """Solve a program from x0 (pure; jit and vmap apply: `jax.vmap(solve, (0, 0))` over stacked
+    programs of one layout and their starts)."""
+    return solution(p, solve_state(p, x0, cfg, mu_init, z0))
+
+
+solve_jit = jax.jit(solve, static_argnames=("cfg",))
+
+
+class IpmSolver:
+    """The interior-point method behind the solver interface of `strategies` (as ipopt.IpoptSolver):
+    `solve(program, x0, start=None, warm=None) -> (Solution, SolveStats)`. `warm` and `options` may
+    set the IpmConfig fields that IPOPT's options of the same name mean (mu_init, bound_push,
+    bound_frac, tol, acceptable_tol, acceptable_iter, max_iter); others are ignored. A primal–dual
+    start (a Solution) starts from its x and row multipliers with μ_0 = 1e-6."""
+
+    exact_hessian = True
+    warm_options = {"mu_init": 1e-3, "bound_push": 1e-6, "bound_frac": 1e-6}
+    retry_options = ({"mu_init": 1e-1}, {"mu_init": 1e-1, "bound_push": 1e-2, "bound_frac": 1e-2})
+
+    def __init__(self, config: IpmConfig = IpmConfig(), options=None):
+        self.config = config
+        self.options = dict(options or {})
+
+    def run_config(self, extra=None) -> IpmConfig:
+        names = {f.name for f in dataclasses.fields(IpmConfig)}
+        chosen = {k: v for k, v in {**(extra or {}), **self.options}.items() if k in names}
+        return dataclasses.replace(self.config, **chosen)
+
+    def solve(self, program, x0, start=None, warm=None):
+        import numpy as onp
+
+        from .solution import SolveStats, status_name
+
+        if start is not None:
+            cfg = self.run_config({**self.warm_options, "mu_init": 1e-6})
+            args = (program, jnp.asarray(start.x, jnp.float64), cfg, None, jnp.asarray(start.mult_g, jnp.float64))
+        else:
+            cfg = self.run_config(warm)
+            args = (program, jnp.asarray(x0, jnp.float64), cfg)
+        sol, t, compile_time = nlp.timed(solve_jit, *args)
+        sol = jax.tree_util.tree_map(onp.asarray, sol)
+        sol = dataclasses.replace(sol, f=float(sol.f), status=int(sol.status), iterations=int(sol.iterations),
+                                  max_violation=float(sol.max_violation))
+        return sol, SolveStats(message=status_name(sol.status), solve_time=t, eval_time=t, compile_time=compile_time,
+                               rows_passed=int(onp.asarray(program.row_mask).sum()),
+                               options=dataclasses.asdict(cfg))
