@@ -1,0 +1,68 @@
+"""The pure-JAX IPM against IPOPT on every problem of both tasks, from the same start.
+
+Each task is planned once with IPOPT (the planner's posed problems and starts); then the last posed
+version of each problem is solved by IPOPT (warm-start options) and by `ipm.solve` (μ_0 1e-3, bound
+push 1e-6) from the same point (P#a: the hand-pose IK start; P#b: the planner's x0 of its last sample
+set), with every row carried. Prints a markdown table: statuses, iterations, objectives, their
+relative difference, the largest |Δx|, the IPM's warm time (median of 3) and compile time, IPOPT's
+time.
+
+    python benchmarks/ipm_agreement.py [--tasks task2 task1]
+"""
+
+import argparse
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+from jaxplan import ipm, strategies  # noqa: E402
+from jaxplan.ipopt import WARM_START, IpoptSolver  # noqa: E402
+from jaxplan.report import machine  # noqa: E402
+from jaxplan.tasks import TaskPlanner  # noqa: E402
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--tasks", nargs="+", default=["task2", "task1"])
+    args = ap.parse_args()
+    cfg = ipm.IpmConfig(mu_init=1e-3, bound_push=1e-6, bound_frac=1e-6)
+    print(f"machine: {machine()}")
+    print("| task | problem | rows | IPOPT status / it | IPOPT f | IPM status / it | IPM f | rel. diff f | max abs dx "
+          "| IPM warm ms | IPM compile s | IPOPT ms |")
+    print("|---|---|---|---|---|---|---|---|---|---|---|---|")
+    for task in args.tasks:
+        pl = TaskPlanner(task)
+        pl.plan()
+        last = {b.name: b for b in pl.posed}
+        for name, b in last.items():
+            p = b.program
+            x = b.x0
+            if b.kind == "P#a":
+                x_ik, info = strategies.ik_start(p, b.x0)
+                x = x_ik if info["converged"] else b.x0
+            ip, stats = IpoptSolver(options=WARM_START).solve(p, x)
+            t0 = time.perf_counter()
+            jax.block_until_ready(ipm.solve_jit(p, jnp.asarray(x), cfg))
+            first = time.perf_counter() - t0
+            times = []
+            for _ in range(3):
+                t0 = time.perf_counter()
+                sol = jax.block_until_ready(ipm.solve_jit(p, jnp.asarray(x), cfg))
+                times.append(time.perf_counter() - t0)
+            warm = statistics.median(times)
+            rel = abs(float(sol.f) - ip.f) / max(abs(ip.f), 1e-300)
+            dx = float(jnp.max(jnp.abs(sol.x - ip.x)))
+            rows = int(p.row_mask.sum())
+            print(f"| {task} | {name} | {rows} | {ip.status} / {ip.iterations} | {ip.f:.10g} | {int(sol.status)} / "
+                  f"{int(sol.iterations)} | {float(sol.f):.10g} | {rel:.1e} | {dx:.1e} | {1e3 * warm:.0f} | "
+                  f"{first - warm:.1f} | {1e3 * stats.solve_time:.0f} |", flush=True)
+
+
+if __name__ == "__main__":
+    main()
