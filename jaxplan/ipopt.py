@@ -112,7 +112,7 @@ class _Callbacks:
     def hessian(self, x, lagrange, obj_factor):
         t0 = time.perf_counter()
         self._lam[self.rows] = lagrange
-        h = self.st.hess_values(nlp.hessian(self.p, x, self._lam, obj_factor))
+        h = self.st.hess_values(nlp.hessian_jit(self.p, x, self._lam, onp.float64(obj_factor)))
         self.eval_time += time.perf_counter() - t0
         return h
 

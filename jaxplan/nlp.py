@@ -123,7 +123,8 @@ _LAYOUTS: dict = {}
 
 def _shape_key(tree):
     leaves, treedef = jax.tree_util.tree_flatten(tree)
-    return treedef, tuple((onp.shape(x), onp.asarray(x).dtype.str) for x in leaves)
+    return treedef, tuple((onp.shape(x), (x.dtype if hasattr(x, "dtype") else onp.asarray(x).dtype).str)
+                          for x in leaves)
 
 
 def make_layout(n: int, groups, data) -> Layout:
