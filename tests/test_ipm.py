@@ -1,12 +1,13 @@
 """The pure-JAX interior-point method (jaxplan.ipm): known optima, multipliers, lanes of a batch,
-statuses instead of exceptions, and agreement with IPOPT on a problem of the planner."""
+statuses instead of exceptions, and agreement with IPOPT on the planner's problems (Task 1's first
+movement; all 17 problems in benchmarks/ipm_agreement.py)."""
 
 import jax
 import jax.numpy as jnp
 import numpy as onp
 
-from jaxplan import ipm, nlp, strategies
-from jaxplan.ipopt import WARM_START, IpoptSolver
+from jaxplan import ipm, nlp
+from jaxplan.ipopt import IpoptSolver
 from jaxplan.nlp import Group, program
 
 
@@ -72,24 +73,6 @@ def test_non_finite_values_are_a_status():
     assert int(sol.status) == -13
 
 
-def test_agrees_with_ipopt_on_task2_p1a1(task2):
-    from jaxplan.tasks import TaskPlanner
-
-    pl = TaskPlanner(task2, dry=True, movements=1)
-    pl.plan()
-    posed = pl.posed[0]
-    assert posed.name == "P1a1"
-    x_ik, info = strategies.ik_start(posed.program, posed.x0)
-    assert info["converged"]
-    ip, _ = IpoptSolver(options=WARM_START).solve(posed.program, x_ik)
-    cfg = ipm.IpmConfig(mu_init=1e-3, bound_push=1e-6, bound_frac=1e-6)
-    sol = ipm.solve_jit(posed.program, jnp.asarray(x_ik), cfg)
-    assert ip.status == 0 and int(sol.status) == 0
-    assert abs(float(sol.f) - ip.f) <= 1e-6 * abs(ip.f), (float(sol.f), ip.f)
-    assert onp.abs(onp.asarray(sol.x) - ip.x).max() <= 1e-4
-    assert float(sol.max_violation) <= 1e-6
-
-
 def test_planner_on_the_ipm_agrees_with_ipopt_on_task1_movement_1():
     """TaskPlanner(solver="ipm"): the same strategies (IK start, screening, known optimum) over the
     JAX solver; the plan is solved and verified, with IPOPT's objectives."""
@@ -103,3 +86,4 @@ def test_planner_on_the_ipm_agrees_with_ipopt_on_task1_movement_1():
         assert ra.name == rb.name and ra.status in (0, 1)
         assert abs(ra.objective - rb.objective) <= 1e-6 * max(1.0, abs(rb.objective)), (ra.name, ra.objective,
                                                                                        rb.objective)
+        assert onp.abs(ra.x - rb.x).max() <= 1e-4, ra.name
