@@ -152,17 +152,26 @@ def _theta_phi(p, x, s, mu):
     return jnp.where(good, theta, jnp.inf), jnp.where(good, phi, jnp.inf)
 
 
-def _error(p, grad, gt, Jt, st: IpmState, mu):
-    """IPOPT's scaled KKT error of the barrier problem with parameter mu."""
+def _residuals(p, grad, gt, Jt, st: IpmState, mu):
+    """(r_d, r_p, r_c, r_l, r_u) of the barrier problem with parameter mu at the state (masked)."""
     m = p.row_mask
     bl, bu = _bound_masks(p)
     dl, du = _gaps(p, st.x)
+    z, s = jnp.where(m, st.z, 0.0), jnp.where(m, st.s, 1.0)
+    zl, zu = jnp.where(bl, st.zl, 0.0), jnp.where(bu, st.zu, 0.0)
+    r_d = grad - Jt.T @ z - zl + zu
+    return (r_d, jnp.where(m, gt - s, 0.0), jnp.where(m, s * z - mu, 0.0), jnp.where(bl, dl * zl - mu, 0.0),
+            jnp.where(bu, du * zu - mu, 0.0))
+
+
+def _error(p, st: IpmState, residuals):
+    """IPOPT's scaled KKT error from `_residuals`."""
+    r_d, r_p, r_cs, r_l, r_u = residuals
+    m = p.row_mask
+    bl, bu = _bound_masks(p)
     zl, zu = jnp.where(bl, st.zl, 0.0), jnp.where(bu, st.zu, 0.0)
     z = jnp.where(m, st.z, 0.0)
-    r_d = grad - Jt.T @ z - zl + zu
-    r_p = jnp.where(m, gt - st.s, 0.0)
-    r_c = jnp.concatenate([jnp.where(m, st.s * z - mu, 0.0), jnp.where(bl, dl * zl - mu, 0.0),
-                           jnp.where(bu, du * zu - mu, 0.0)])
+    r_c = jnp.concatenate([r_cs, r_l, r_u])
     count = jnp.sum(m) + jnp.sum(bl) + jnp.sum(bu)
     total = jnp.sum(jnp.abs(z)) + jnp.sum(jnp.abs(zl)) + jnp.sum(jnp.abs(zu))
     s_d = jnp.maximum(S_MAX, total / jnp.maximum(count, 1)) / S_MAX
@@ -253,9 +262,9 @@ def _iteration(p, st: IpmState, cfg: IpmConfig) -> IpmState:
         & jnp.all(jnp.where(m[:, None], jnp.isfinite(Jt), True))
     gt = jnp.where(m, gt, 0.0)
     Jt = jnp.where(m[:, None], Jt, 0.0)
-    err0 = _error(p, grad, gt, Jt, st, 0.0)
+    err0 = _error(p, st, _residuals(p, grad, gt, Jt, st, 0.0))
     # μ update (monotone): the barrier problem solved well enough
-    err_mu = _error(p, grad, gt, Jt, st, st.mu)
+    err_mu = _error(p, st, _residuals(p, grad, gt, Jt, st, st.mu))
     mu = jnp.where(err_mu <= cfg.kappa_eps * st.mu,
                    jnp.maximum(cfg.tol / 10.0, jnp.minimum(cfg.kappa_mu * st.mu, st.mu ** cfg.theta_mu)), st.mu)
     # the Newton system, condensed
@@ -263,11 +272,7 @@ def _iteration(p, st: IpmState, cfg: IpmConfig) -> IpmState:
     s = jnp.where(m, st.s, 1.0)
     dl, du = _gaps(p, st.x)
     zl, zu = jnp.where(bl, st.zl, 0.0), jnp.where(bu, st.zu, 0.0)
-    r_d = grad - Jt.T @ z - zl + zu
-    r_p = jnp.where(m, gt - s, 0.0)
-    r_c = jnp.where(m, s * z - mu, 0.0)
-    r_l = jnp.where(bl, dl * zl - mu, 0.0)
-    r_u = jnp.where(bu, du * zu - mu, 0.0)
+    r_d, r_p, r_c, r_l, r_u = _residuals(p, grad, gt, Jt, st, mu)
     D = jnp.where(m, z / s, 0.0)
     sigma_x = jnp.where(bl, zl / dl, 0.0) + jnp.where(bu, zu / du, 0.0)
     H = nlp.lagrangian_hessian(p, st.x, -c * z, jnp.asarray(1.0, jnp.float64))
@@ -320,11 +325,13 @@ def _iteration(p, st: IpmState, cfg: IpmConfig) -> IpmState:
     x = st.x + alpha * dx
     s_new = jnp.where(m, s + alpha * ds, 1.0)
     z_new = jnp.where(m, z + a_d * dz, 0.0)
-    # IPOPT's safeguard keeps each multiplier within a factor κ_Σ of its centred value μ/s
-    z_new = jnp.where(m, jnp.clip(z_new, mu / (cfg.kappa_sigma * s_new), cfg.kappa_sigma * mu / s_new), 0.0)
+    # IPOPT's safeguard keeps each multiplier within a factor κ_Σ of its centred value μ/gap
+    def safeguard(v, gap, mask):
+        return jnp.where(mask, jnp.clip(v, mu / (cfg.kappa_sigma * gap), cfg.kappa_sigma * mu / gap), 0.0)
+
     dl_n, du_n = _gaps(p, x)
-    zl_new = jnp.where(bl, jnp.clip(zl + a_d * dzl, mu / (cfg.kappa_sigma * dl_n), cfg.kappa_sigma * mu / dl_n), 0.0)
-    zu_new = jnp.where(bu, jnp.clip(zu + a_d * dzu, mu / (cfg.kappa_sigma * du_n), cfg.kappa_sigma * mu / du_n), 0.0)
+    z_new = safeguard(z_new, s_new, m)
+    zl_new, zu_new = safeguard(zl + a_d * dzl, dl_n, bl), safeguard(zu + a_d * dzu, du_n, bu)
     step_ok = accepted & factored & jnp.all(jnp.isfinite(dx))
     new = IpmState(x=x, s=s_new, z=z_new, zl=zl_new, zu=zu_new, mu=mu, filter_theta=f_theta, filter_phi=f_phi,
                    filter_next=st.filter_next + augment.astype(st.filter_next.dtype), theta_max=st.theta_max,
