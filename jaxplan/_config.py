@@ -68,3 +68,28 @@ def enable_cache(root=None) -> Path | None:
 
 
 CACHE = enable_cache()
+
+COMPILE_EVENTS = ("/jax/core/compile/jaxpr_trace_duration", "/jax/core/compile/jaxpr_to_mlir_module_duration",
+                  "/jax/core/compile/backend_compile_duration")
+"""JAX's own timings of making a compiled program: tracing, lowering, and XLA compilation (or, with
+the persistent cache, loading it)."""
+_COMPILE = {"seconds": 0.0, "programs": 0}
+
+
+def _on_event(event, duration, **_):
+    if event in COMPILE_EVENTS:
+        _COMPILE["seconds"] += duration
+        _COMPILE["programs"] += event == COMPILE_EVENTS[-1]
+
+
+jax.monitoring.register_event_duration_secs_listener(_on_event)
+
+
+def compile_seconds() -> float:
+    """Seconds this process has spent tracing, lowering and compiling (or loading) JAX programs."""
+    return _COMPILE["seconds"]
+
+
+def compiled_programs() -> int:
+    """XLA programs this process has compiled or loaded from the persistent cache."""
+    return _COMPILE["programs"]

@@ -9,6 +9,8 @@ from pathlib import Path
 
 import numpy as onp
 
+from ._config import compile_seconds, compiled_programs
+
 START = time.perf_counter()  # when this module was loaded (jaxplan and jax are imported by then)
 
 
@@ -105,19 +107,27 @@ def _plan(args) -> int:
     print(paper_table(plan))
     print()
     print(verification_summary(plan.verification))
-    t_out = time.perf_counter()
+    t_out, c_out = time.perf_counter(), compile_seconds()
     if args.out:
         paths = save_plan(plan, robot, scene, args.out)
         print("\nwrote " + ", ".join(str(p) for p in paths.values()))
-    t_out = time.perf_counter() - t_out
-    compile_s = sum(r.compile_time for r in plan.problems)
-    solve_s = sum(r.solve_time for r in plan.problems)
-    other = plan.times.get("planning", 0.0) - compile_s - solve_s
-    print(f"\ntime [s]: compile {compile_s:.1f}, solve {solve_s:.1f}, other planning (tracing, set-up, "
-          f"refinement checks) {other:.1f}, verification {plan.times.get('verification', 0.0):.1f}, output "
-          f"{t_out:.1f}; since jaxplan was imported {time.perf_counter() - START:.1f}; "
+    t_out, c_out = time.perf_counter() - t_out, compile_seconds() - c_out
+    print("\n" + time_breakdown(plan, t_out, c_out) + f"; since jaxplan was imported "
+          f"{time.perf_counter() - START:.1f} ({compiled_programs()} programs compiled or loaded); "
           f"compilation cache: {_cache_text()}")
     return 0 if plan.all_solved and plan.verification["passed"] else 1
+
+
+def time_breakdown(plan, t_out: float, c_out: float) -> str:
+    """Where a plan's time went, seconds: JAX compilation (tracing, lowering, XLA or a cache load, in
+    every phase), the solvers, the rest of planning (set-up, strategies, refinement checks),
+    verification and output, each without its compilation."""
+    tm = plan.times
+    c_plan, c_ver = tm.get("planning_compile", 0.0), tm.get("verification_compile", 0.0)
+    solve_s = sum(r.solve_time for r in plan.problems)
+    other = tm.get("planning", 0.0) - c_plan - solve_s
+    return (f"time [s]: compile {c_plan + c_ver + c_out:.1f}, solve {solve_s:.1f}, other planning {other:.1f}, "
+            f"verification {tm.get('verification', 0.0) - c_ver:.1f}, output {t_out - c_out:.1f}")
 
 
 def _metrics(args) -> int:

@@ -265,6 +265,7 @@ def object_sphere_layout(size) -> tuple[onp.ndarray, float]:
     return onp.array(offsets), float(diam / 2.0)
 
 
+@jax.jit
 def object_in_hand(p_target, R_target, p_obj, R_obj, d_ho):
     """Pose of a grasped object in the hand frame, (p (3,), R (3, 3)).
 

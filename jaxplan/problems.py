@@ -205,6 +205,7 @@ class FinalData:
 FINAL_FAMILIES = ("hand_position", "hand_orientation", "obstacles", "other_target", "body", "arm_arm")
 
 
+@jax.jit
 def final_posture(x, d: FinalData):
     """Full posture (22,) from the P#a variables (14,) and the fixed hands."""
     return jnp.concatenate([x[:7], d.q_hand[0], x[7:], d.q_hand[1]])
@@ -418,6 +419,7 @@ def bounce_program(d: BounceData, lo, hi, num_real: int, own_rows, row_scaling: 
     return _scaled(p, row_scaling)
 
 
+@jax.jit
 def bounce_bounds(d: BounceData, robot: Robot):
     """Bounds of the P#b variables: θ_m ≤ θ_b ≤ θ_M (eq. 7) intersected with the joint limits of
     θ(t_i) at every sample (eq. 3), linear in one variable each: θ_m ≤ m_i + b_i(θ_b − θ_0) ≤ θ_M
@@ -439,6 +441,7 @@ def bounce_bounds(d: BounceData, robot: Robot):
     return jnp.concatenate(out_lo), jnp.concatenate(out_hi)
 
 
+@jax.jit
 def bounce_boundary(d: BounceData, x) -> Boundary:
     """The movement's Boundary with θ_b from the P#b solution x."""
     bd = d.boundary
@@ -456,3 +459,4 @@ def bounce_samples(d: BounceData, x):
     """Postures (N, 22) of the trajectory at the P#b sample times."""
     bd = bounce_boundary(d, x)
     return onp.asarray(evaluate(bd, onp.asarray(d.taus) * float(bd.T), d.bounce)[0])
+

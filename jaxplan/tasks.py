@@ -14,10 +14,12 @@ import dataclasses
 import math
 import time
 
+import jax
 import jax.numpy as jnp
 import numpy as onp
 
 from . import ipm, ipopt
+from ._config import compile_seconds
 from . import kinematics as K
 from . import problems as P
 from . import strategies as S
@@ -39,46 +41,15 @@ BOX_SCALING = {"ipopt": 0.02, "screen": 1.0 / 30.0}
 """Exact box rows (mm): IPOPT sees them in units of 50 mm (their gradient then has the size of the
 ellipsoid rows' near a column); screening carries those within 300 mm of their clearance at the
 threshold 10 (about where it carries a column's ellipsoid rows)."""
-SAMPLE_BUCKET = 4  # P#b sample counts are padded to a multiple of this (refinement re-uses compiles)
+MIN_SAMPLES = 8
+
+
+def padded_samples(k: int) -> int:
+    """The P#b sample count for k real samples: the next power of two, at least MIN_SAMPLES. The
+    padding rows are not model rows; a refinement that adds a few samples re-uses the compiled
+    evaluators, and a P#b compiles at most a few layouts however often it is refined."""
+    return max(MIN_SAMPLES, 1 << (int(k) - 1).bit_length())
 PRESET_SPACER = {"default": 0.0, "hump": math.radians(1.0)}
-
-
-
-
-
-
-
-
-
-
-
-
-# --------------------------------------------------------------------------- parameters
-
-
-
-
-
-
-
-
-
-
-
-
-
-
-# --------------------------------------------------------------------------- scene helpers
-
-
-
-
-
-
-
-
-
-
 
 
 # --------------------------------------------------------------------------- the planner
@@ -129,12 +100,6 @@ class TaskPlanner:
         self.world = W.World(self.scene, self.robot, collision)
         """The scene's goals, hand shapes, reach filter and collision data (world.World)."""
 
-    # ----------------------------------------------------------------- goals
-
-
-    # ----------------------------------------------------------------- arm data
-
-
     # ----------------------------------------------------------------- P#a
     def pose_final(self, name, stage, p, ad, q_ref, q_hand, x0) -> S.Posed:
         """P#a of a stage posed: goals of both hands, parameters p, collision data ad; x0 the start."""
@@ -146,12 +111,12 @@ class TaskPlanner:
             gp.append(point), gx.append(R[:, 0]), gz.append(R[:, 2])
         d = P.FinalData(
             robot=self.robot, q_ref=jnp.asarray(q_ref), q_hand=jnp.asarray(q_hand),
-            lam=jnp.full(14, float(p["lambda"])), arms=ad, goal_pos=jnp.asarray(onp.array(gp)),
-            goal_x=jnp.asarray(onp.array(gx)), goal_z=jnp.asarray(onp.array(gz)),
-            d_ho=jnp.asarray([self.world.hands[s]["d_ho"] for s in (0, 1)]),
-            beta=jnp.full(2, float(p["beta"])), delta=jnp.full(2, float(p["delta"])),
-            zeta_obs=jnp.asarray(float(p["zeta_obs"])), zeta_tar=jnp.asarray(float(p["zeta_tar"])),
-            gamma=jnp.asarray(float(p["gamma"])), arm_arm=self.scene.arm_arm,
+            lam=onp.full(14, float(p["lambda"])), arms=ad, goal_pos=onp.array(gp, float),
+            goal_x=onp.array(gx, float), goal_z=onp.array(gz, float),
+            d_ho=onp.array([self.world.hands[s]["d_ho"] for s in (0, 1)], float),
+            beta=onp.full(2, float(p["beta"])), delta=onp.full(2, float(p["delta"])),
+            zeta_obs=onp.float64(p["zeta_obs"]), zeta_tar=onp.float64(p["zeta_tar"]),
+            gamma=onp.float64(p["gamma"]), arm_arm=self.scene.arm_arm,
         )
         lo, hi = P.final_bounds(self.robot, PRESET_SPACER[self.preset])
         prog = P.final_program(d, lo, hi, self._row_scaling())
@@ -177,8 +142,7 @@ class TaskPlanner:
     def hand_errors(self, q, d: P.FinalData) -> dict:
         """Final hand pose errors of a P#a posture: position (mm), axis errors (norms), and the
         problem's tolerances: ‖e‖² ≤ β (mm²) and ‖x_H − x_t‖² + ‖z_H − z_t‖² ≤ δ."""
-        pts = K.both_arm_points(self.robot, P.split_posture(jnp.asarray(q))[0])
-        errs = [onp.asarray(a) for a in K.hand_pose_error(pts, d.goal_pos, d.goal_x, d.goal_z, d.d_ho)]
+        errs = [onp.asarray(a) for a in _hand_pose_errors(q, d)]
         out = {}
         for side, nm in enumerate(("right", "left")):
             e, ex, ez = (float(onp.linalg.norm(a[side])) for a in errs)
@@ -202,9 +166,9 @@ class TaskPlanner:
         own_rows = onp.full(N, own)
         d = P.BounceData(
             robot=self.robot, boundary=bd, taus=jnp.asarray(taus),
-            lam=jnp.full(P.bounce_num_vars(free_hands), float(p["lambda"])), arms=ad,
-            eps_obs=jnp.full(N, float(p["zeta_obs"])), eps_tar=jnp.full(N, float(p["zeta_tar"])),
-            psi=jnp.full(N, float(p["psi"])), eps_own=jnp.asarray(eps),
+            lam=onp.full(P.bounce_num_vars(free_hands), float(p["lambda"])), arms=ad,
+            eps_obs=onp.full(N, float(p["zeta_obs"])), eps_tar=onp.full(N, float(p["zeta_tar"])),
+            psi=onp.full(N, float(p["psi"])), eps_own=onp.asarray(eps, float),
             free_hands=free_hands, arm_arm=self.scene.arm_arm, bounce=self.bounce,
         )
         return d, own_rows
@@ -213,8 +177,8 @@ class TaskPlanner:
         """Generator: P#b with adaptive refinement, re-posed with the sample times where the fine check
         failed; yields each posed P#b, receives it solved; returns (ProblemResult, Boundary, added τ).
 
-        Sample counts are padded to a multiple of SAMPLE_BUCKET (padding rows are not model rows),
-        so a refinement re-uses the compiled functions.
+        Sample counts are padded (`padded_samples`: padding rows are not model rows), so a refinement
+        re-uses the compiled functions.
         """
         N_t = p["N_t"]
         base = onp.arange(1, N_t) / N_t
@@ -224,7 +188,7 @@ class TaskPlanner:
         runs, iterations = [], 0
         for attempt in range(self.max_refinements + 1):
             real = onp.sort(onp.concatenate([base, onp.asarray(extra, dtype=float)]))
-            N = int(math.ceil(len(real) / SAMPLE_BUCKET) * SAMPLE_BUCKET)
+            N = padded_samples(len(real))
             taus = onp.concatenate([real, onp.full(N - len(real), real[-1])])
             d, own_rows = self.bounce_data(p, ad, q0, qf, free_hands, taus, own_schedule)
             lo, hi = P.bounce_bounds(d, self.robot)
@@ -385,6 +349,11 @@ class TaskPlanner:
         return Plan(sc.name, problems, stages, params, None, refinements)
 
 
+@jax.jit
+def _hand_pose_errors(q, d: P.FinalData):
+    """kinematics.hand_pose_error of both hands at the posture q (22,) for P#a's goals, compiled."""
+    pts = K.both_arm_points(d.robot, P.split_posture(q)[0])
+    return K.hand_pose_error(pts, d.goal_pos, d.goal_x, d.goal_z, d.d_ho)
 
 
 def drive(steps, solve):
@@ -431,19 +400,18 @@ def _result(name, kind, N, N_t, added, M, solved, iterations, stats, slack, exac
                          violated=P.violations(slack, exact_boxes))
 
 
-
-
 def plan_task(scene, robot=None, overrides=None, preset="default", bounce="paper",
               collision="box", refine=True, verify=True, screen=10.0, **options) -> Plan:
     """Plan a whole task (e.g. "task1", "task2" or a Scene) and verify it independently."""
     planner = TaskPlanner(scene, robot, overrides, preset, bounce, collision, refine, screen=screen,
                           **options)
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), compile_seconds()
     plan = planner.plan()
-    times = {"planning": time.perf_counter() - t0}
+    times = {"planning": time.perf_counter() - t0, "planning_compile": compile_seconds() - c0}
     if not verify:
         return dataclasses.replace(plan, times=times)
-    t0 = time.perf_counter()
+    t0, c0 = time.perf_counter(), compile_seconds()
     report = verify_plan(planner.robot, plan)
     times["verification"] = time.perf_counter() - t0
+    times["verification_compile"] = compile_seconds() - c0
     return dataclasses.replace(plan, verification=report, times=times)

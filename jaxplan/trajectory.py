@@ -7,8 +7,11 @@ b(τ)·τ(1−τ)/(t_b(1−t_b)) (`bounce="hump"`, reference §4.2). Angles rad,
 Velocities and accelerations are exact closed forms (tested against autodiff).
 """
 
+import functools
+
 import jax
 import jax.numpy as jnp
+import numpy as onp
 
 from ._pytree import pytree_dataclass
 
@@ -33,9 +36,10 @@ class Boundary:
 
 def static_boundary(theta_0, theta_f, theta_b, T=1.0, t_b=0.5) -> Boundary:
     """A movement that starts and ends at rest (ω and α zero at both ends), as in the paper's tasks."""
-    z = jnp.zeros_like(jnp.asarray(theta_0, dtype=jnp.float64))
+    z = jnp.asarray(onp.zeros(onp.shape(theta_0)))  # a transfer, not a compiled kernel
     return Boundary(
-        jnp.asarray(theta_0), jnp.asarray(theta_f), jnp.asarray(theta_b), z, z, z, z,
+        jnp.asarray(theta_0, dtype=jnp.float64), jnp.asarray(theta_f, dtype=jnp.float64),
+        jnp.asarray(theta_b, dtype=jnp.float64), z, z, z, z,
         jnp.asarray(T, dtype=jnp.float64), jnp.asarray(t_b, dtype=jnp.float64),
     )
 
@@ -88,8 +92,10 @@ def bounce_profile(tau, t_b, bounce: str = "paper"):
     return w * s, dw * s + w * ds, ddw * s + 2 * dw * ds + w * dds
 
 
+@functools.partial(jax.jit, static_argnames="bounce")
 def evaluate(bd: Boundary, t, bounce: str = "paper"):
-    """θ, θ̇, θ̈ of eq. (1) at times t (s), any shape (...); returns three arrays (..., n)."""
+    """θ, θ̇, θ̈ of eq. (1) at times t (s), any shape (...); returns three arrays (..., n). Compiled
+    once per shape of t (called from the host by the planner and the checks)."""
     t = jnp.asarray(t, dtype=jnp.float64)
 
     def one(ti):

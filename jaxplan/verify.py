@@ -9,7 +9,6 @@ and δ; and that every problem was solved with its rows within problems.ROW_TOLE
 
 
 import jax
-import jax.numpy as jnp
 import numpy as onp
 
 from . import problems as P
@@ -45,8 +44,8 @@ def model_families(robot, bd, bounce, ctx, taus, N_t):
     n = len(taus)
     own = ctx.own_schedule is not None and ctx.arms.own_target_on
     eps_own = P.own_margin(taus, N_t, ctx.zeta_own, ctx.own_schedule) if own else onp.zeros(n)
-    rows, S = _model_rows(robot, jnp.asarray(Q), ctx.arms, jnp.full(n, ctx.eps_obs),
-                          jnp.full(n, ctx.eps_tar), jnp.full(n, ctx.psi), jnp.asarray(eps_own))
+    rows, S = _model_rows(robot, Q, ctx.arms, onp.full(n, ctx.eps_obs), onp.full(n, ctx.eps_tar),
+                          onp.full(n, ctx.psi), onp.asarray(eps_own, float))
     out = {}
     for name, v in rows.items():
         v = onp.asarray(v)

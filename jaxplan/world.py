@@ -143,7 +143,7 @@ class World:
             carried_radius=jnp.asarray(radius), obstacle_index=jnp.asarray(index),
             obstacle_on=jnp.asarray(on), other_target_on=other_on,
             own_target_on=own_on, exact_boxes=kind == "box",
-            exempt_from=jnp.full((2, len(obstacles)), NOT_EXEMPT, dtype=jnp.int32),
+            exempt_from=jnp.asarray(onp.full((2, len(obstacles)), NOT_EXEMPT, dtype=onp.int32)),
         )
 
     @staticmethod
