@@ -11,4 +11,13 @@ def sweep(*args, **kwargs):
 
     return run(*args, **kwargs)
 
+
+def differentiable(*args, **kwargs):
+    """A planned movement as a differentiable function of its parameters (see
+    jaxplan.differentiate.differentiable); imported lazily."""
+    from .differentiate import differentiable as make
+
+    return make(*args, **kwargs)
+
+
 __version__ = "0.1.0"

@@ -37,7 +37,7 @@ instead of 1e-12, Task 2's P1b and P2b took one more IPOPT iteration; measured).
 
 def check_preset(preset: str) -> str:
     """`preset` if it is one of PRESETS, else a ValueError naming it."""
-    if preset not in PRESETS:
+    if not isinstance(preset, str) or preset not in PRESETS:
         raise ValueError(f"preset: expected one of {sorted(PRESETS)}, got {preset!r}")
     return preset
 

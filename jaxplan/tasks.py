@@ -287,9 +287,7 @@ class TaskPlanner:
                 solved[stage] = qf
                 q_ref, x_prev = qf, res.x
             # ---- stages: leading retreat, plan (P#b), approach
-            lead = finals[0] if finals[0].startswith("post_") else None
-            pre = next((s for s in finals if s.startswith("pre_")), None)
-            final = next((s for s in finals if s in ("grasp", "place")), None)
+            lead, pre, final = stage_roles(finals)
             q_plan0 = q_start
             if lead is not None:
                 q_lead = solved[lead]
@@ -347,6 +345,17 @@ class TaskPlanner:
                   "solver": type(self.solver).__name__,
                   "row_scaling": self.row_scaling_table, "refine": self.refine, "planned_movements": self.movements}
         return Plan(sc.name, problems, stages, params, None, refinements)
+
+
+def stage_roles(finals) -> tuple:
+    """(lead, pre, final) of a movement's P#a stages: the leading post_* stage that the movement
+    retreats to first, the pre_* stage its P#b trajectory ends at, the grasp/place stage its approach
+    ends at; None where the movement has none (the P#b then starts at the movement's start, or ends
+    at home)."""
+    lead = finals[0] if finals[0].startswith("post_") else None
+    pre = next((s for s in finals if s.startswith("pre_")), None)
+    final = next((s for s in finals if s in ("grasp", "place")), None)
+    return lead, pre, final
 
 
 @jax.jit

@@ -1,0 +1,64 @@
+"""The cost of a derivative beside the cost of a solve: one movement of a task made differentiable
+(jaxplan.differentiate), medians over repeats after a first (compiling) call.
+
+    python benchmarks/sensitivity.py [--task task2] [--movement 1] [--repeats 5]
+
+Rows: the nominal plan (every problem solved by the planner), the chain re-solved at the nominal
+parameters (IPOPT from each nominal solution), a perturbed chain (one central-difference step),
+and the Jacobian of the metrics with respect to all parameters by jax.jacfwd (re-solves and the
+implicit-function-theorem tangents), beside the 2k re-solves of central differences.
+"""
+
+import argparse
+import statistics
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+import jax.numpy as jnp  # noqa: E402
+
+from jaxplan.differentiate import differentiable  # noqa: E402
+from jaxplan.report import machine  # noqa: E402
+
+
+def timed(fn, repeats):
+    first = time.perf_counter()
+    fn()
+    first = time.perf_counter() - first
+    runs = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        fn()
+        runs.append(time.perf_counter() - t0)
+    return first, statistics.median(runs)
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser()
+    ap.add_argument("--task", default="task2")
+    ap.add_argument("--movement", type=int, default=1)
+    ap.add_argument("--params", nargs="+", default=["t_b", "T", "gamma", "zeta_obs"])
+    ap.add_argument("--repeats", type=int, default=5)
+    args = ap.parse_args(argv)
+    print(f"machine: {machine()}")
+    t0 = time.perf_counter()
+    mv = differentiable(args.task, params=args.params, movement=args.movement)
+    plan_s = time.perf_counter() - t0
+    k = len(args.params)
+    name = args.params[0]
+    rows = [("nominal plan (planner, one run, compilation included)", plan_s, float("nan"))]
+    rows.append(("chain re-solved at the nominal parameters", *timed(lambda: mv({}), args.repeats)))
+    rows.append(("chain re-solved at a perturbed parameter", *timed(
+        lambda: mv({name: jnp.asarray(mv.nominal[name] + 1e-4)}), args.repeats)))
+    rows.append((f"jax.jacfwd of the metrics, {k} parameters", *timed(lambda: mv.jacobian(), args.repeats)))
+    print(f"{args.task} movement {args.movement}, parameters {args.params}")
+    print(f"{'what':<58} {'first s':>8} {'median s':>9}")
+    for what, first, med in rows:
+        print(f"{what:<58} {first:>8.2f} {med:>9.3f}")
+    print(f"{'central differences of the same (2k re-solves, estimated)':<58} {'':>8} {2 * k * rows[2][2]:>9.3f}")
+
+
+if __name__ == "__main__":
+    main()

@@ -1,0 +1,198 @@
+"""Differentiable movements: the trajectory, the hands' paths and their human-likeness metrics as
+functions of a movement's parameters, by the chain rule through the solutions of its problems.
+
+A movement's problems form a chain (tasks.TaskPlanner): P#a(k) has the posture of P#a(k−1) as its
+reference θ_ref; the P#b trajectory starts at the movement's start (or its leading post_* posture)
+and ends at its pre_* posture; eq. (1) then depends on T and t_b directly. `differentiable` plans the
+task once at the nominal parameters, then replays the movement's chain as a pure function of the
+parameters: each problem re-posed (`problems.repose`) and re-solved from its nominal solution as a
+primal–dual start (`sensitivity.differentiable`: the implicit function theorem at each solution).
+jax.jacfwd, jacrev and grad apply through the whole movement, also inside a user's own loss.
+
+The derivative is that of the nominal branch: the same local minima, the same row screening,
+refinement samples and active sets (an active-set change within a step is a non-smooth point, see
+`sensitivity`). The outputs are those of the movement's plan stage (the P#b trajectory, scope "plan"
+of plan_metrics), sampled at `samples` uniform times over [0, T].
+"""
+
+import dataclasses
+import functools
+
+import jax
+import jax.numpy as jnp
+
+from . import metrics as M
+from . import problems as P
+from . import sensitivity, strategies
+from .ipopt import IpoptSolver
+from .kinematics import points_batched
+from .params import bounce_name, final_name
+from .tasks import TaskPlanner, drive, stage_roles
+from .trajectory import evaluate
+
+PARAMETERS = ("beta", "delta", "zeta_obs", "zeta_tar", "gamma", "psi", "lambda", "T", "t_b")
+"""Movement parameters that can be differentiated (params.movement_params names and units)."""
+FINAL_PARAMETERS = ("beta", "delta", "zeta_obs", "zeta_tar", "gamma", "lambda")
+BOUNCE_PARAMETERS = ("T", "t_b", "zeta_obs", "zeta_tar", "psi", "lambda")
+SOLVER_OPTIONS = {"tol": 1e-10}
+"""IPOPT options of the re-solves (tighter than the planner's 1e-8, so that finite differences of
+re-solves resolve the derivatives they are compared with)."""
+
+
+@dataclasses.dataclass(frozen=True)
+class _Link:
+    """One problem of the chain: its nominal program and solution, and where its postures come from."""
+
+    name: str
+    stage: str | None
+    program: object
+    solve: object
+    ref: str | None = None
+    """P#a: the stage whose posture is θ_ref (None: the nominal, fixed)."""
+    start: str | None = None
+    """P#b: the stage whose posture is θ_0 (None: the nominal, fixed)."""
+    end: str | None = None
+    """P#b: the stage whose posture is θ_f (None: the nominal, fixed)."""
+
+
+class DifferentiableMovement:
+    """The plan stage of one movement as a differentiable function of `params` (see the module
+    docstring). Call it with a dict {name: value} (scalars, units of params.movement_params): it
+    returns a dict of outputs (`outputs`); `nominal` holds the planned values."""
+
+    def __init__(self, planner: TaskPlanner, movement: int, params, samples: int, solved: dict, overrides=None):
+        mi = movement - 1
+        self.planner, self.movement, self.params, self.samples = planner, movement, tuple(params), samples
+        self.solved, self.overrides = solved, overrides
+        p = planner.params[mi]
+        self.nominal = {k: float(p[k]) for k in self.params}
+        overrides = overrides or {}
+        self.psi_follows_gamma = "gamma" in self.params and "psi" not in self.params and not (
+            "psi" in overrides or f"m{movement}.psi" in overrides)
+        """ψ defaults to γ (params.movement_params): then d/dγ moves ψ of the P#b too."""
+        posed = {ps.name: ps for ps in planner.posed}  # the last posing of a refined P#b is the solved one
+        solver = IpoptSolver(planner.preset, {**(planner.solver.options or {}), **SOLVER_OPTIONS})
+        finals = list(planner.scene.movements[mi].finals)
+        lead, pre, _ = stage_roles(finals)
+        links, prev = [], None
+        for k, stage in enumerate(finals):
+            name = final_name(mi, k)
+            links.append(self._link(name, stage, posed[name].program, solver, solved[name], ref=prev))
+            prev = stage
+        name = bounce_name(mi)
+        links.append(self._link(name, None, posed[name].program, solver, solved[name], start=lead, end=pre))
+        self.links = tuple(links)
+
+    @staticmethod
+    def _link(name, stage, program, solver, solution, **roles):
+        pose = lambda values, p=program: P.repose(p, **values)  # noqa: E731
+        return _Link(name, stage, program, sensitivity.differentiable(pose, solver, solution), **roles)
+
+    def _values(self, link: _Link, theta: dict, postures: dict) -> dict:
+        if link.stage is not None:  # P#a
+            vals = {k: theta[k] for k in self.params if k in FINAL_PARAMETERS}
+            if link.ref is not None:
+                vals["q_ref"] = postures[link.ref]
+            return vals
+        vals = {k: theta[k] for k in self.params if k in BOUNCE_PARAMETERS}
+        if self.psi_follows_gamma:
+            vals["psi"] = theta["gamma"]
+        if link.start is not None:
+            vals["theta_0"] = postures[link.start]
+        if link.end is not None:
+            vals["theta_f"] = postures[link.end]
+        return vals
+
+    def for_movement(self, movement: int, params=None) -> "DifferentiableMovement":
+        """Another movement (1..the planned ones) of the same nominal plan, differentiable in
+        `params` (default these)."""
+        if isinstance(movement, bool) or not isinstance(movement, int) or not 1 <= movement <= self.planner.movements:
+            raise ValueError(f"movement = {movement!r}: expected an integer in 1..{self.planner.movements}")
+        return DifferentiableMovement(self.planner, movement, params or self.params, self.samples, self.solved,
+                                      self.overrides)
+
+    def _theta(self, theta) -> dict:
+        unknown = sorted(set(theta or {}) - set(self.params))
+        if unknown:
+            raise ValueError(f"parameters {unknown}: not differentiated here; expected some of {list(self.params)}")
+        return {k: jnp.asarray((theta or {}).get(k, v), jnp.float64) for k, v in self.nominal.items()}
+
+    def __call__(self, theta: dict | None = None) -> dict:
+        """The movement's plan stage at parameters theta ({name: value}; missing names: nominal):
+        t (K,) s, theta (K, 22) rad, hands (K, 2, 3) mm (right, left), theta_b (22,) rad, the
+        per-hand metrics.movement_metrics "right" and "left", and "sync" (metrics.synchrony_metrics,
+        left relative to right), and the solutions x of every problem of the chain. jax.grad,
+        jacfwd and jacrev of a user's function of it apply; not under jax.jit (the chain's solves
+        are host callbacks, run one at a time: XLA's CPU runtime can deadlock when independent
+        callbacks that run compiled code themselves execute concurrently)."""
+        return self._evaluate(self._theta(theta))
+
+    def _evaluate(self, theta: dict) -> dict:
+        postures, xs = {}, {}
+        for link in self.links[:-1]:
+            x = link.solve(self._values(link, theta, postures))
+            xs[link.name] = x
+            postures[link.stage] = P.final_posture(x, link.program.data)
+        b = self.links[-1]
+        vals = self._values(b, theta, postures)
+        x_b = b.solve(vals)
+        xs[b.name] = x_b
+        d = P.repose(b.program, **vals).data
+        return {**_stage_outputs(self.planner.robot, P.bounce_boundary(d, x_b), d.bounce, self.samples), "x": xs}
+
+    def jacobian(self, theta: dict | None = None, outputs=None):
+        """(values, Jacobians) at theta (default nominal): `outputs(values) -> pytree` selects what
+        is differentiated (default: the metrics "right", "left" and "sync"); Jacobians by jax.jacfwd,
+        a pytree of the outputs' structure whose leaves are {parameter: d output / d parameter}."""
+        select = outputs or _metrics
+        f = lambda th: select(self._evaluate(th))  # noqa: E731
+        theta = self._theta(theta)
+        return f(theta), jax.jacfwd(f)(theta)
+
+
+@functools.partial(jax.jit, static_argnames=("bounce", "samples"))
+def _stage_outputs(robot, bd, bounce: str, samples: int) -> dict:
+    """The outputs of a plan stage of eq. (1) sampled at `samples` uniform times over [0, T]."""
+    t = jnp.linspace(0.0, 1.0, samples) * bd.T
+    Q = evaluate(bd, t, bounce)[0]
+    right, left = points_batched(robot, Q)
+    hands = jnp.stack([right.hand, left.hand], axis=1)
+    speeds = [M.speed_from_positions(t, hands[:, k]) for k in (0, 1)]
+    return {"t": t, "theta": Q, "hands": hands, "theta_b": bd.theta_b,
+            "right": M.movement_metrics(t, hands[:, 0]), "left": M.movement_metrics(t, hands[:, 1]),
+            "sync": M.synchrony_metrics(t, speeds[0], speeds[1])}
+
+
+def _metrics(out: dict) -> dict:
+    return {k: out[k] for k in ("right", "left", "sync")}
+
+
+def differentiable(target, params=("t_b", "T"), movement: int = 1, overrides=None, samples: int = 201,
+                   **planner_options) -> DifferentiableMovement:
+    """Plan `target` (a task name or Scene) up to `movement` (1-based) at the nominal parameters and
+    return that movement's plan stage as a DifferentiableMovement of `params` (names of PARAMETERS).
+    planner_options: those of tasks.TaskPlanner (IPOPT only: the re-solves are IPOPT's)."""
+    params = tuple(params)
+    bad = [k for k in params if k not in PARAMETERS]
+    if bad or not params:
+        raise ValueError(f"params = {list(params)}: expected names among {list(PARAMETERS)}")
+    if isinstance(samples, bool) or not isinstance(samples, int) or samples < 8:
+        raise ValueError(f"samples = {samples!r}: expected an integer >= 8 (5-point derivative stencils)")
+    planner = TaskPlanner(target, overrides=overrides, movements=None, **planner_options)
+    if isinstance(movement, bool) or not isinstance(movement, int) or not 1 <= movement <= len(planner.params):
+        raise ValueError(f"movement = {movement!r}: expected an integer in 1..{len(planner.params)}")
+    planner = TaskPlanner(target, overrides=overrides, movements=movement, **planner_options)
+    if planner.solver.__class__ is not IpoptSolver:
+        raise ValueError("differentiable: solver must be 'ipopt' (the re-solves use IPOPT)")
+    solved = {}
+
+    def solve(posed):
+        out = strategies.solve(planner.policy, planner.solver, posed)
+        solved[posed.name] = out.solution
+        return out
+
+    plan = drive(planner.steps(), solve)
+    failed = [r.name for r in plan.problems if not r.success]
+    if failed:
+        raise sensitivity.SolveFailed(f"the nominal plan failed in {failed}: nothing to differentiate")
+    return DifferentiableMovement(planner, movement, params, samples, solved, overrides)
