@@ -1,6 +1,7 @@
 """Derivatives handed to IPOPT, on every problem of both tasks, against central finite differences."""
 
 import dataclasses
+import zlib
 
 import jax.numpy as jnp
 import numpy as onp
@@ -40,7 +41,7 @@ def test_derivatives_match_finite_differences(task, name):
     p, x0 = b.program, b.x0
     lo, hi = onp.asarray(p.lower), onp.asarray(p.upper)
     st = nlp.analyze(p)
-    rng = onp.random.default_rng(abs(hash(name)) % 1000)
+    rng = onp.random.default_rng(zlib.crc32(name.encode()) % 1000)  # not hash(): salted per process
     # a point between the initial guess and a random point inside the bounds
     x = onp.clip(x0 + 0.3 * (lo + (hi - lo) * rng.random(p.n) - x0), lo, hi)
     f, grad, g, Jd = nlp.first(p, x)

@@ -154,3 +154,18 @@ def test_movement_metric_derivatives_against_re_solves(movement2):
     assert abs(float(jac["ldlj"]["T"])) <= 1e-9 and abs(float(jac["tpr"]["T"])) <= 1e-9
     assert abs(float(jac["lag"]["gamma"])) > 1e-4 and abs(float(jac["tpr"]["t_b"])) > 1e-3
     assert abs(float(jac["tp_r"]["t_b"])) > 1e-3 and abs(float(jac["lag"]["T"])) > 1e-3
+
+
+def test_known_optimum_bounce_derivative_comes_from_eq1_alone(task1):
+    """Task 1's P1b is a known optimum (θ_b = θ_0, no active row): dθ_b/dp = 0, the bounce term
+    vanishes, so d/dt_b of every metric is 0 and T only rescales time: d(peak speed)/dT = −v/T."""
+    mv = differentiable(task1, params=("t_b", "T"), movement=1, samples=101)
+    sel = lambda o: {"theta_b": o["theta_b"], "peak": o["right"]["peak_speed"],  # noqa: E731
+                     "tpr": o["left"]["time_to_peak_ratio"]}
+    values, jac = mv.jacobian(outputs=sel)
+    assert onp.allclose(values["theta_b"], mv.links[-1].program.data.boundary.theta_0, atol=1e-7)
+    for name in ("t_b", "T"):
+        assert onp.abs(onp.asarray(jac["theta_b"][name])).max() <= 1e-9
+    assert abs(float(jac["peak"]["t_b"])) <= 1e-9 and abs(float(jac["tpr"]["t_b"])) <= 1e-9
+    T = mv.nominal["T"]
+    assert abs(float(jac["peak"]["T"]) + float(values["peak"]) / T) <= 1e-9 * float(values["peak"])
