@@ -181,7 +181,7 @@ def differentiable(target, params=("t_b", "T"), movement: int = 1, overrides=Non
     planner = TaskPlanner(target, overrides=overrides, movements=None, **planner_options)
     if isinstance(movement, bool) or not isinstance(movement, int) or not 1 <= movement <= len(planner.params):
         raise ValueError(f"movement = {movement!r}: expected an integer in 1..{len(planner.params)}")
-    planner = TaskPlanner(target, overrides=overrides, movements=movement, **planner_options)
+    planner.movements = movement  # plan up to this movement
     if planner.solver.__class__ is not IpoptSolver:
         raise ValueError("differentiable: solver must be 'ipopt' (the re-solves use IPOPT)")
     solved = {}

@@ -463,9 +463,12 @@ def bounce_samples(d: BounceData, x):
 
 # =========================================================================== parameters as values
 
-FINAL_PARAMETERS = ("beta", "delta", "zeta_obs", "zeta_tar", "gamma", "lambda", "goal_pos", "goal_x", "goal_z",
-                    "q_ref", "obstacle_center")
-BOUNCE_PARAMETERS = ("T", "t_b", "zeta_obs", "zeta_tar", "psi", "lambda", "theta_0", "theta_f", "obstacle_center")
+FINAL_FIELDS = {"beta": "beta", "delta": "delta", "zeta_obs": "zeta_obs", "zeta_tar": "zeta_tar", "gamma": "gamma",
+                "lambda": "lam", "goal_pos": "goal_pos", "goal_x": "goal_x", "goal_z": "goal_z", "q_ref": "q_ref"}
+BOUNCE_FIELDS = {"zeta_obs": "eps_obs", "psi": "psi", "lambda": "lam"}
+BOUNDARY_FIELDS = ("T", "t_b", "theta_0", "theta_f")
+FINAL_PARAMETERS = (*FINAL_FIELDS, "obstacle_center")
+BOUNCE_PARAMETERS = (*BOUNDARY_FIELDS, *BOUNCE_FIELDS, "zeta_tar", "obstacle_center")
 """The parameters `repose` can set (units as `params`: mm, mm², rad, s; goal_pos (2, 3) mm, goal axes
 (2, 3), q_ref / theta_0 / theta_f (22,) rad, obstacle_center (K, 3) mm, the others scalars or, for
 the per-hand β and δ, (2,))."""
@@ -473,6 +476,12 @@ the per-hand β and δ, (2,))."""
 
 def _full(like, value):
     return jnp.broadcast_to(jnp.asarray(value, jnp.float64), jnp.shape(like))
+
+
+def _set(obj, table, values):
+    """obj with the fields table[name] of the given values set (broadcast to the fields' shapes)."""
+    return dataclasses.replace(obj, **{field: _full(getattr(obj, field), values[name])
+                                       for name, field in table.items() if name in values})
 
 
 def _moved_obstacles(ad: ArmsData, center) -> ArmsData:
@@ -494,29 +503,18 @@ def repose(p: Program, **values) -> Program:
                          f"expected some of {list(names)}")
     v = values
     if final:
-        d = dataclasses.replace(
-            d, beta=_full(d.beta, v.get("beta", d.beta)), delta=_full(d.delta, v.get("delta", d.delta)),
-            zeta_obs=_full(d.zeta_obs, v.get("zeta_obs", d.zeta_obs)),
-            zeta_tar=_full(d.zeta_tar, v.get("zeta_tar", d.zeta_tar)),
-            gamma=_full(d.gamma, v.get("gamma", d.gamma)), lam=_full(d.lam, v.get("lambda", d.lam)),
-            goal_pos=_full(d.goal_pos, v.get("goal_pos", d.goal_pos)),
-            goal_x=_full(d.goal_x, v.get("goal_x", d.goal_x)), goal_z=_full(d.goal_z, v.get("goal_z", d.goal_z)),
-            q_ref=_full(d.q_ref, v.get("q_ref", d.q_ref)))
+        d = _set(d, FINAL_FIELDS, v)
         lower, upper = p.lower, p.upper
         ref = jnp.concatenate([d.q_ref[arm_slice(0)], d.q_ref[arm_slice(1)]])
         distance = dataclasses.replace(p.distance, w=d.lam, x_bar=ref)
     else:
+        d = _set(d, BOUNCE_FIELDS, v)
+        d = dataclasses.replace(d, boundary=_set(d.boundary, {k: k for k in BOUNDARY_FIELDS}, v))
+        if "zeta_tar" in v:  # ε_own is ζ_tar times its schedule's factors (1, 1/100, 0: own_margin)
+            eps_tar = _full(d.eps_tar, v["zeta_tar"])
+            factor = jnp.where(d.eps_tar > 0, d.eps_own / jnp.where(d.eps_tar > 0, d.eps_tar, 1.0), 0.0)
+            d = dataclasses.replace(d, eps_tar=eps_tar, eps_own=factor * eps_tar)
         bd = d.boundary
-        bd = dataclasses.replace(bd, T=_full(bd.T, v.get("T", bd.T)), t_b=_full(bd.t_b, v.get("t_b", bd.t_b)),
-                                 theta_0=_full(bd.theta_0, v.get("theta_0", bd.theta_0)),
-                                 theta_f=_full(bd.theta_f, v.get("theta_f", bd.theta_f)))
-        eps_tar = _full(d.eps_tar, v.get("zeta_tar", d.eps_tar))
-        # ε_own is ζ_tar times its schedule's factors (1, 1/100, 0: own_margin), so it scales with ζ_tar
-        factor = jnp.where(d.eps_tar > 0, d.eps_own / jnp.where(d.eps_tar > 0, d.eps_tar, 1.0), 0.0)
-        d = dataclasses.replace(
-            d, boundary=bd, eps_obs=_full(d.eps_obs, v.get("zeta_obs", d.eps_obs)), eps_tar=eps_tar,
-            eps_own=factor * eps_tar if "zeta_tar" in v else d.eps_own,
-            psi=_full(d.psi, v.get("psi", d.psi)), lam=_full(d.lam, v.get("lambda", d.lam)))
         lower, upper = bounce_bounds(d, d.robot)
         distance = dataclasses.replace(p.distance, w=d.lam, x_bar=x_from_theta_jnp(bd.theta_0, d.free_hands))
     if "obstacle_center" in v:

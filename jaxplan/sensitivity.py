@@ -123,18 +123,14 @@ def kkt_matrix(H, J_slots, slot_on, bound_on):
     return jnp.concatenate([top, bottom], axis=0)
 
 
-def _lagrangian_gradient(p: nlp.Program, x, lam):
-    """∇f − Jᵀλ at x, (n,)."""
-    def lagr(z):
-        f, g = nlp.objective_and_rows(p, z)
-        return f - jnp.dot(lam, g)
-
-    return jax.grad(lagr)(x)
-
-
 def _residuals(p: nlp.Program, x, lam):
     """What the derivative system differentiates in θ: (∇f − Jᵀλ, g, lower, upper) at fixed x, λ."""
-    return _lagrangian_gradient(p, x, lam), nlp.objective_and_rows(p, x)[1], p.lower, p.upper
+    def lagr(z):
+        f, g = nlp.objective_and_rows(p, z)
+        return f - jnp.dot(lam, g), g
+
+    grad, g = jax.grad(lagr, has_aux=True)(x)
+    return grad, g, p.lower, p.upper
 
 
 def tangent(pose: Callable, theta, dtheta, x, mult_g, act_arrays):
