@@ -64,6 +64,8 @@ class IpmConfig:
     """Rows g ≥ −f and bounds widened by f·max(1, |bound|), as IPOPT's option of this name (its
     default): Task 1's P1a1 ends 2.2e-6 in f and 1.8e-6 rad in x from IPOPT without it, 4.6e-15 rad
     with it (tol 1e-10; measured)."""
+    mult_push: float = 1e-3
+    """A primal–dual start's row multipliers: at least this fraction of their centred value μ/s."""
     mult_init_max: float = 1.0
     """Row multipliers start centred, z = μ/s, but at most this (IPOPT starts the slacks' bound
     multipliers at 1): rows violated at the start (s pushed to its floor) do not start with large
@@ -219,28 +221,50 @@ def _max_step(v, dv, tau, mask):
     return jnp.minimum(1.0, jnp.min(ratio, initial=jnp.inf))
 
 
-def init_state(p, x0, cfg: IpmConfig, mu_init=None, z0=None) -> IpmState:
+@pytree_dataclass
+class Start:
+    """Where and how a lane starts, as traced values (lanes with other starts or barrier options
+    share one compiled loop): x0 (n,), row multipliers z0 (m,, unscaled, used where `dual`), μ_0 and
+    IPOPT's bound_push / bound_frac."""
+
+    x: jnp.ndarray
+    z: jnp.ndarray
+    dual: jnp.ndarray
+    mu: jnp.ndarray
+    bound_push: jnp.ndarray
+    bound_frac: jnp.ndarray
+    mult_push: jnp.ndarray
+    """A primal–dual start's row multipliers are at least mult_push·μ/s (its centred value)."""
+
+
+def make_start(p, x0, cfg: IpmConfig, mu_init=None, z0=None) -> Start:
+    """The Start of x0 (and row multipliers z0 when given) with cfg's μ_0 (or mu_init) and pushes."""
+    f64 = jnp.float64
+    return Start(x=jnp.asarray(x0, f64), z=jnp.zeros(p.layout.m, f64) if z0 is None else jnp.asarray(z0, f64),
+                 dual=jnp.asarray(z0 is not None), mu=jnp.asarray(cfg.mu_init if mu_init is None else mu_init, f64),
+                 bound_push=jnp.asarray(cfg.bound_push, f64), bound_frac=jnp.asarray(cfg.bound_frac, f64),
+                 mult_push=jnp.asarray(cfg.mult_push, f64))
+
+
+def init_state(p, start: Start, cfg: IpmConfig) -> IpmState:
     """The start: x0 pushed into the bounds' interior (IPOPT's bound_push / bound_frac), slacks
     s = max(c∘g(x), push), multipliers centred (z = min(μ/s, mult_init_max), z_l = μ/(x − lower),
-    z_u = μ/(upper − x))
-    or z0 (m,) when given (unscaled row multipliers ≥ 0)."""
-    mu = jnp.asarray(cfg.mu_init if mu_init is None else mu_init, jnp.float64)
+    z_u = μ/(upper − x)) or, for a primal–dual start, max(z0/c, 10⁻³ μ/s)."""
+    mu = start.mu
     lo, up = p.lower, p.upper
     bl, bu = _bound_masks(p)
     lo0, up0 = jnp.where(bl, lo, -1e300), jnp.where(bu, up, 1e300)
     width = jnp.where(bl & bu, up0 - lo0, jnp.inf)
-    pl = jnp.minimum(cfg.bound_push * jnp.maximum(1.0, jnp.abs(jnp.where(bl, lo, 0.0))), cfg.bound_frac * width)
-    pu = jnp.minimum(cfg.bound_push * jnp.maximum(1.0, jnp.abs(jnp.where(bu, up, 0.0))), cfg.bound_frac * width)
-    x = jnp.clip(jnp.asarray(x0, jnp.float64), jnp.where(bl, lo0 + pl, -jnp.inf), jnp.where(bu, up0 - pu, jnp.inf))
+    pl = jnp.minimum(start.bound_push * jnp.maximum(1.0, jnp.abs(jnp.where(bl, lo, 0.0))), start.bound_frac * width)
+    pu = jnp.minimum(start.bound_push * jnp.maximum(1.0, jnp.abs(jnp.where(bu, up, 0.0))), start.bound_frac * width)
+    x = jnp.clip(start.x, jnp.where(bl, lo0 + pl, -jnp.inf), jnp.where(bu, up0 - pu, jnp.inf))
     _, g = nlp.objective_and_rows(p, x)
     gt = _scaled_rows(p, g)
     m = p.row_mask
-    s = jnp.where(m, jnp.maximum(gt, cfg.bound_push * jnp.maximum(1.0, jnp.abs(gt))), 1.0)
+    s = jnp.where(m, jnp.maximum(gt, start.bound_push * jnp.maximum(1.0, jnp.abs(gt))), 1.0)
     dl, du = _gaps(p, x)
-    if z0 is None:
-        z = jnp.where(m, jnp.minimum(mu / s, cfg.mult_init_max), 0.0)
-    else:
-        z = jnp.where(m, jnp.maximum(jnp.asarray(z0) / p.row_scale, mu / s * 1e-3), 0.0)
+    z = jnp.where(m, jnp.where(start.dual, jnp.maximum(start.z / p.row_scale, start.mult_push * mu / s),
+                               jnp.minimum(mu / s, cfg.mult_init_max)), 0.0)
     zl, zu = jnp.where(bl, mu / dl, 0.0), jnp.where(bu, mu / du, 0.0)
     zero = jnp.asarray(0.0, jnp.float64)
     theta0 = jnp.sum(jnp.where(m, jnp.abs(gt - s), 0.0))
@@ -347,10 +371,10 @@ def _iteration(p, st: IpmState, cfg: IpmConfig) -> IpmState:
     return jax.tree_util.tree_map(lambda a, b: jnp.where(stop, a, b), kept, stepped)
 
 
-def solve_state(p, x0, cfg: IpmConfig = IpmConfig(), mu_init=None, z0=None) -> IpmState:
-    """The final IpmState of the method from x0 (pure; jit and vmap apply)."""
+def solve_state(p, start: Start, cfg: IpmConfig = IpmConfig()) -> IpmState:
+    """The final IpmState of the method from a Start (pure; jit and vmap apply)."""
     q = relaxed(p, cfg.bound_relax_factor)
-    st = init_state(q, x0, cfg, mu_init, z0)
+    st = init_state(q, start, cfg)
 
     def cond(st):
         return (st.status == RUNNING) & (st.it < cfg.max_iter)
@@ -360,60 +384,111 @@ def solve_state(p, x0, cfg: IpmConfig = IpmConfig(), mu_init=None, z0=None) -> I
 
 
 def solution(p, st: IpmState) -> Solution:
-    """The Solution of a final state: unscaled row multipliers λ = c∘z, violation over the masked rows."""
-    f, g = nlp.objective_and_rows(p, st.x)
-    bl, bu = _bound_masks(p)
-    viol = jnp.maximum(jnp.max(jnp.where(p.row_mask, -g, 0.0), initial=0.0),
-                       jnp.maximum(jnp.max(jnp.where(bl, p.lower - st.x, 0.0)),
-                                   jnp.max(jnp.where(bu, st.x - p.upper, 0.0))))
-    return Solution(x=st.x, f=f, g=g, mult_g=jnp.where(p.row_mask, p.row_scale * st.z, 0.0), mult_lower=st.zl,
+    """The Solution of a final state: x projected onto the original bounds (IPOPT's
+    honor_original_bounds: the relaxed bounds let x pass them by up to bound_relax_factor), f and
+    g there, unscaled row multipliers λ = c∘z, violation over the masked rows."""
+    x = jnp.clip(st.x, p.lower, p.upper)
+    f, g = nlp.objective_and_rows(p, x)
+    viol = jnp.max(jnp.where(p.row_mask, -g, 0.0), initial=0.0)
+    return Solution(x=x, f=f, g=g, mult_g=jnp.where(p.row_mask, p.row_scale * st.z, 0.0), mult_lower=st.zl,
                     mult_upper=st.zu, status=st.status, iterations=st.it, max_violation=jnp.maximum(viol, 0.0))
 
 
+def solve_from(p, start: Start, cfg: IpmConfig = IpmConfig()) -> Solution:
+    """Solve a program from a Start (pure; `jax.vmap(solve_from, (0, 0, None))` over stacked
+    programs of one layout and their stacked starts)."""
+    return solution(p, solve_state(p, start, cfg))
+
+
 def solve(p, x0, cfg: IpmConfig = IpmConfig(), mu_init=None, z0=None) -> Solution:
-    """Solve a program from x0 (pure; jit and vmap apply: `jax.vmap(solve, (0, 0))` over stacked
-    programs of one layout and their starts)."""
-    return solution(p, solve_state(p, x0, cfg, mu_init, z0))
+    """Solve a program from x0 (and row multipliers z0), μ_0 = mu_init or cfg's (pure; jit and vmap
+    apply: `jax.vmap(solve, (0, 0))` over stacked programs of one layout and their starts)."""
+    return solve_from(p, make_start(p, x0, cfg, mu_init, z0), cfg)
 
 
 solve_jit = jax.jit(solve, static_argnames=("cfg",))
+solve_batch = jax.jit(jax.vmap(solve_from, (0, 0, None)), static_argnums=2)
+"""Stacked programs of one layout from stacked Starts, one compiled call (static cfg)."""
+
+TRACED = ("mu_init", "bound_push", "bound_frac", "mult_push")
+"""IpmConfig fields that a Start carries as values (they never make another compilation)."""
+
+
+def lanes_bucket(k: int) -> int:
+    """The batch size that k lanes are padded to (the next power of two): a compiled batch serves
+    every count up to it."""
+    return 1 << max(0, int(k) - 1).bit_length()
 
 
 class IpmSolver:
     """The interior-point method behind the solver interface of `strategies` (as ipopt.IpoptSolver):
-    `solve(program, x0, start=None, warm=None) -> (Solution, SolveStats)`. `warm` and `options` may
-    set the IpmConfig fields that IPOPT's options of the same name mean (mu_init, bound_push,
-    bound_frac, tol, acceptable_tol, acceptable_iter, max_iter); others are ignored. A primal–dual
-    start (a Solution) starts from its x and row multipliers with μ_0 = 1e-6."""
+    `solve(program, x0, start=None, warm=None) -> (Solution, SolveStats)` and the batched
+    `solve_many([(program, x0, start, warm), ...])`, which stacks the jobs of each layout and solves
+    them in one vmapped call (lanes padded to `lanes_bucket`, at most `max_lanes` per call). `warm`
+    and `options` may set the IpmConfig fields that IPOPT's options of the same name mean (mu_init,
+    bound_push, bound_frac, tol, acceptable_tol, acceptable_iter, max_iter); others are ignored. A
+    primal–dual start (a Solution) starts from its x and row multipliers with
+    `primal_dual_options`."""
 
     exact_hessian = True
     warm_options = {"mu_init": 1e-3, "bound_push": 1e-6, "bound_frac": 1e-6}
     retry_options = ({"mu_init": 1e-1}, {"mu_init": 1e-1, "bound_push": 1e-2, "bound_frac": 1e-2})
+    primal_dual_options = {"mu_init": 1e-8, "bound_push": 1e-8, "bound_frac": 1e-8, "mult_push": 1e-6}
+    """A start from a primal–dual estimate (the least-distance steps). Task 2's P1b at t_b 0.3, 0.5,
+    0.7 took 39, 54, 31 iterations in all with μ_0 = push = 1e-6 and 1e-3; 33, 29, 20 with these; with
+    μ_0 = 1e-9 25–27 but t_b = 0.7 stalled (measured)."""
 
-    def __init__(self, config: IpmConfig = IpmConfig(), options=None):
+    def __init__(self, config: IpmConfig = IpmConfig(), options=None, max_lanes: int = 256):
         self.config = config
         self.options = dict(options or {})
+        self.max_lanes = int(max_lanes)
 
     def run_config(self, extra=None) -> IpmConfig:
         names = {f.name for f in dataclasses.fields(IpmConfig)}
         chosen = {k: v for k, v in {**(extra or {}), **self.options}.items() if k in names}
         return dataclasses.replace(self.config, **chosen)
 
+    def _start(self, program, x0, start, warm):
+        """(static cfg, Start) of one job: the traced fields (TRACED) in the Start, defaults in cfg."""
+        if start is not None:
+            cfg = self.run_config(self.primal_dual_options)
+            st = make_start(program, start.x, cfg, None, start.mult_g)
+        else:
+            cfg = self.run_config(warm)
+            st = make_start(program, x0, cfg)
+        return dataclasses.replace(cfg, **{k: getattr(self.config, k) for k in TRACED}), st, cfg
+
     def solve(self, program, x0, start=None, warm=None):
+        return self.solve_many([(program, x0, start, warm)])[0]
+
+    def solve_many(self, jobs):
+        """[(program, x0, start, warm), ...] -> [(Solution, SolveStats), ...] in order: jobs of one
+        layout and static options run as one vmapped call per `max_lanes` (each lane's solve_time is
+        its share of the call's wall time; compile time goes to the first lane of a call)."""
         import numpy as onp
 
         from .solution import SolveStats, status_name
 
-        if start is not None:
-            cfg = self.run_config({**self.warm_options, "mu_init": 1e-6})
-            args = (program, jnp.asarray(start.x, jnp.float64), cfg, None, jnp.asarray(start.mult_g, jnp.float64))
-        else:
-            cfg = self.run_config(warm)
-            args = (program, jnp.asarray(x0, jnp.float64), cfg)
-        sol, t, compile_time = nlp.timed(solve_jit, *args)
-        sol = jax.tree_util.tree_map(onp.asarray, sol)
-        sol = dataclasses.replace(sol, f=float(sol.f), status=int(sol.status), iterations=int(sol.iterations),
-                                  max_violation=float(sol.max_violation))
-        return sol, SolveStats(message=status_name(sol.status), solve_time=t, eval_time=t, compile_time=compile_time,
-                               rows_passed=int(onp.asarray(program.row_mask).sum()),
-                               options=dataclasses.asdict(cfg))
+        prepared = [self._start(p, x, s, w) for p, x, s, w in jobs]
+        groups = {}
+        for i, ((p, _, _, _), (cfg, _, _)) in enumerate(zip(jobs, prepared)):
+            groups.setdefault((p.layout, cfg), []).append(i)
+        out = [None] * len(jobs)
+        for (_, cfg), idx in groups.items():
+            for a in range(0, len(idx), self.max_lanes):
+                chunk = idx[a:a + self.max_lanes]
+                pad = chunk + [chunk[-1]] * (lanes_bucket(len(chunk)) - len(chunk))
+                programs = nlp.stack([jobs[i][0] for i in pad])
+                starts = jax.tree_util.tree_map(lambda *v: jnp.stack(v), *[prepared[i][1] for i in pad])
+                sols, t, compile_time = nlp.timed(solve_batch, programs, starts, cfg)
+                sols = jax.tree_util.tree_map(onp.asarray, sols)
+                for k, i in enumerate(chunk):
+                    sol = jax.tree_util.tree_map(lambda v: v[k], sols)
+                    sol = dataclasses.replace(sol, f=float(sol.f), status=int(sol.status),
+                                              iterations=int(sol.iterations), max_violation=float(sol.max_violation))
+                    share = t / len(chunk)
+                    out[i] = (sol, SolveStats(message=status_name(sol.status), solve_time=share, eval_time=share,
+                                              compile_time=compile_time if k == 0 else 0.0,
+                                              rows_passed=int(onp.asarray(jobs[i][0].row_mask).sum()),
+                                              options=dataclasses.asdict(prepared[i][2])))
+        return out

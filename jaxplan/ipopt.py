@@ -8,7 +8,6 @@ original planner's options, reference §8.1).
 
 import time
 
-import cyipopt
 import numpy as onp
 
 from . import nlp
@@ -79,6 +78,8 @@ class _Callbacks:
             self.eval_time += time.perf_counter() - t0
             self._xv = onp.array(x, copy=True)
             if not (onp.isfinite(self._v[0]) and onp.all(onp.isfinite(self._v[1]))):
+                import cyipopt
+
                 raise cyipopt.CyIpoptEvaluationError()
         return self._v
 
@@ -154,6 +155,8 @@ class IpoptSolver:
         rows = onp.nonzero(mask)[0]
         opts = self.run_options(PRIMAL_DUAL_START if start is not None else warm)
         cb = _Callbacks(program, st, rows)
+        import cyipopt  # imported here: the JAX-only path (the batched IPM) runs without it
+
         prob = cyipopt.Problem(n=st.n, m=len(rows), problem_obj=cb, lb=lo, ub=hi,
                                cl=onp.zeros(len(rows)), cu=onp.full(len(rows), INF))
         scale = onp.asarray(program.row_scale, float)

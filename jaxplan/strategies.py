@@ -16,6 +16,7 @@ One frozen `SolvePolicy` holds the choices; the outcome is a `Solved` record.
 import dataclasses
 import time
 
+import jax
 import jax.numpy as jnp
 import numpy as onp
 
@@ -142,42 +143,126 @@ def least_distance_start(program, x, row_scale):
                         mult_upper=st.step.mult_hi, status=NOT_SOLVED, iterations=0, max_violation=0.0)
 
 
-def ik_start(program, x0, seed: int = 0):
-    """Hand-pose IK of a posed P#a from x0 (then from several starts when that one does not
-    converge): (x (14,), info with the residuals, whether they are below ik.CONVERGED, and the time
-    spent). seed > 0: the multi-start IK alone, with that seed's random starts (a retry)."""
+def _ik_args(program, x0):
     d = program.data
     qref = onp.stack([onp.asarray(d.q_ref)[arm_slice(s)] for s in (0, 1)])
-    lo, hi = (jnp.reshape(a, (2, 7)) for a in (program.lower, program.upper))
-    args = (d.robot, jnp.asarray(onp.reshape(x0, (2, 7))), jnp.asarray(qref), d.goal_pos, d.goal_x,
-            d.goal_z, d.d_ho, lo, hi)
-    info = {"method": "ik", "starts": 1, "time_s": 0.0, "compile_time_s": 0.0}
-    calls = [(ik.multi_start_ik_jit, {"seed": seed})] if seed else [(ik.hand_pose_ik_jit, {}),
-                                                                  (ik.multi_start_ik_jit, {})]
-    for fn, kw in calls:
-        (q, res), t, tc = nlp.timed(fn, *args, **kw)
-        info["time_s"] += t
-        info["compile_time_s"] += tc
-        res = onp.asarray(res)
-        if onp.all(res < ik.CONVERGED):
+    lo, hi = (onp.reshape(onp.asarray(a), (2, 7)) for a in (program.lower, program.upper))
+    return (d.robot, onp.reshape(onp.asarray(x0, float), (2, 7)), qref, d.goal_pos, d.goal_x, d.goal_z, d.d_ho,
+            lo, hi)
+
+
+_IK_FIRST = jax.jit(jax.vmap(lambda a: ik.hand_pose_ik(*a)))
+_IK_MULTI = jax.jit(jax.vmap(lambda a, seed: ik.multi_start_ik(*a, seed=seed), (0, None)))
+
+
+def _lanes(fn, lanes, *extra):
+    """fn(stacked lanes, *extra) on the lanes padded to ipm.lanes_bucket: (outputs per lane, seconds,
+    compile seconds)."""
+    from .ipm import lanes_bucket
+
+    pad = lanes + [lanes[-1]] * (lanes_bucket(len(lanes)) - len(lanes))
+    stacked = jax.tree_util.tree_map(lambda *v: jnp.stack([jnp.asarray(x) for x in v]), *pad)
+    out, t, tc = nlp.timed(fn, stacked, *extra)
+    out = jax.tree_util.tree_map(onp.asarray, out)
+    return [jax.tree_util.tree_map(lambda v: v[k], out) for k in range(len(lanes))], t, tc
+
+
+def ik_start_many(programs, x0s, seed: int = 0) -> list:
+    """Hand-pose IK of posed P#a from their x0, all lanes in one vmapped call (then the multi-start
+    IK, vmapped, for the lanes that did not converge): [(x (14,), info), ...] with the residuals,
+    whether they are below ik.CONVERGED, and each lane's share of the time. seed > 0: the
+    multi-start IK alone, with that seed's random starts (a retry)."""
+    args = [_ik_args(p, x) for p, x in zip(programs, x0s)]
+    infos = [{"method": "ik", "starts": 1, "time_s": 0.0, "compile_time_s": 0.0} for _ in args]
+    qs, todo = [None] * len(args), list(range(len(args)))
+    calls = [(_IK_MULTI, (seed,))] if seed else [(_IK_FIRST, ()), (_IK_MULTI, (0,))]
+    for fn, extra in calls:
+        if not todo:
             break
-        info["starts"] = 2 + ik.MULTI_START_RANDOM
-    info["residuals"] = res.tolist()
-    info["converged"] = bool(onp.all(res < ik.CONVERGED))
-    return onp.asarray(q).ravel(), info
+        outs, t, tc = _lanes(fn, [args[i] for i in todo], *extra)
+        left = []
+        for k, (i, (q, res)) in enumerate(zip(todo, outs)):
+            info = infos[i]
+            info["time_s"] += t / len(todo)
+            info["compile_time_s"] += tc if k == 0 else 0.0
+            qs[i] = q.ravel()
+            info["residuals"] = res.tolist()
+            info["converged"] = bool(onp.all(res < ik.CONVERGED))
+            if fn is _IK_MULTI or seed:
+                info["starts"] = 2 + ik.MULTI_START_RANDOM
+            if not info["converged"]:
+                left.append(i)
+        todo = left
+    return list(zip(qs, infos))
 
 
-def _solve_once(solver, program, x0, warm, least_distance, scale):
-    """One solve on the program's rows: from least-distance steps when asked (and consistent), else
-    from x0 with the `warm` options."""
+def ik_start(program, x0, seed: int = 0):
+    """`ik_start_many` of one problem: (x (14,), info)."""
+    return ik_start_many([program], [x0], seed)[0]
+
+
+def solve_jobs(solver, jobs) -> list:
+    """[(program, x0, start, warm), ...] solved: by the solver's batched `solve_many` where it has
+    one (the JAX IPM stacks each layout's jobs), else one `solve` after another."""
+    many = getattr(solver, "solve_many", None)
+    if many is not None:
+        return many(jobs)
+    return [solver.solve(p, x, start=s, warm=w) for p, x, s, w in jobs]
+
+
+def _solve_once_many(solver, programs, x0s, warms, least_distance, scales):
+    """One solve of each program on its rows: from least-distance steps when asked (and
+    consistent), else from x0 with its `warm` options."""
+    starts, extra = [None] * len(programs), [(0.0, 0)] * len(programs)
+    if least_distance:
+        for i, (p, x, c) in enumerate(zip(programs, x0s, scales)):
+            t0 = time.perf_counter()
+            ldp, starts[i] = least_distance_start(p, x, c)
+            extra[i] = (time.perf_counter() - t0, ldp.steps)
+    outs = solve_jobs(solver, list(zip(programs, x0s, starts, warms)))
     if not least_distance:
-        return solver.solve(program, x0, warm=warm)
-    t0 = time.perf_counter()
-    ldp, start = least_distance_start(program, x0, scale)
-    t = time.perf_counter() - t0
-    sol, stats = solver.solve(program, x0, start=start, warm=warm)
-    return sol, dataclasses.replace(stats, solve_time=stats.solve_time + t, eval_time=stats.eval_time + t,
-                                    ldp_steps=ldp.steps)
+        return outs
+    return [(sol, dataclasses.replace(stats, solve_time=stats.solve_time + t, eval_time=stats.eval_time + t,
+                                      ldp_steps=k)) for (sol, stats), (t, k) in zip(outs, extra)]
+
+
+def screened_many(solver, programs, x0s, thresholds, scales, warms, least_distance=False) -> list:
+    """`screened` of several programs together: each round solves every lane that needs another
+    one in one `solve_jobs` call. thresholds, scales, warms: one per lane."""
+    L = len(programs)
+    masks = [onp.asarray(p.row_mask, bool) for p in programs]
+    bounds = [(onp.asarray(p.lower, float), onp.asarray(p.upper, float)) for p in programs]
+    x_start = [onp.clip(onp.asarray(x, dtype=onp.float64), lo, hi) for x, (lo, hi) in zip(x0s, bounds)]
+    passed = [m.copy() for m in masks]
+    for i, th in enumerate(thresholds):
+        if th is not None:
+            _, g0 = nlp.values(programs[i], x_start[i])
+            passed[i] &= onp.asarray(g0) * scales[i] < th
+    runs, iterations, result = [[] for _ in range(L)], [0] * L, [None] * L
+    active = list(range(L))
+    while active:
+        outs = _solve_once_many(solver, [with_mask(programs[i], passed[i]) for i in active],
+                                [x_start[i] for i in active], [warms[i] for i in active], least_distance,
+                                [scales[i] for i in active])
+        again = []
+        for i, (sol, stats) in zip(active, outs):
+            runs[i].append(stats)
+            iterations[i] += int(sol.iterations)
+            result[i] = sol
+            th, c = thresholds[i], scales[i]
+            if th is None:
+                continue
+            g = onp.asarray(sol.g)
+            left = masks[i] & ~passed[i]
+            if not onp.any(left & (g * c < 0.5 * th)) or len(runs[i]) >= SCREEN_ROUNDS:
+                continue
+            passed[i] |= masks[i] & (g * c < th)
+            x_start[i] = onp.asarray(sol.x)
+            again.append(i)
+        active = again
+    return [(dataclasses.replace(result[i], iterations=iterations[i],
+                                 max_violation=max_violation(result[i].x, result[i].g, masks[i], *bounds[i])),
+             runs[i][0].plus(*runs[i][1:])) for i in range(L)]
 
 
 def screened(solver, program, x0, threshold, scale, warm=None, least_distance=False):
@@ -186,29 +271,7 @@ def screened(solver, program, x0, threshold, scale, warm=None, least_distance=Fa
     below threshold/2 (or violated), the rows below the threshold there are added and the solver
     runs again from that solution (at most SCREEN_ROUNDS runs). The result is a solution of the full
     program: every left-out row is inactive, with a zero multiplier. threshold None: one solve."""
-    mask = onp.asarray(program.row_mask, bool)
-    lo, hi = onp.asarray(program.lower, float), onp.asarray(program.upper, float)
-    x_start = onp.clip(onp.asarray(x0, dtype=onp.float64), lo, hi)
-    passed = mask.copy()
-    if threshold is not None:
-        _, g0 = nlp.values(program, x_start)
-        passed &= onp.asarray(g0) * scale < threshold
-    runs, iterations = [], 0
-    while True:
-        sol, stats = _solve_once(solver, with_mask(program, passed), x_start, warm, least_distance, scale)
-        runs.append(stats)
-        iterations += int(sol.iterations)
-        if threshold is None:
-            break
-        g = onp.asarray(sol.g)
-        left = mask & ~passed
-        if not onp.any(left & (g * scale < 0.5 * threshold)) or len(runs) >= SCREEN_ROUNDS:
-            break
-        passed |= mask & (g * scale < threshold)
-        x_start = onp.asarray(sol.x)
-    sol = dataclasses.replace(sol, iterations=iterations,
-                              max_violation=max_violation(sol.x, sol.g, mask, lo, hi))
-    return sol, runs[0].plus(*runs[1:])
+    return screened_many(solver, [program], [x0], [threshold], [scale], [warm], least_distance)[0]
 
 
 def _dry(program, x0):
@@ -226,89 +289,143 @@ def _dry(program, x0):
 
 def solve(policy: SolvePolicy, solver, posed: Posed) -> Solved:
     """Solve a posed P#a or P#b as the policy says."""
+    return solve_many(policy, solver, [posed])[0]
+
+
+def solve_many(policy: SolvePolicy, solver, posed: list) -> list:
+    """Solve several posed problems as the policy says, each strategy's solver runs of all of them
+    together (`solve_jobs`: one vmapped call per layout on the JAX IPM); [Solved, ...] in order. A
+    lane's result is what `solve` gives it alone (up to the batched arithmetic's roundoff)."""
     if policy.dry:
-        return _dry(posed.program, posed.x0)
-    if posed.kind == "P#b":
-        return solve_bounce(policy, solver, posed)
-    return solve_final(policy, solver, posed)
+        return [_dry(p.program, p.x0) for p in posed]
+    out = [None] * len(posed)
+    for kind, fn in (("P#b", solve_bounce_many), ("P#a", solve_final_many)):
+        idx = [i for i, p in enumerate(posed) if p.kind == kind]
+        if idx:
+            for i, solved in zip(idx, fn(policy, solver, [posed[i] for i in idx])):
+                out[i] = solved
+    return out
 
 
-def solve_bounce(policy: SolvePolicy, solver, posed: Posed) -> Solved:
-    """θ_b = θ_0 when it satisfies every row (`known_optimum`), else the solver with screening, from
-    the point and multipliers of least-distance QP steps (`least_distance`) or from x0 with
+def solve_bounce_many(policy: SolvePolicy, solver, posed: list) -> list:
+    """P#b: θ_b = θ_0 when it satisfies every row (`known_optimum`), else the solver with screening,
+    from the point and multipliers of least-distance QP steps (`least_distance`) or from x0 with
     the solver's warm options; after a failure, up to `retries` more solves from x0 with its
     retry_options."""
-    p, scale = posed.program, _screen_vector(policy, posed.program)
-    if policy.known_optimum:
-        # f is 0 only at x̄: if that satisfies every row, it is the optimum
-        done = known_optimum(p, p.distance.x_bar)
-        if done is not None:
-            return Solved(*done, {"method": "known_optimum"})
-    sol, stats = screened(solver, p, posed.x0, policy.screen, scale, solver.warm_options, policy.least_distance)
-    if stats.ldp_steps:
-        start = {"method": "least_distance", "steps": stats.ldp_steps}
-    else:
-        start = {"method": "previous"}
-        if policy.least_distance:
-            start["least_distance"] = "the linearized rows are inconsistent"
-    if sol.success or not policy.retries:
-        return Solved(sol, stats, start)
+    out, todo = [None] * len(posed), []
+    for i, ps in enumerate(posed):
+        if policy.known_optimum:
+            # f is 0 only at x̄: if that satisfies every row, it is the optimum
+            done = known_optimum(ps.program, ps.program.distance.x_bar)
+            if done is not None:
+                out[i] = Solved(*done, {"method": "known_optimum"})
+                continue
+        todo.append(i)
+    if not todo:
+        return out
+    progs = [posed[i].program for i in todo]
+    scales = [_screen_vector(policy, p) for p in progs]
+    x0s = [posed[i].x0 for i in todo]
+    first = screened_many(solver, progs, x0s, [policy.screen] * len(todo), scales,
+                          [solver.warm_options] * len(todo), policy.least_distance)
+    lanes = {}
+    for k, (i, (sol, stats)) in enumerate(zip(todo, first)):
+        if stats.ldp_steps:
+            start = {"method": "least_distance", "steps": stats.ldp_steps}
+        else:
+            start = {"method": "previous"}
+            if policy.least_distance:
+                start["least_distance"] = "the linearized rows are inconsistent"
+        if sol.success or not policy.retries:
+            out[i] = Solved(sol, stats, start)
+        else:
+            lanes[k] = {"sol": sol, "runs": [stats], "it": int(sol.iterations), "start": start,
+                        "fallback": {"first_status": int(sol.status), "retries": []}}
     # Retries from x0 with other barrier strategies (a warm start near an infeasible region can
     # stall in local infeasibility; adaptive μ or the preset's μ_0 explore more)
-    runs, iterations = [stats], int(sol.iterations)
-    fallback = {"first_status": int(sol.status), "retries": []}
     for options in solver.retry_options[:policy.retries]:
-        sol, stats = screened(solver, p, posed.x0, policy.screen, scale, options)
-        runs.append(stats)
-        iterations += int(sol.iterations)
-        fallback["retries"].append({"options": options, "status": int(sol.status)})
-        if sol.success:
+        failing = [k for k, v in lanes.items() if not v["sol"].success]
+        if not failing:
             break
-    return Solved(dataclasses.replace(sol, iterations=iterations), runs[0].plus(*runs[1:]), start, fallback)
+        res = screened_many(solver, [progs[k] for k in failing], [x0s[k] for k in failing],
+                            [policy.screen] * len(failing), [scales[k] for k in failing], [options] * len(failing))
+        for k, (sol, stats) in zip(failing, res):
+            v = lanes[k]
+            v["sol"], v["it"] = sol, v["it"] + int(sol.iterations)
+            v["runs"].append(stats)
+            v["fallback"]["retries"].append({"options": options, "status": int(sol.status)})
+    for k, v in lanes.items():
+        out[todo[k]] = Solved(dataclasses.replace(v["sol"], iterations=v["it"]), v["runs"][0].plus(*v["runs"][1:]),
+                              v["start"], v["fallback"])
+    return out
 
 
-def solve_final(policy: SolvePolicy, solver, posed: Posed) -> Solved:
-    """The hand-pose IK start (`start="ik"`) and the solver warm-started from it when it converged
-    (with row screening, under an exact Hessian), else from x0; if that fails, the reaching program
-    from x0 and the problem from its solution; then up to `retries` multi-start IK seed sets.
-    Iterations and times of every run (and of the IK) add up."""
-    p, x0 = posed.program, posed.x0
-    scale = _screen_vector(policy, p)
-    x_start, warm, start = x0, {}, {"method": "previous"}
+def solve_final_many(policy: SolvePolicy, solver, posed: list) -> list:
+    """P#a: the hand-pose IK start (`start="ik"`) and the solver warm-started from it when it
+    converged (with row screening, under an exact Hessian), else from x0; if that fails, the
+    reaching program from x0 and the problem from its solution; then up to `retries` multi-start IK
+    seed sets. Iterations and times of every run (and of the IK) add up."""
+    progs, x0s = [p.program for p in posed], [p.x0 for p in posed]
+    L = len(posed)
+    scales = [_screen_vector(policy, p) for p in progs]
+    x_start, warm, start = list(x0s), [{}] * L, [{"method": "previous"} for _ in range(L)]
     if policy.start == "ik":
-        x_ik, start = ik_start(p, x0)
-        if start["converged"]:
-            x_start, warm = x_ik, solver.warm_options
+        for i, (x_ik, info) in enumerate(ik_start_many(progs, x0s)):
+            start[i] = info
+            if info["converged"]:
+                x_start[i], warm[i] = x_ik, solver.warm_options
     # Near the solution (a converged IK start), the solver carries only the rows within reach of
     # activity; not with the L-BFGS Hessian (hump), which then fails Task 1's P2a1 (3000
     # iterations with its 8 nearest rows, 43 with all 118; measured).
     exact = solver.exact_hessian
-    screen = policy.screen if start.get("converged") and exact else None
-    sol, stats = screened(solver, p, x_start, screen, scale, warm)
-    stats = stats.plus(extra_time=start.get("time_s", 0.0), extra_compile=start.get("compile_time_s", 0.0))
-    if sol.success:
-        return Solved(sol, stats, start)
+    screens = [policy.screen if s.get("converged") and exact else None for s in start]
+    first = screened_many(solver, progs, x_start, screens, scales, warm)
+    out, lanes = [None] * L, {}
+    for i, (sol, stats) in enumerate(first):
+        stats = stats.plus(extra_time=start[i].get("time_s", 0.0), extra_compile=start[i].get("compile_time_s", 0.0))
+        if sol.success:
+            out[i] = Solved(sol, stats, start[i])
+        else:
+            lanes[i] = {"first": sol, "runs": [stats]}
+    if not lanes:
+        return out
     # Fallback: reach the goal without the thin hand rows first (a collision-free posture near the
     # target), then solve P#a from there.
-    first = sol
-    r_sol, r_stats = solver.solve(reach_program(p), x0)
-    sol, last = solver.solve(p, r_sol.x)
-    fallback = {"first_status": int(first.status), "reach_status": int(r_sol.status),
-                "reach_iterations": int(r_sol.iterations)}
-    runs = [stats, r_stats, last]
-    iterations = int(first.iterations) + int(r_sol.iterations) + int(sol.iterations)
-    extra = 0.0
+    idx = list(lanes)
+    reached = solve_jobs(solver, [(reach_program(progs[i]), x0s[i], None, None) for i in idx])
+    again = solve_jobs(solver, [(progs[i], r.x, None, None) for i, (r, _) in zip(idx, reached)])
+    for i, (r_sol, r_stats), (sol, last) in zip(idx, reached, again):
+        v = lanes[i]
+        v["fallback"] = {"first_status": int(v["first"].status), "reach_status": int(r_sol.status),
+                         "reach_iterations": int(r_sol.iterations)}
+        v["runs"] += [r_stats, last]
+        v["it"] = int(v["first"].iterations) + int(r_sol.iterations) + int(sol.iterations)
+        v["sol"], v["extra"] = sol, 0.0
     for seed in range(1, policy.retries + 1):  # multi-start IK with other seeds
-        if sol.success:
+        failing = [i for i in idx if not lanes[i]["sol"].success]
+        if not failing:
             break
-        x_ik, info = ik_start(p, x0, seed)
-        extra += info["time_s"]
-        if not info["converged"]:
-            fallback.setdefault("retries", []).append({"seed": seed, "ik_converged": False})
+        iks = ik_start_many([progs[i] for i in failing], [x0s[i] for i in failing], seed)
+        ok = []
+        for i, (x_ik, info) in zip(failing, iks):
+            lanes[i]["extra"] += info["time_s"]
+            if info["converged"]:
+                ok.append((i, x_ik))
+            else:
+                lanes[i]["fallback"].setdefault("retries", []).append({"seed": seed, "ik_converged": False})
+        if not ok:
             continue
-        sol, last = screened(solver, p, x_ik, policy.screen if exact else None, scale, solver.warm_options)
-        runs.append(last)
-        iterations += int(sol.iterations)
-        fallback.setdefault("retries", []).append({"seed": seed, "status": int(sol.status)})
-    return Solved(dataclasses.replace(sol, iterations=iterations), runs[0].plus(*runs[1:], extra_time=extra),
-                  start, fallback)
+        res = screened_many(solver, [progs[i] for i, _ in ok], [x for _, x in ok],
+                            [policy.screen if exact else None] * len(ok), [scales[i] for i, _ in ok],
+                            [solver.warm_options] * len(ok))
+        for (i, _), (sol, last) in zip(ok, res):
+            v = lanes[i]
+            v["runs"].append(last)
+            v["it"] += int(sol.iterations)
+            v["sol"] = sol
+            v["fallback"].setdefault("retries", []).append({"seed": seed, "status": int(sol.status)})
+    for i in idx:
+        v = lanes[i]
+        out[i] = Solved(dataclasses.replace(v["sol"], iterations=v["it"]),
+                        v["runs"][0].plus(*v["runs"][1:], extra_time=v["extra"]), start[i], v["fallback"])
+    return out

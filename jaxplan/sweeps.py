@@ -245,6 +245,106 @@ class IpoptBackend:
             yield index, row
 
 
+def _guarded(gen):
+    """A planner generator whose exception becomes its result (a lane fails alone)."""
+    try:
+        return (yield from gen)
+    except KeyboardInterrupt:
+        raise
+    except Exception as err:
+        return err
+
+
+VERIFY_METHODS = ("jax", "trimesh")
+
+
+class JaxBackend:
+    """Solves the cases of a sweep in lock-step batches with the pure-JAX IPM: `chunk` cases at a
+    time, each round of their posed problems solved together (`strategies.solve_many`: one vmapped
+    call per problem layout, so refined P#b of another sample count run as their own group).
+
+    Verification at 10·N_t samples in JAX (`verify="jax"`: the model check and the exact sphere–box
+    distances of `geometry`), or with trimesh per case (`verify="trimesh"`, the IPOPT backend's
+    check), or none (False). A case that raises, or whose planner fails, is a row with its status, as
+    in IpoptBackend; a chunk's rows are yielded (and written) when the chunk finishes; each row's
+    plan_time_s is its share of the chunk's wall time. Cases are independent of their chunk (no warm
+    start between cases), so a resumed sweep gives the rows an uninterrupted one does, up to the
+    batched arithmetic's roundoff.
+    """
+
+    name = "jax"
+
+    def __init__(self, chunk=64, preset="default", bounce="paper", collision="box", refine=True, screen=10.0,
+                 verify="jax", robot="aros", start="ik", known_optimum=True, least_distance=True):
+        check_options(preset=preset, bounce=bounce, collision=collision, start=start, screen=screen,
+                      refine=refine, known_optimum=known_optimum, least_distance=least_distance)
+        if isinstance(chunk, bool) or not isinstance(chunk, int) or chunk < 1:
+            raise ValueError(f"chunk = {chunk!r}: expected an integer >= 1 (cases solved together)")
+        if verify is not False and verify not in VERIFY_METHODS:
+            raise ValueError(f"verify = {verify!r}: expected one of {list(VERIFY_METHODS)} or False")
+        self.opts = dict(chunk=chunk, preset=preset, bounce=bounce, collision=collision, refine=refine,
+                         screen=screen, verify=verify, robot=str(robot), start=start,
+                         known_optimum=known_optimum, least_distance=least_distance)
+        self.robot = load_robot(robot)
+
+    def options(self) -> dict:
+        return dict(self.opts)
+
+    def run(self, target: Target, cases, scope: str = "plan"):
+        """Yield (index, row) for each (index, case) of `cases`, a chunk at a time."""
+        from .strategies import solve_many
+        from .tasks import drive_many
+        from .verify import verify_plan
+
+        o = self.opts
+        cases = list(cases)
+        for a in range(0, len(cases), o["chunk"]):
+            chunk = cases[a:a + o["chunk"]]
+            start = time.perf_counter()
+            rows, planners = {}, {}
+            for index, case in chunk:
+                try:
+                    scene, overrides = split_case(target, case)
+                    planners[index] = TaskPlanner(scene, self.robot, overrides, o["preset"], o["bounce"],
+                                                  o["collision"], o["refine"], screen=o["screen"],
+                                                  movements=target.movements, start=o["start"],
+                                                  known_optimum=o["known_optimum"],
+                                                  least_distance=o["least_distance"], solver="ipm")
+                except Exception as err:
+                    rows[index] = {"status": "error", "error": f"{type(err).__name__}: {err}"}
+            order = list(planners)
+            if order:
+                first = planners[order[0]]
+                try:
+                    plans = drive_many([_guarded(planners[i].steps()) for i in order],
+                                       lambda batch: solve_many(first.policy, first.solver, batch))
+                except KeyboardInterrupt:
+                    raise
+                except Exception as err:  # the batch itself failed: every lane is a row with why
+                    plans = [err] * len(order)
+                for index, plan in zip(order, plans):
+                    try:
+                        if isinstance(plan, Exception):
+                            raise plan
+                        if o["verify"]:
+                            plan = dataclasses.replace(plan, verification=verify_plan(
+                                self.robot, plan, distances=o["verify"]))
+                        rows[index] = plan_row(self.robot, plan, scope)
+                    except KeyboardInterrupt:
+                        raise
+                    except Exception as err:
+                        rows[index] = {"status": "error", "error": f"{type(err).__name__}: {err}"}
+            share = (time.perf_counter() - start) / len(chunk)
+            for index, _ in chunk:
+                rows[index]["plan_time_s"] = share
+                yield index, rows[index]
+
+
+BACKENDS = {"ipopt": IpoptBackend, "jax": JaxBackend}
+SOLVER_BACKENDS = {"ipopt": "ipopt", "ipm": "jax"}
+"""A sweep file's `[options] solver` names the backend: IPOPT one case at a time, or the IPM batched."""
+
+
 # --------------------------------------------------------------------------- storage
 
 
@@ -431,8 +531,9 @@ def sweep(target, grid: dict | None = None, cases: list | None = None, out=None,
     target: "task2", "task1:m1" (first movement only), a scene path or a Scene.
     grid: {name: [values]} for a full grid, or cases: [{name: value}, ...] (exactly one of them).
     out: output directory (default out/sweeps/<target>-<hash of the spec>, so rerunning the same
-    call resumes it). backend: an object with name, options() and run(target, [(index, case)],
-    scope) yielding (index, row) (default IpoptBackend(**backend_options)). scope: metric segments,
+    call resumes it). backend: "ipopt" (IpoptBackend(**backend_options), the default; also
+    `solver="ipopt"`), "jax" (JaxBackend: the batched IPM; also `solver="ipm"`) or an object with
+    name, options() and run(target, [(index, case)], scope) yielding (index, row). scope: metric segments,
     "plan" (each movement's P#b trajectory), "movement" or "task". max_cases: stop after running
     this many new cases (the rest resume later). Ctrl-C stops after writing the finished cases.
     """
@@ -445,13 +546,24 @@ def sweep(target, grid: dict | None = None, cases: list | None = None, out=None,
                                   or max_cases < 0):
         raise ValueError(f"max_cases = {max_cases!r}: expected an integer >= 0 (or None: every case)")
     case_list = check_cases(t, grid_cases(grid) if grid is not None else list(cases))
-    if backend is None:
-        known = set(inspect.signature(IpoptBackend).parameters)
+    if backend is None or isinstance(backend, str):
+        solver = backend_options.pop("solver", None)
+        if solver is not None and solver not in SOLVER_BACKENDS:
+            raise ValueError(f"solver = {solver!r}: expected one of {sorted(SOLVER_BACKENDS)}")
+        if backend is None:
+            backend = SOLVER_BACKENDS[solver or "ipopt"]
+        elif solver is not None and SOLVER_BACKENDS[solver] != backend:
+            raise ValueError(f"solver = {solver!r} and backend = {backend!r} disagree: the {backend} backend "
+                             f"solves with {[k for k, v in SOLVER_BACKENDS.items() if v == backend][0]!r}")
+        if backend not in BACKENDS:
+            raise ValueError(f"backend = {backend!r}: expected one of {sorted(BACKENDS)} or a backend object")
+        cls = BACKENDS[backend]
+        known = set(inspect.signature(cls).parameters)
         unknown = sorted(set(backend_options) - known)
         if unknown:
-            raise ValueError(f"sweep: unknown options {unknown} of the IPOPT backend; expected some of "
+            raise ValueError(f"sweep: unknown options {unknown} of the {backend} backend; expected some of "
                              f"{sorted(known)}")
-        backend = IpoptBackend(**backend_options)
+        backend = cls(**backend_options)
     elif backend_options:
         raise ValueError(f"sweep: options {sorted(backend_options)} go to the backend's constructor")
     cols = columns(t, case_list, scope)

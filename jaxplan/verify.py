@@ -9,11 +9,12 @@ and δ; and that every problem was solved with its rows within problems.ROW_TOLE
 
 
 import jax
+import jax.numpy as jnp
 import numpy as onp
 
+from . import geometry as G
 from . import problems as P
 from .solution import STATUS_OK
-from .meshes import sphere_box_distance
 from .trajectory import evaluate
 
 
@@ -83,32 +84,64 @@ def model_check(robot, bd, bounce, ctx, taus, N_t):
     return worst, where
 
 
-def true_distances(S, ctx):
-    """Worst true sphere-to-box distance per arm and box, {(side, box): (mm, τ index)}; S (N, 2, n, 4)."""
+DISTANCE_METHODS = ("trimesh", "jax")
+"""How `true_distances` measures the real boxes: trimesh's mesh distance (independent of the
+problems' code) or `geometry.sphere_box_clearance` in JAX (exact, batched, one compiled call)."""
+
+
+@jax.jit
+def _box_clearances(spheres, boxes):
+    """(B, k) sphere_box_clearance of spheres (k, 4) and stacked boxes (B,), mm."""
+    return jax.vmap(lambda b: jax.vmap(lambda s: G.sphere_box_clearance(s, b))(spheres))(boxes)
+
+
+def box_clearances(spheres, boxes) -> onp.ndarray:
+    """True distances (mm, negative inside) from the spheres (k, 4) to scene boxes (a sequence of
+    `scene.Box`), in JAX: (len(boxes), k)."""
+    b = G.make_boxes(onp.stack([x.position for x in boxes]), onp.stack([x.rotation for x in boxes]),
+                     onp.stack([x.size for x in boxes]))
+    return onp.asarray(_box_clearances(jnp.asarray(onp.asarray(spheres, float).reshape(-1, 4)), b))
+
+
+def true_distances(S, ctx, method: str = "trimesh"):
+    """Worst true sphere-to-box distance per arm and box, {(side, box): (mm, τ index)}; S (N, 2, n, 4);
+    method one of DISTANCE_METHODS."""
+    if method not in DISTANCE_METHODS:
+        raise ValueError(f"distances = {method!r}: expected one of {list(DISTANCE_METHODS)}")
+    from .meshes import sphere_box_distance  # trimesh: only for the independent check
+
     out = {}
     N, _, n, _ = S.shape
+    every = {side: box_clearances(S[:, side], ctx.boxes) for side in (0, 1)} if method == "jax" and ctx.boxes \
+        else None
     for side in (0, 1):
-        for box in ctx.boxes:
+        for bi, box in enumerate(ctx.boxes):
             first = n
             for s, name, k in ctx.exempt:
                 if s == side and name == box.name:
                     first = min(first, k)
             sph = S[:, side, :n]
             keep = onp.arange(n) < first if first < n else onp.ones(n, bool)
-            d = sphere_box_distance(sph[:, keep].reshape(-1, 4), box).reshape(N, int(keep.sum()))
+            if every is not None:
+                d = every[side][bi].reshape(N, n)[:, keep]
+            else:
+                d = sphere_box_distance(sph[:, keep].reshape(-1, 4), box).reshape(N, int(keep.sum()))
             i = int(onp.argmin(d.min(axis=1)))
             out[(side, box.name)] = (float(d.min()), i)
     return out
 
 
-def verify_plan(robot, plan, factor: int = 10) -> dict:
-    """Check every stage of a plan; returns a JSON-ready report with `passed` and its failures."""
+def verify_plan(robot, plan, factor: int = 10, distances: str = "trimesh") -> dict:
+    """Check every stage of a plan; returns a JSON-ready report with `passed` and its failures.
+    distances: how the true sphere–box distances are measured (DISTANCE_METHODS)."""
+    if distances not in DISTANCE_METHODS:
+        raise ValueError(f"distances = {distances!r}: expected one of {list(DISTANCE_METHODS)}")
     stages, failures = [], []
     for st in plan.stages:
         taus = fine_taus(st.N_t, factor)
         fam, S, Q = model_families(robot, st.boundary, st.bounce, st.check, taus, st.N_t)
         worst = {k: float(v.min()) for k, v in fam.items()}
-        true = true_distances(S, st.check)
+        true = true_distances(S, st.check, distances)
         worst_true = min(true.items(), key=lambda kv: kv[1][0])
         entry = {
             "movement": st.movement, "stage": st.name, "t0": st.t0, "T": float(st.boundary.T),
@@ -153,4 +186,4 @@ def verify_plan(robot, plan, factor: int = 10) -> dict:
         for fam, v in r.violated.items():
             failures.append(f"{r.name}: {fam} violated by {v:.3g} at the returned solution")
     return {"passed": not failures, "failures": failures, "stages": stages, "junctions": jumps,
-            "hand_errors": hand, "factor": factor}
+            "hand_errors": hand, "factor": factor, "distances": distances}

@@ -9,8 +9,8 @@ from nbclient import NotebookClient
 ROOT = Path(__file__).resolve().parent.parent
 NOTEBOOKS = sorted((ROOT / "notebooks").glob("*.ipynb"))
 # Task 2's reproduction is the slow half of notebook 1 and is covered by test_tasks; the by-hand
-# default plans both tasks
-PARAMS = {"01_reproduce_tasks": {"TASKS": ["task1"]}}
+# default plans both tasks. Notebook 2 runs its full t_b × T grid (25 cases) on the batched JAX backend.
+PARAMS = {"01_reproduce_tasks": {"TASKS": ["task1"]}, "02_sweep_tb_T": {"FULL_GRID": True, "SOLVER": "ipm"}}
 
 
 def test_there_are_three_notebooks():

@@ -43,6 +43,14 @@ def test_task_is_solved_and_verified(task, tmp_path, robot, capsys):
     assert all(st["true_min_distance_mm"] >= 0.0 for st in rep["stages"])
     for st in rep["stages"]:
         assert st["samples"] >= 10 * 2
+    # the batched backend's check (true distances in JAX) finds the same worst distances as trimesh's
+    from jaxplan.verify import verify_plan
+
+    in_jax = verify_plan(robot, plan, distances="jax")
+    assert in_jax["passed"] and in_jax["distances"] == "jax"
+    for a, b in zip(in_jax["stages"], rep["stages"]):
+        assert abs(a["true_min_distance_mm"] - b["true_min_distance_mm"]) <= 1e-6
+        assert a["true_worst"] == b["true_worst"]
     for j in rep["junctions"]:
         assert j["position"] < 1e-9 and j["velocity"] < 1e-9
     for errs in rep["hand_errors"].values():

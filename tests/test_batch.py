@@ -1,0 +1,110 @@
+"""The batched path: exact sphere–box distances in JAX, strategies over stacked lanes, the JAX sweep
+backend (grid, resume, a failing lane as a row, agreement with the IPOPT backend)."""
+
+import numpy as onp
+import pandas as pd
+import pytest
+
+from jaxplan import ipm, strategies
+from jaxplan.meshes import sphere_box_distance
+from jaxplan.scene import Box
+from jaxplan.sweeps import TIME_SUFFIX, JaxBackend, sweep
+from jaxplan.tasks import TaskPlanner
+from jaxplan.verify import box_clearances
+
+CASES = [{"T": 1.2}, {"T": 1.5, "offset.GreenColumn_targetRight.x": 3000.0}, {"T": 1.8}]
+
+
+def _random_box(rng, name):
+    return Box(name=name, position=rng.uniform(-200, 200, 3), rpy=rng.uniform(-onp.pi, onp.pi, 3),
+               size=rng.uniform(5, 300, 3))
+
+
+def test_verification_distances_in_jax_equal_trimesh_on_scene_boxes():
+    """verify.box_clearances (scene boxes stacked, all pairs in one call) is the mesh distance
+    (geometry's formula itself: tests/test_geometry.py on 10 000 pairs)."""
+    rng = onp.random.default_rng(7)
+    boxes = [_random_box(rng, f"b{i}") for i in range(10)]
+    spheres = onp.concatenate([rng.uniform(-400, 400, (300, 3)), rng.uniform(0, 60, (300, 1))], axis=1)
+    jax_d = box_clearances(spheres, boxes)
+    mesh_d = onp.stack([sphere_box_distance(spheres, b) for b in boxes])
+    assert jax_d.shape == (10, 300)
+    assert (jax_d < 0).sum() > 30 and (jax_d > 0).sum() > 30  # inside and outside both met
+    assert onp.max(onp.abs(jax_d - mesh_d)) <= 1e-6
+
+
+def test_lanes_solved_together_equal_lanes_solved_alone():
+    planners = [TaskPlanner("task1", movements=1, dry=True, overrides=o) for o in ({}, {"zeta_obs": 25.0})]
+    posed = []
+    for pl in planners:
+        pl.plan()
+        posed.append(pl.posed[0])  # P1a1 of each case: one layout
+    solver = ipm.IpmSolver()
+    policy = TaskPlanner("task1").policy
+    together = strategies.solve_many(policy, solver, posed)
+    for p, both in zip(posed, together):
+        alone = strategies.solve(policy, solver, p)
+        assert both.solution.status == alone.solution.status == 0
+        assert abs(float(both.solution.f) - float(alone.solution.f)) <= 1e-9 * abs(float(alone.solution.f))
+        onp.testing.assert_allclose(both.solution.x, alone.solution.x, atol=1e-7)
+        assert both.start["method"] == "ik" and both.start["converged"]
+
+
+def _deterministic(df):
+    return df[[c for c in df.columns if not c.endswith(TIME_SUFFIX)]]
+
+
+class Interrupting:
+    def __init__(self, inner, after):
+        self.inner, self.after, self.name = inner, after, inner.name
+
+    def options(self):
+        return self.inner.options()
+
+    def run(self, target, cases, scope):
+        for n, item in enumerate(self.inner.run(target, cases, scope)):
+            yield item
+            if n + 1 == self.after:
+                raise KeyboardInterrupt
+
+
+def test_jax_backend_grid_resume_failing_lane_and_agreement_with_ipopt(tmp_path):
+    whole = sweep("task1:m1", cases=CASES, out=tmp_path / "whole", backend="jax", chunk=2, progress=False)
+    df = whole.frame
+    assert list(df.case) == [0, 1, 2] and whole.ran == 3
+    assert list(df.status) == ["solved", "error", "solved"]  # the unreachable lane fails alone
+    assert "UnreachableTarget" in df.error[1]
+    assert (df.verification[[0, 2]] == "passed").all() and (df["min_true_distance_mm"][[0, 2]] > 0).all()
+    spec = (tmp_path / "whole" / "sweep.json").read_text()
+    assert '"backend": "jax"' in spec and '"verify": "jax"' in spec
+
+    # interrupted after the first chunk's rows, then resumed: the same table
+    with pytest.raises(KeyboardInterrupt):
+        sweep("task1:m1", cases=CASES, out=tmp_path / "cut", backend=Interrupting(JaxBackend(chunk=2), 2),
+              progress=False)
+    assert len((tmp_path / "cut" / "results.csv").read_text().splitlines()) == 3
+    resumed = sweep("task1:m1", cases=CASES, out=tmp_path / "cut", solver="ipm", chunk=2, progress=False)
+    assert (resumed.ran, resumed.skipped) == (1, 2)
+    pd.testing.assert_frame_equal(_deterministic(resumed.frame), _deterministic(df))
+
+    # the IPOPT backend on the same cases: the same statuses, and the same optima
+    ref = sweep("task1:m1", cases=CASES, out=tmp_path / "ipopt", progress=False).frame
+    assert list(ref.status) == list(df.status)
+    for name in ("P1a1", "P1a2", "P1b"):
+        a, b = df[f"{name}.objective"][[0, 2]].to_numpy(), ref[f"{name}.objective"][[0, 2]].to_numpy()
+        assert onp.all(onp.abs(a - b) <= 1e-6 * onp.abs(b) + 1e-9), name
+    onp.testing.assert_allclose(df["m1.right.time_to_peak_ratio"][[0, 2]], ref["m1.right.time_to_peak_ratio"][[0, 2]],
+                                atol=1e-4)
+
+
+@pytest.mark.parametrize("kwargs, msg", [
+    (dict(backend="gpu"), "backend = 'gpu'"),
+    (dict(solver="cplex"), "solver = 'cplex'"),
+    (dict(backend="ipopt", solver="ipm"), "disagree"),
+    (dict(backend="jax", chunk=0), "chunk = 0"),
+    (dict(backend="jax", verify="mesh"), "verify = 'mesh'"),
+    (dict(backend="jax", retries=2), "unknown options \\['retries'\\] of the jax backend"),
+])
+def test_bad_backend_options_are_refused_before_solving(tmp_path, kwargs, msg):
+    with pytest.raises(ValueError, match=msg):
+        sweep("task1:m1", cases=CASES[:1], out=tmp_path / "s", progress=False, **kwargs)
