@@ -6,8 +6,8 @@ axis (the sweep's `offset.NAME.x|y|z`, seeded by the case index: the same cases 
 batch size B the JAX backend (`sweeps.JaxBackend`, chunk = B, verification in JAX) runs cases
 0..B−1 once; cases/s excludes the compile seconds of that run (JAX's own events: tracing,
 lowering, compilation or a load from the persistent cache). The IPOPT backend
-(`sweeps.IpoptBackend`, trimesh verification) runs the first `--ipopt-cases` of them warm, one
-after another (it solves cases one by one, so its rate does not depend on B). Then per case: the
+(`sweeps.IpoptBackend`, trimesh verification) runs the first `--ipopt-cases` of them after one
+case that compiles, one after another (its rate does not depend on B; compile seconds excluded too). Then per case: the
 same P1b optimum (≤ 1e-6 relative), another minimum, or one backend failing. Prints the machine,
 a table, and the agreement counts.
 
@@ -91,6 +91,7 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--batches", type=int, nargs="+", default=[1, 16, 64])
     ap.add_argument("--ipopt-cases", type=int, default=8, help="cases the IPOPT backend runs (0: none)")
+    ap.add_argument("--screen", type=float, default=10.0, help="row screening threshold of both backends (0: none)")
     ap.add_argument("--rows", help="write the largest batch's rows here (JSON), for --compare")
     ap.add_argument("--compare", nargs=2, metavar=("A", "B"), help="agreement of two --rows files, and exit")
     args = ap.parse_args(argv)
@@ -102,21 +103,24 @@ def main(argv=None):
     target = Target(scene, movements=1)
     cases = perturbed_cases(scene, max(args.batches))
     print(f"machine: {machine()}; JAX device: {jax.devices()[0].device_kind}")
-    print("case: Task 2 movement 1 (P1a1, P1a2, P1b, refinement, verification); columns and targets ±30 mm")
+    print("case: Task 2 movement 1 (P1a1, P1a2, P1b, refinement, verification); columns and targets ±30 mm; "
+          f"screen {args.screen or None}")
     ip_rows, ip_rate = {}, float("nan")
     k = min(args.ipopt_cases, len(cases))
     if k:
-        ipopt = IpoptBackend()
+        ipopt = IpoptBackend(screen=args.screen or None)
         run(ipopt, target, cases[:1])  # compile IPOPT's evaluators
-        ip_rows, ip_t, _ = run(ipopt, target, cases[:k])
-        ip_rate = k / ip_t
-        print(f"IPOPT backend: {k} cases, warm, one after another: {ip_t:.1f} s, {ip_rate:.3f} cases/s")
+        ip_rows, ip_t, ip_c = run(ipopt, target, cases[:k])
+        ip_rate = k / (ip_t - ip_c)
+        solved = sum(r["status"] == "solved" for r in ip_rows.values())
+        print(f"IPOPT backend: {k} cases one after another: {ip_t:.1f} s, of which compile {ip_c:.1f} s (layouts "
+              f"the first case did not meet); {ip_rate:.3f} cases/s without it; {solved} solved and verified")
     print("JAX backend, one run per batch (batches in this order share the compiled small-lane buckets):")
     print(f"{'batch':>6} {'wall s':>8} {'compile s':>9} {'rest s':>8} {'cases/s':>8} {'× IPOPT':>8} "
           f"{'solved':>7} {'verified':>8}")
     rows = {}
     for B in args.batches:
-        rows, wall, compiled = run(JaxBackend(chunk=B), target, cases[:B])
+        rows, wall, compiled = run(JaxBackend(chunk=B, screen=args.screen or None), target, cases[:B])
         solved = sum(r["status"] in ("solved", "verification-failed") for r in rows.values())
         verified = sum(r["status"] == "solved" for r in rows.values())
         rate = B / (wall - compiled)

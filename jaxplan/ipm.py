@@ -27,6 +27,8 @@ Masked rows carry s = 1, z = 0 and never constrain. Float64.
 """
 
 import dataclasses
+import functools
+import time
 
 import jax
 import jax.numpy as jnp
@@ -407,8 +409,30 @@ def solve(p, x0, cfg: IpmConfig = IpmConfig(), mu_init=None, z0=None) -> Solutio
 
 
 solve_jit = jax.jit(solve, static_argnames=("cfg",))
-solve_batch = jax.jit(jax.vmap(solve_from, (0, 0, None)), static_argnums=2)
-"""Stacked programs of one layout from stacked Starts, one compiled call (static cfg)."""
+
+
+@functools.partial(jax.jit, static_argnums=2)
+def init_batch(programs, starts, cfg: IpmConfig) -> IpmState:
+    """The initial states of stacked programs (of one layout) from stacked Starts."""
+    return jax.vmap(lambda p, s: init_state(relaxed(p, cfg.bound_relax_factor), s, cfg))(programs, starts)
+
+
+@functools.partial(jax.jit, static_argnums=3)
+def advance_batch(programs, states, limits, cfg: IpmConfig) -> IpmState:
+    """Stacked states iterated until each lane stops or reaches its iteration count `limits` (B,)."""
+    def one(p, st, limit):
+        q = relaxed(p, cfg.bound_relax_factor)
+        return jax.lax.while_loop(lambda s_: (s_.status == RUNNING) & (s_.it < limit),
+                                  lambda s_: _iteration(q, s_, cfg), st)
+
+    return jax.vmap(one)(programs, states, limits)
+
+
+@jax.jit
+def finish_batch(programs, states) -> Solution:
+    """The Solutions of stacked final states (lanes still running: the iteration limit)."""
+    states = dataclasses.replace(states, status=jnp.where(states.status == RUNNING, -1, states.status))
+    return jax.vmap(solution)(programs, states)
 
 TRACED = ("mu_init", "bound_push", "bound_frac", "mult_push")
 """IpmConfig fields that a Start carries as values (they never make another compilation)."""
@@ -420,11 +444,50 @@ def lanes_bucket(k: int) -> int:
     return 1 << max(0, int(k) - 1).bit_length()
 
 
+def _host_stack(trees):
+    import numpy as onp
+
+    return jax.tree_util.tree_map(lambda *a: onp.stack([onp.asarray(v) for v in a]), *trees)
+
+
+def _take(tree, idx):
+    return jax.tree_util.tree_map(lambda a: a[idx], tree)
+
+
+def solve_lanes(programs, starts, cfg: IpmConfig, segment: int = 40) -> Solution:
+    """Solve programs of one layout from their Starts, stacked (numpy, host), with lane compaction:
+    the running lanes (padded to `lanes_bucket`) advance `segment` iterations per compiled call,
+    then the lanes that stopped leave the batch, so a lane that takes many iterations (or runs to
+    max_iter) does not keep the finished ones computing under vmap. Returns the stacked Solutions
+    (numpy); every lane's result is the one of `solve_from` (up to the batched arithmetic's roundoff)."""
+    import numpy as onp
+
+    L = len(programs)
+    P = _host_stack(programs)
+    lanes = onp.arange(L)
+    pad = onp.concatenate([lanes, onp.full(lanes_bucket(L) - L, L - 1)])
+    states = init_batch(_take(P, pad), _take(_host_stack(starts), pad), cfg)
+    states = jax.tree_util.tree_map(lambda a: onp.array(a[:L]), states)
+    running = lanes
+    while len(running):
+        sel = onp.concatenate([running, onp.full(lanes_bucket(len(running)) - len(running), running[-1])])
+        S = _take(states, sel)
+        limits = onp.minimum(S.it + segment, cfg.max_iter)
+        S = jax.tree_util.tree_map(onp.asarray, advance_batch(_take(P, sel), S, limits, cfg))
+        k = len(running)
+        for a, b in zip(jax.tree_util.tree_leaves(states), jax.tree_util.tree_leaves(S)):
+            a[running] = b[:k]
+        keep = (S.status[:k] == RUNNING) & (S.it[:k] < cfg.max_iter)
+        running = running[keep]
+    return jax.tree_util.tree_map(onp.asarray, finish_batch(P, states))
+
+
 class IpmSolver:
     """The interior-point method behind the solver interface of `strategies` (as ipopt.IpoptSolver):
     `solve(program, x0, start=None, warm=None) -> (Solution, SolveStats)` and the batched
     `solve_many([(program, x0, start, warm), ...])`, which stacks the jobs of each layout and solves
-    them in one vmapped call (lanes padded to `lanes_bucket`, at most `max_lanes` per call). `warm`
+    them together (`solve_lanes`: at most `max_lanes` at once, `segment` iterations per compiled
+    call). `warm`
     and `options` may set the IpmConfig fields that IPOPT's options of the same name mean (mu_init,
     bound_push, bound_frac, tol, acceptable_tol, acceptable_iter, max_iter); others are ignored. A
     primal–dual start (a Solution) starts from its x and row multipliers with
@@ -438,10 +501,11 @@ class IpmSolver:
     0.7 took 39, 54, 31 iterations in all with μ_0 = push = 1e-6 and 1e-3; 33, 29, 20 with these; with
     μ_0 = 1e-9 25–27 but t_b = 0.7 stalled (measured)."""
 
-    def __init__(self, config: IpmConfig = IpmConfig(), options=None, max_lanes: int = 256):
+    def __init__(self, config: IpmConfig = IpmConfig(), options=None, max_lanes: int = 256, segment: int = 40):
         self.config = config
         self.options = dict(options or {})
         self.max_lanes = int(max_lanes)
+        self.segment = int(segment)
 
     def run_config(self, extra=None) -> IpmConfig:
         names = {f.name for f in dataclasses.fields(IpmConfig)}
@@ -463,11 +527,14 @@ class IpmSolver:
 
     def solve_many(self, jobs):
         """[(program, x0, start, warm), ...] -> [(Solution, SolveStats), ...] in order: jobs of one
-        layout and static options run as one vmapped call per `max_lanes` (each lane's solve_time is
-        its share of the call's wall time; compile time goes to the first lane of a call)."""
+        layout and static options are solved together, `max_lanes` at a time (`solve_lanes`); each
+        lane's solve_time is its share of the wall time without compilation (JAX's compile events),
+        which goes to the first lane."""
         import numpy as onp
 
         from .solution import SolveStats, status_name
+
+        from ._config import compile_seconds
 
         prepared = [self._start(p, x, s, w) for p, x, s, w in jobs]
         groups = {}
@@ -477,16 +544,14 @@ class IpmSolver:
         for (_, cfg), idx in groups.items():
             for a in range(0, len(idx), self.max_lanes):
                 chunk = idx[a:a + self.max_lanes]
-                pad = chunk + [chunk[-1]] * (lanes_bucket(len(chunk)) - len(chunk))
-                programs = nlp.stack([jobs[i][0] for i in pad])
-                starts = jax.tree_util.tree_map(lambda *v: jnp.stack(v), *[prepared[i][1] for i in pad])
-                sols, t, compile_time = nlp.timed(solve_batch, programs, starts, cfg)
-                sols = jax.tree_util.tree_map(onp.asarray, sols)
+                t0, c0 = time.perf_counter(), compile_seconds()
+                sols = solve_lanes([jobs[i][0] for i in chunk], [prepared[i][1] for i in chunk], cfg, self.segment)
+                compile_time = compile_seconds() - c0
+                share = max(0.0, time.perf_counter() - t0 - compile_time) / len(chunk)
                 for k, i in enumerate(chunk):
                     sol = jax.tree_util.tree_map(lambda v: v[k], sols)
                     sol = dataclasses.replace(sol, f=float(sol.f), status=int(sol.status),
                                               iterations=int(sol.iterations), max_violation=float(sol.max_violation))
-                    share = t / len(chunk)
                     out[i] = (sol, SolveStats(message=status_name(sol.status), solve_time=share, eval_time=share,
                                               compile_time=compile_time if k == 0 else 0.0,
                                               rows_passed=int(onp.asarray(jobs[i][0].row_mask).sum()),

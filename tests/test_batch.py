@@ -108,3 +108,36 @@ def test_jax_backend_grid_resume_failing_lane_and_agreement_with_ipopt(tmp_path)
 def test_bad_backend_options_are_refused_before_solving(tmp_path, kwargs, msg):
     with pytest.raises(ValueError, match=msg):
         sweep("task1:m1", cases=CASES[:1], out=tmp_path / "s", progress=False, **kwargs)
+
+
+class _StallsAwayFrom:
+    """IPOPT, except that a solve not started from `x_good` reports a stall (status 3)."""
+
+    exact_hessian = True
+    retry_options = ()
+
+    def __init__(self, x_good):
+        from jaxplan.ipopt import WARM_START, IpoptSolver
+
+        self.inner, self.x_good, self.warm_options = IpoptSolver(), onp.asarray(x_good), WARM_START
+
+    def solve(self, program, x0, start=None, warm=None):
+        import dataclasses
+
+        sol, stats = self.inner.solve(program, x0, start=start, warm=warm)
+        if not onp.allclose(x0, self.x_good):
+            sol = dataclasses.replace(sol, status=3)
+        return sol, stats
+
+
+def test_a_p_a_that_stalls_from_x0_and_the_reaching_start_is_solved_from_its_unconverged_ik_point(monkeypatch):
+    pl = TaskPlanner("task1", movements=1, dry=True)
+    pl.plan()
+    posed = pl.posed[0]
+    x_ik, info = strategies.ik_start(posed.program, posed.x0)
+    assert info["converged"]
+    missed = {**info, "converged": False}
+    monkeypatch.setattr(strategies, "ik_start_many", lambda progs, x0s, seed=0: [(x_ik, missed)] * len(progs))
+    solved = strategies.solve(pl.policy.__class__(), _StallsAwayFrom(x_ik), posed)
+    assert solved.solution.status == 0 and solved.start["method"] == "ik"
+    assert solved.fallback["first_status"] == 3 and solved.fallback["ik_point_status"] == 0
