@@ -107,6 +107,12 @@ def main(argv=None):
           f"screen {args.screen or None}")
     ip_rows, ip_rate = {}, float("nan")
     k = min(args.ipopt_cases, len(cases))
+    try:
+        import cyipopt  # noqa: F401
+    except ImportError:
+        if k:
+            print("IPOPT backend: cyipopt does not import here; no baseline in this run")
+        k = 0
     if k:
         ipopt = IpoptBackend(screen=args.screen or None)
         run(ipopt, target, cases[:1])  # compile IPOPT's evaluators

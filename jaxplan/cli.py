@@ -171,7 +171,8 @@ def _sweep(args) -> int:
     try:
         res = sweep(cfg["target"], grid=cfg.get("grid"), cases=cfg.get("cases"), out=out,
                     scope=cfg.get("scope", "plan"), progress=not args.no_progress,
-                    restart=args.restart, max_cases=args.max_cases, **cfg.get("options", {}))
+                    restart=args.restart, max_cases=args.max_cases, cluster=args.cluster,
+                    **cfg.get("options", {}))
     except KeyboardInterrupt:
         print("jaxplan sweep: interrupted; run it again to resume", file=sys.stderr)
         return 130
@@ -271,6 +272,8 @@ def main(argv=None) -> int:
     p.add_argument("--restart", action="store_true", help="discard the finished cases in --out")
     p.add_argument("--max-cases", type=int, help="run at most this many new cases, then stop")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("--cluster", metavar="ADDRESS|local[:N]",
+                   help="run the cases on Dask workers: a scheduler's address, or local[:N] worker processes")
     p.set_defaults(func=_sweep)
     p = sub.add_parser("cache", help="the persistent compilation cache: where, how big; --clear empties it")
     p.add_argument("--clear", action="store_true", help="remove this jax version's entries")

@@ -457,7 +457,8 @@ def _take(tree, idx):
 def solve_lanes(programs, starts, cfg: IpmConfig, segment: int = 40) -> Solution:
     """Solve programs of one layout from their Starts, stacked (numpy, host), with lane compaction:
     the running lanes (padded to `lanes_bucket`) advance `segment` iterations per compiled call,
-    then the lanes that stopped leave the batch, so a lane that takes many iterations (or runs to
+    then the lanes that stopped leave the batch (the batch shrinks when the running lanes fit a
+    bucket a quarter of its size or less), so a lane that takes many iterations (or runs to
     max_iter) does not keep the finished ones computing under vmap. Returns the stacked Solutions
     (numpy); every lane's result is the one of `solve_from` (up to the batched arithmetic's roundoff)."""
     import numpy as onp
@@ -468,9 +469,11 @@ def solve_lanes(programs, starts, cfg: IpmConfig, segment: int = 40) -> Solution
     pad = onp.concatenate([lanes, onp.full(lanes_bucket(L) - L, L - 1)])
     states = init_batch(_take(P, pad), _take(_host_stack(starts), pad), cfg)
     states = jax.tree_util.tree_map(lambda a: onp.array(a[:L]), states)
-    running = lanes
+    running, bucket = lanes, lanes_bucket(L)
     while len(running):
-        sel = onp.concatenate([running, onp.full(lanes_bucket(len(running)) - len(running), running[-1])])
+        if lanes_bucket(len(running)) * 4 <= bucket:  # compact by 4× steps: fewer batch shapes to compile
+            bucket = lanes_bucket(len(running))
+        sel = onp.concatenate([running, onp.full(bucket - len(running), running[-1])])
         S = _take(states, sel)
         limits = onp.minimum(S.it + segment, cfg.max_iter)
         S = jax.tree_util.tree_map(onp.asarray, advance_batch(_take(P, sel), S, limits, cfg))

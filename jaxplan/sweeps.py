@@ -525,7 +525,7 @@ def _spec_hash(spec: dict) -> str:
 
 def sweep(target, grid: dict | None = None, cases: list | None = None, out=None, backend=None,
           scope: str = "plan", progress: bool = True, restart: bool = False, max_cases: int | None = None,
-          **backend_options) -> SweepResult:
+          cluster=None, **backend_options) -> SweepResult:
     """Run a parameter sweep; rows are on disk as each case finishes, and a rerun resumes.
 
     target: "task2", "task1:m1" (first movement only), a scene path or a Scene.
@@ -536,6 +536,9 @@ def sweep(target, grid: dict | None = None, cases: list | None = None, out=None,
     name, options() and run(target, [(index, case)], scope) yielding (index, row). scope: metric segments,
     "plan" (each movement's P#b trajectory), "movement" or "task". max_cases: stop after running
     this many new cases (the rest resume later). Ctrl-C stops after writing the finished cases.
+    cluster: run the cases on Dask workers (`cluster.ClusterBackend`): "local" / "local:N" (a
+    LocalCluster of N worker processes on this machine), a scheduler address, or a
+    distributed.Client; the table, its spec and resume are the same as without it.
     """
     t = parse_target(target)
     if (grid is None) == (cases is None):
@@ -566,6 +569,10 @@ def sweep(target, grid: dict | None = None, cases: list | None = None, out=None,
         backend = cls(**backend_options)
     elif backend_options:
         raise ValueError(f"sweep: options {sorted(backend_options)} go to the backend's constructor")
+    if cluster is not None:
+        from .cluster import ClusterBackend
+
+        backend = ClusterBackend(backend, cluster)
     cols = columns(t, case_list, scope)
     spec = {"version": SPEC_VERSION, "target": t.label, "scene_file": str(t.scene.path),
             "scope": scope, "backend": backend.name, "options": backend.options(), "cases": case_list}
