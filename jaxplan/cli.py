@@ -272,8 +272,9 @@ def main(argv=None) -> int:
     p.add_argument("--restart", action="store_true", help="discard the finished cases in --out")
     p.add_argument("--max-cases", type=int, help="run at most this many new cases, then stop")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
-    p.add_argument("--cluster", metavar="ADDRESS|local[:N]",
-                   help="run the cases on Dask workers: a scheduler's address, or local[:N] worker processes")
+    p.add_argument("--cluster", metavar="ADDRESS|local[:N]", nargs="?", const="local",
+                   help="run the cases on Dask workers: a scheduler's address, or local[:N] worker processes "
+                        "(--cluster alone: local, one worker per core)")
     p.set_defaults(func=_sweep)
     p = sub.add_parser("cache", help="the persistent compilation cache: where, how big; --clear empties it")
     p.add_argument("--clear", action="store_true", help="remove this jax version's entries")

@@ -196,6 +196,14 @@ def plan_row(robot, plan, scope: str = "plan") -> dict:
 # --------------------------------------------------------------------------- backends
 
 
+def case_planner(robot, target: Target, case: dict, o: dict, solver: str = "ipopt") -> TaskPlanner:
+    """The TaskPlanner of a case with a backend's planner options `o`."""
+    scene, overrides = split_case(target, case)
+    return TaskPlanner(scene, robot, overrides, o["preset"], o["bounce"], o["collision"], o["refine"],
+                       screen=o["screen"], movements=target.movements, start=o["start"],
+                       known_optimum=o["known_optimum"], least_distance=o["least_distance"], solver=solver)
+
+
 class IpoptBackend:
     """Solves cases one by one with IPOPT (tasks.TaskPlanner), verifies each plan, computes metrics.
 
@@ -227,13 +235,7 @@ class IpoptBackend:
         for index, case in cases:
             start = time.perf_counter()
             try:
-                scene, overrides = split_case(target, case)
-                planner = TaskPlanner(scene, self.robot, overrides, o["preset"], o["bounce"],
-                                      o["collision"], o["refine"], screen=o["screen"],
-                                      movements=target.movements, start=o["start"],
-                                      known_optimum=o["known_optimum"],
-                                      least_distance=o["least_distance"])
-                plan = planner.plan()
+                plan = case_planner(self.robot, target, case, o).plan()
                 if o["verify"]:
                     plan = dataclasses.replace(plan, verification=verify_plan(self.robot, plan))
                 row = plan_row(self.robot, plan, scope)
@@ -304,12 +306,7 @@ class JaxBackend:
             rows, planners = {}, {}
             for index, case in chunk:
                 try:
-                    scene, overrides = split_case(target, case)
-                    planners[index] = TaskPlanner(scene, self.robot, overrides, o["preset"], o["bounce"],
-                                                  o["collision"], o["refine"], screen=o["screen"],
-                                                  movements=target.movements, start=o["start"],
-                                                  known_optimum=o["known_optimum"],
-                                                  least_distance=o["least_distance"], solver="ipm")
+                    planners[index] = case_planner(self.robot, target, case, o, solver="ipm")
                 except Exception as err:
                     rows[index] = {"status": "error", "error": f"{type(err).__name__}: {err}"}
             order = list(planners)

@@ -8,9 +8,10 @@ import pytest
 from jaxplan import ipm, strategies
 from jaxplan.meshes import sphere_box_distance
 from jaxplan.scene import Box
-from jaxplan.sweeps import TIME_SUFFIX, JaxBackend, sweep
+from jaxplan.sweeps import JaxBackend, sweep
 from jaxplan.tasks import TaskPlanner
 from jaxplan.verify import box_clearances
+from test_sweeps import Interrupting, _deterministic
 
 CASES = [{"T": 1.2}, {"T": 1.5, "offset.GreenColumn_targetRight.x": 3000.0}, {"T": 1.8}]
 
@@ -48,24 +49,6 @@ def test_lanes_solved_together_equal_lanes_solved_alone():
         assert abs(float(both.solution.f) - float(alone.solution.f)) <= 1e-9 * abs(float(alone.solution.f))
         onp.testing.assert_allclose(both.solution.x, alone.solution.x, atol=1e-7)
         assert both.start["method"] == "ik" and both.start["converged"]
-
-
-def _deterministic(df):
-    return df[[c for c in df.columns if not c.endswith(TIME_SUFFIX)]]
-
-
-class Interrupting:
-    def __init__(self, inner, after):
-        self.inner, self.after, self.name = inner, after, inner.name
-
-    def options(self):
-        return self.inner.options()
-
-    def run(self, target, cases, scope):
-        for n, item in enumerate(self.inner.run(target, cases, scope)):
-            yield item
-            if n + 1 == self.after:
-                raise KeyboardInterrupt
 
 
 def test_jax_backend_grid_resume_failing_lane_and_agreement_with_ipopt(tmp_path):

@@ -14,15 +14,12 @@ import pandas as pd
 import pytest
 
 from jaxplan.cluster import parse_cluster
-from jaxplan.sweeps import TIME_SUFFIX, sweep
+from jaxplan.sweeps import sweep
+from test_sweeps import _deterministic
 
 ROOT = Path(__file__).resolve().parent.parent
 CASES = [{"T": 1.2}, {"T": 1.5, "offset.GreenColumn_targetRight.x": 3000.0}, {"T": 1.8}]
 cloudpickle.register_pickle_by_value(sys.modules[__name__])  # the test backends travel to the workers
-
-
-def _deterministic(df):
-    return df[[c for c in df.columns if not c.endswith(TIME_SUFFIX)]]
 
 
 def test_a_cluster_sweep_equals_the_serial_sweep(tmp_path):
@@ -133,5 +130,8 @@ def test_the_cli_takes_a_cluster(tmp_path, capsys):
     cfg.write_text('target = "task1:m1"\n[grid]\nT = [1.5]\n[options]\nverify = false\n')
     assert main(["sweep", str(cfg), "--out", str(tmp_path / "o"), "--no-progress", "--cluster", "local:1"]) == 0
     assert "1 of 1 cases" in capsys.readouterr().out
+    # --cluster alone means local (one worker per core); the finished sweep resumes with nothing to run
+    assert main(["sweep", str(cfg), "--out", str(tmp_path / "o"), "--no-progress", "--cluster"]) == 0
+    assert "ran 0 now, 1 were done" in capsys.readouterr().out
     assert main(["sweep", str(cfg), "--out", str(tmp_path / "o2"), "--cluster", "local:none"]) == 2
     assert "local:N" in capsys.readouterr().err

@@ -9,8 +9,10 @@ from nbclient import NotebookClient
 ROOT = Path(__file__).resolve().parent.parent
 NOTEBOOKS = sorted((ROOT / "notebooks").glob("*.ipynb"))
 # Task 2's reproduction is the slow half of notebook 1 and is covered by test_tasks; the by-hand
-# default plans both tasks. Notebook 2 runs its full t_b × T grid (25 cases) on the batched JAX backend.
-PARAMS = {"01_reproduce_tasks": {"TASKS": ["task1"]}, "02_sweep_tb_T": {"FULL_GRID": True, "SOLVER": "ipm"}}
+# default plans both tasks. Notebook 2 (its full grid on the batched backend) runs in
+# test_notebooks_batched.py, a file of its own, so that the two notebook files share the workers.
+PARAMS = {"01_reproduce_tasks": {"TASKS": ["task1"]}}
+IN_OWN_FILE = ("02_sweep_tb_T",)
 
 
 def test_there_are_three_notebooks():
@@ -36,11 +38,15 @@ def run_notebook(path, out_dir, **params):
     return nb
 
 
-@pytest.mark.parametrize("path", NOTEBOOKS, ids=lambda p: p.stem)
-def test_notebook_runs(path, tmp_path):
-    nb = run_notebook(path, tmp_path / "out", **PARAMS.get(path.stem, {}))
+def check_ran(nb):
+    """No error output, and the figures shown."""
     errors = [o for c in nb.cells if c.cell_type == "code" for o in c.outputs if o.output_type == "error"]
     assert not errors
     images = [o for c in nb.cells if c.cell_type == "code" for o in c.outputs
               if "image/png" in o.get("data", {})]
     assert images, "the notebook shows its figures"
+
+
+@pytest.mark.parametrize("path", [p for p in NOTEBOOKS if p.stem not in IN_OWN_FILE], ids=lambda p: p.stem)
+def test_notebook_runs(path, tmp_path):
+    check_ran(run_notebook(path, tmp_path / "out", **PARAMS.get(path.stem, {})))
