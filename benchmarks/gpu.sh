@@ -3,12 +3,15 @@
 # then the first cases again on the CPU, and the agreement of the two. One prepared run (<= 8 minutes).
 #
 #   benchmarks/gpu.sh                    # on a machine with an NVIDIA GPU
-#   GPU_BATCHES="1 4" CPU_CASES=2 benchmarks/gpu.sh   # a dry run of the script (any machine)
+#   GPU_INSTALL=0 GPU_BATCHES="1 2" CPU_CASES=1 PYTHON=.venv/bin/python benchmarks/gpu.sh   # a dry run (any machine)
 #
 # JAX with CUDA: the one installed (if it sees a GPU), else `pip install "jax[cuda12]"` (needs the
 # network; with none, put the wheels in .whl/ and they are installed from there). jaxplan itself is
 # installed without its dependencies where they are present already (PYTHONPATH=/tmp/site for any
-# carried wheels). The IPOPT backend's rate is measured where cyipopt imports, on this machine's CPU.
+# carried wheels). The IPOPT backend's rate is measured where cyipopt imports, on this machine's CPU;
+# where it does not (the GPU image has no IPOPT), compare with the IPOPT backend's rate in the README.
+# Dry run here on 2026-12-16 (GPU_INSTALL=0 GPU_BATCHES="1 2" CPU_CASES=1, CPU): exit 0, the two row
+# sets agree (same optimum, P1b objectives 1.4e-14 apart).
 set -uo pipefail
 cd "$(dirname "$0")/.."
 PY=${PYTHON:-python3}
@@ -22,7 +25,8 @@ if [ -d .whl ] && ls .whl/*.whl >/dev/null 2>&1; then
   $PY -m pip install -q --no-index --no-deps --no-compile --target /tmp/site --upgrade .whl/*.whl && \
     export PYTHONPATH=/tmp/site${PYTHONPATH:+:$PYTHONPATH}
 fi
-if ! $PY -c "import jax, sys; sys.exit(0 if jax.devices()[0].platform == 'gpu' else 1)" 2>/dev/null; then
+if [ "${GPU_INSTALL:-1}" != 0 ] && \
+   ! $PY -c "import jax, sys; sys.exit(0 if jax.devices()[0].platform == 'gpu' else 1)" 2>/dev/null; then
   echo "no GPU visible to the installed JAX: installing jax[cuda12]"
   $PY -m pip install -q "jax[cuda12]" || echo "jax[cuda12] could not be installed; running on what JAX sees"
 fi
