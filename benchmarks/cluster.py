@@ -37,7 +37,7 @@ def timed(cases, cluster, root):
         if client is None:
             sweep("task1:m1", cases=[warm[0][1]], out=root / "warm", progress=False)
         else:  # every worker plans the warm-up case with the sweep's backend (kept on the worker)
-            client.run(run_unit, ("ipopt", IpoptBackend().options()), parse_target("task1:m1"), warm, "plan")
+            client.run(run_unit, (IpoptBackend, IpoptBackend().options()), parse_target("task1:m1"), warm, "plan")
         t0 = time.perf_counter()
         res = sweep("task1:m1", cases=cases, out=root / "timed", progress=False, cluster=client)
         t = time.perf_counter() - t0

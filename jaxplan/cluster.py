@@ -12,14 +12,13 @@ cases becomes a row with status "error" and the reason; the driver yields each u
 units finish, in any order.
 """
 
+import json
 import os
 import threading
 
-from .sweeps import BACKENDS
-
 _BUILT = {}
 _BUILT_LOCK = threading.Lock()
-"""Backends built on this worker process, by (name, options): a worker warms its compilation once."""
+"""Backends built on this worker process, by (class, options): a worker warms its compilation once."""
 
 
 def parse_cluster(cluster) -> tuple:
@@ -54,16 +53,15 @@ def connect(cluster):
 
 
 def _backend_on_worker(spec):
-    """The backend of a spec on this worker: ("name", options) builds (once per process) a backend
-    of sweeps.BACKENDS; any other spec is a backend object, used as sent."""
-    if not (isinstance(spec, tuple) and len(spec) == 2 and spec[0] in BACKENDS):
+    """The backend of a spec on this worker: (class, options) builds it once per process as
+    class(**options); any other spec is a backend object, used as sent."""
+    if not isinstance(spec, tuple):
         return spec
-    import json
-
-    key = (spec[0], json.dumps(spec[1], sort_keys=True))
+    cls, options = spec
+    key = (cls, json.dumps(options, sort_keys=True))
     with _BUILT_LOCK:
         if key not in _BUILT:
-            _BUILT[key] = BACKENDS[spec[0]](**spec[1])
+            _BUILT[key] = cls(**options)
         return _BUILT[key]
 
 
@@ -74,10 +72,12 @@ def run_unit(spec, target, unit, scope):
 
 class ClusterBackend:
     """A sweep backend whose cases run on a Dask cluster (see the module docstring). `cluster`:
-    "local", "local:N", a scheduler address, or a distributed.Client."""
+    "local", "local:N", a scheduler address, or a distributed.Client. `rebuild`: the backend is
+    rebuilt on each worker as type(backend)(**backend.options()) (and kept there); else the object
+    itself is sent with each task."""
 
-    def __init__(self, backend, cluster):
-        self.inner = backend
+    def __init__(self, backend, cluster, rebuild: bool = False):
+        self.inner, self.rebuild = backend, rebuild
         self.cluster = cluster
         self.name = backend.name
         if not isinstance(cluster, str):
@@ -93,8 +93,7 @@ class ClusterBackend:
         return self.inner.options()
 
     def _spec(self):
-        name = next((k for k, cls in BACKENDS.items() if type(self.inner) is cls), None)
-        return (name, self.inner.options()) if name is not None else self.inner
+        return (type(self.inner), self.inner.options()) if self.rebuild else self.inner
 
     def run(self, target, cases, scope: str = "plan"):
         """Yield (index, row) for each (index, case), unit by unit as the workers finish them."""

@@ -251,7 +251,7 @@ def make_start(p, x0, cfg: IpmConfig, mu_init=None, z0=None) -> Start:
 def init_state(p, start: Start, cfg: IpmConfig) -> IpmState:
     """The start: x0 pushed into the bounds' interior (IPOPT's bound_push / bound_frac), slacks
     s = max(c∘g(x), push), multipliers centred (z = min(μ/s, mult_init_max), z_l = μ/(x − lower),
-    z_u = μ/(upper − x)) or, for a primal–dual start, max(z0/c, 10⁻³ μ/s)."""
+    z_u = μ/(upper − x)) or, for a primal–dual start, max(z0/c, mult_push·μ/s)."""
     mu = start.mu
     lo, up = p.lower, p.upper
     bl, bu = _bound_masks(p)
@@ -373,16 +373,22 @@ def _iteration(p, st: IpmState, cfg: IpmConfig) -> IpmState:
     return jax.tree_util.tree_map(lambda a, b: jnp.where(stop, a, b), kept, stepped)
 
 
+def _run(p, st: IpmState, limit, cfg: IpmConfig) -> IpmState:
+    """st iterated on p (the original program; relaxed here) until it stops or reaches `limit`
+    iterations."""
+    q = relaxed(p, cfg.bound_relax_factor)
+    return jax.lax.while_loop(lambda s_: (s_.status == RUNNING) & (s_.it < limit),
+                              lambda s_: _iteration(q, s_, cfg), st)
+
+
+def _finished(st: IpmState) -> IpmState:
+    """A lane still running at the end has reached the iteration limit (status −1)."""
+    return dataclasses.replace(st, status=jnp.where(st.status == RUNNING, -1, st.status))
+
+
 def solve_state(p, start: Start, cfg: IpmConfig = IpmConfig()) -> IpmState:
     """The final IpmState of the method from a Start (pure; jit and vmap apply)."""
-    q = relaxed(p, cfg.bound_relax_factor)
-    st = init_state(q, start, cfg)
-
-    def cond(st):
-        return (st.status == RUNNING) & (st.it < cfg.max_iter)
-
-    st = jax.lax.while_loop(cond, lambda s_: _iteration(q, s_, cfg), st)
-    return dataclasses.replace(st, status=jnp.where(st.status == RUNNING, -1, st.status))
+    return _finished(_run(p, init_state(relaxed(p, cfg.bound_relax_factor), start, cfg), cfg.max_iter, cfg))
 
 
 def solution(p, st: IpmState) -> Solution:
@@ -420,28 +426,17 @@ def init_batch(programs, starts, cfg: IpmConfig) -> IpmState:
 @functools.partial(jax.jit, static_argnums=3)
 def advance_batch(programs, states, limits, cfg: IpmConfig) -> IpmState:
     """Stacked states iterated until each lane stops or reaches its iteration count `limits` (B,)."""
-    def one(p, st, limit):
-        q = relaxed(p, cfg.bound_relax_factor)
-        return jax.lax.while_loop(lambda s_: (s_.status == RUNNING) & (s_.it < limit),
-                                  lambda s_: _iteration(q, s_, cfg), st)
-
-    return jax.vmap(one)(programs, states, limits)
+    return jax.vmap(lambda p, st, limit: _run(p, st, limit, cfg))(programs, states, limits)
 
 
 @jax.jit
 def finish_batch(programs, states) -> Solution:
     """The Solutions of stacked final states (lanes still running: the iteration limit)."""
-    states = dataclasses.replace(states, status=jnp.where(states.status == RUNNING, -1, states.status))
-    return jax.vmap(solution)(programs, states)
+    return jax.vmap(solution)(programs, _finished(states))
+
 
 TRACED = ("mu_init", "bound_push", "bound_frac", "mult_push")
 """IpmConfig fields that a Start carries as values (they never make another compilation)."""
-
-
-def lanes_bucket(k: int) -> int:
-    """The batch size that k lanes are padded to (the next power of two): a compiled batch serves
-    every count up to it."""
-    return 1 << max(0, int(k) - 1).bit_length()
 
 
 def _host_stack(trees):
@@ -456,7 +451,7 @@ def _take(tree, idx):
 
 def solve_lanes(programs, starts, cfg: IpmConfig, segment: int = 40) -> Solution:
     """Solve programs of one layout from their Starts, stacked (numpy, host), with lane compaction:
-    the running lanes (padded to `lanes_bucket`) advance `segment` iterations per compiled call,
+    the running lanes (padded to `nlp.lanes_bucket`) advance `segment` iterations per compiled call,
     then the lanes that stopped leave the batch (the batch shrinks when the running lanes fit a
     bucket a quarter of its size or less), so a lane that takes many iterations (or runs to
     max_iter) does not keep the finished ones computing under vmap. Returns the stacked Solutions
@@ -466,13 +461,13 @@ def solve_lanes(programs, starts, cfg: IpmConfig, segment: int = 40) -> Solution
     L = len(programs)
     P = _host_stack(programs)
     lanes = onp.arange(L)
-    pad = onp.concatenate([lanes, onp.full(lanes_bucket(L) - L, L - 1)])
+    pad = onp.concatenate([lanes, onp.full(nlp.lanes_bucket(L) - L, L - 1)])
     states = init_batch(_take(P, pad), _take(_host_stack(starts), pad), cfg)
     states = jax.tree_util.tree_map(lambda a: onp.array(a[:L]), states)
-    running, bucket = lanes, lanes_bucket(L)
+    running, bucket = lanes, nlp.lanes_bucket(L)
     while len(running):
-        if lanes_bucket(len(running)) * 4 <= bucket:  # compact by 4× steps: fewer batch shapes to compile
-            bucket = lanes_bucket(len(running))
+        if nlp.lanes_bucket(len(running)) * 4 <= bucket:  # compact by 4× steps: fewer batch shapes to compile
+            bucket = nlp.lanes_bucket(len(running))
         sel = onp.concatenate([running, onp.full(bucket - len(running), running[-1])])
         S = _take(states, sel)
         limits = onp.minimum(S.it + segment, cfg.max_iter)
@@ -490,8 +485,7 @@ class IpmSolver:
     `solve(program, x0, start=None, warm=None) -> (Solution, SolveStats)` and the batched
     `solve_many([(program, x0, start, warm), ...])`, which stacks the jobs of each layout and solves
     them together (`solve_lanes`: at most `max_lanes` at once, `segment` iterations per compiled
-    call). `warm`
-    and `options` may set the IpmConfig fields that IPOPT's options of the same name mean (mu_init,
+    call). `warm` and `options` may set the IpmConfig fields that IPOPT's options of the same name mean (mu_init,
     bound_push, bound_frac, tol, acceptable_tol, acceptable_iter, max_iter); others are ignored. A
     primal–dual start (a Solution) starts from its x and row multipliers with
     `primal_dual_options`."""

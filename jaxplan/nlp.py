@@ -341,6 +341,12 @@ def warm_up(p: Program, x) -> float:
     return time.perf_counter() - t0 if new_layout or compilations() > before else 0.0
 
 
+def lanes_bucket(k: int) -> int:
+    """The batch size that k lanes are padded to (the next power of two): a compiled batch serves
+    every count up to it."""
+    return 1 << max(0, int(k) - 1).bit_length()
+
+
 def stack(programs):
     """Programs of one layout stacked along a new leading axis (for jax.vmap of the evaluators)."""
     layouts = {p.layout for p in programs}

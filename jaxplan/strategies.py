@@ -156,11 +156,9 @@ _IK_MULTI = jax.jit(jax.vmap(lambda a, seed: ik.multi_start_ik(*a, seed=seed), (
 
 
 def _lanes(fn, lanes, *extra):
-    """fn(stacked lanes, *extra) on the lanes padded to ipm.lanes_bucket: (outputs per lane, seconds,
+    """fn(stacked lanes, *extra) on the lanes padded to nlp.lanes_bucket: (outputs per lane, seconds,
     compile seconds)."""
-    from .ipm import lanes_bucket
-
-    pad = lanes + [lanes[-1]] * (lanes_bucket(len(lanes)) - len(lanes))
+    pad = lanes + [lanes[-1]] * (nlp.lanes_bucket(len(lanes)) - len(lanes))
     stacked = jax.tree_util.tree_map(lambda *v: jnp.stack([jnp.asarray(x) for x in v]), *pad)
     out, t, tc = nlp.timed(fn, stacked, *extra)
     out = jax.tree_util.tree_map(onp.asarray, out)
@@ -188,7 +186,7 @@ def ik_start_many(programs, x0s, seed: int = 0) -> list:
             qs[i] = q.ravel()
             info["residuals"] = res.tolist()
             info["converged"] = bool(onp.all(res < ik.CONVERGED))
-            if fn is _IK_MULTI or seed:
+            if fn is _IK_MULTI:
                 info["starts"] = 2 + ik.MULTI_START_RANDOM
             if not info["converged"]:
                 left.append(i)

@@ -204,7 +204,19 @@ def case_planner(robot, target: Target, case: dict, o: dict, solver: str = "ipop
                        known_optimum=o["known_optimum"], least_distance=o["least_distance"], solver=solver)
 
 
-class IpoptBackend:
+class _PlannerBackend:
+    """What the backends share: the planner's options, checked (params.check_options), and the robot."""
+
+    def _configure(self, robot, own: dict, **planner):
+        check_options(**planner)
+        self.opts = {**own, **planner, "robot": str(robot)}
+        self.robot = load_robot(robot)
+
+    def options(self) -> dict:
+        return dict(self.opts)
+
+
+class IpoptBackend(_PlannerBackend):
     """Solves cases one by one with IPOPT (tasks.TaskPlanner), verifies each plan, computes metrics.
 
     A case that raises (an unreachable target, say) gives a row with status "error" and the message;
@@ -216,16 +228,9 @@ class IpoptBackend:
 
     def __init__(self, preset="default", bounce="paper", collision="box", refine=True, screen=10.0,
                  verify=True, robot="aros", start="ik", known_optimum=True, least_distance=True):
-        check_options(preset=preset, bounce=bounce, collision=collision, start=start, screen=screen,
-                      refine=refine, verify=verify, known_optimum=known_optimum,
-                      least_distance=least_distance)
-        self.opts = dict(preset=preset, bounce=bounce, collision=collision, refine=refine,
-                         screen=screen, verify=verify, robot=str(robot), start=start,
-                         known_optimum=known_optimum, least_distance=least_distance)
-        self.robot = load_robot(robot)
-
-    def options(self) -> dict:
-        return dict(self.opts)
+        self._configure(robot, {}, preset=preset, bounce=bounce, collision=collision, refine=refine,
+                        screen=screen, verify=verify, start=start, known_optimum=known_optimum,
+                        least_distance=least_distance)
 
     def run(self, target: Target, cases, scope: str = "plan"):
         """Yield (index, row) for each (index, case) of `cases`, as each finishes."""
@@ -260,7 +265,7 @@ def _guarded(gen):
 VERIFY_METHODS = ("jax", "trimesh")
 
 
-class JaxBackend:
+class JaxBackend(_PlannerBackend):
     """Solves the cases of a sweep in lock-step batches with the pure-JAX IPM: `chunk` cases at a
     time, each round of their posed problems solved together (`strategies.solve_many`: one vmapped
     call per problem layout, so refined P#b of another sample count run as their own group).
@@ -278,19 +283,13 @@ class JaxBackend:
 
     def __init__(self, chunk=64, preset="default", bounce="paper", collision="box", refine=True, screen=10.0,
                  verify="jax", robot="aros", start="ik", known_optimum=True, least_distance=True):
-        check_options(preset=preset, bounce=bounce, collision=collision, start=start, screen=screen,
-                      refine=refine, known_optimum=known_optimum, least_distance=least_distance)
         if isinstance(chunk, bool) or not isinstance(chunk, int) or chunk < 1:
             raise ValueError(f"chunk = {chunk!r}: expected an integer >= 1 (cases solved together)")
         if verify is not False and verify not in VERIFY_METHODS:
             raise ValueError(f"verify = {verify!r}: expected one of {list(VERIFY_METHODS)} or False")
-        self.opts = dict(chunk=chunk, preset=preset, bounce=bounce, collision=collision, refine=refine,
-                         screen=screen, verify=verify, robot=str(robot), start=start,
-                         known_optimum=known_optimum, least_distance=least_distance)
-        self.robot = load_robot(robot)
-
-    def options(self) -> dict:
-        return dict(self.opts)
+        self._configure(robot, {"chunk": chunk, "verify": verify}, preset=preset, bounce=bounce, collision=collision,
+                        refine=refine, screen=screen, start=start, known_optimum=known_optimum,
+                        least_distance=least_distance)
 
     def run(self, target: Target, cases, scope: str = "plan"):
         """Yield (index, row) for each (index, case) of `cases`, a chunk at a time."""
@@ -569,7 +568,7 @@ def sweep(target, grid: dict | None = None, cases: list | None = None, out=None,
     if cluster is not None:
         from .cluster import ClusterBackend
 
-        backend = ClusterBackend(backend, cluster)
+        backend = ClusterBackend(backend, cluster, rebuild=type(backend) in BACKENDS.values())
     cols = columns(t, case_list, scope)
     spec = {"version": SPEC_VERSION, "target": t.label, "scene_file": str(t.scene.path),
             "scope": scope, "backend": backend.name, "options": backend.options(), "cases": case_list}
