@@ -5,8 +5,10 @@
 
 Rows: the nominal plan (every problem solved by the planner), the chain re-solved at the nominal
 parameters (IPOPT from each nominal solution), a perturbed chain (one central-difference step),
-and the Jacobian of the metrics with respect to all parameters by jax.jacfwd (re-solves and the
-implicit-function-theorem tangents), beside the 2k re-solves of central differences.
+the Jacobian of the metrics with respect to all parameters by jax.jacfwd through re-solves at the
+nominal parameters, the same at the planner's solutions (no re-solve: `mv.jacobian()`), and
+`sensitivities` of `--lanes` copies of the movement in one vmapped call (per movement), beside
+the 2k re-solves of central differences.
 """
 
 import argparse
@@ -19,7 +21,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 import jax.numpy as jnp  # noqa: E402
 
-from jaxplan.differentiate import differentiable  # noqa: E402
+from jaxplan.differentiate import differentiable, sensitivities  # noqa: E402
 from jaxplan.report import machine  # noqa: E402
 
 
@@ -41,6 +43,7 @@ def main(argv=None):
     ap.add_argument("--movement", type=int, default=1)
     ap.add_argument("--params", nargs="+", default=["t_b", "T", "gamma", "zeta_obs"])
     ap.add_argument("--repeats", type=int, default=5)
+    ap.add_argument("--lanes", type=int, default=16)
     args = ap.parse_args(argv)
     print(f"machine: {machine()}")
     t0 = time.perf_counter()
@@ -52,7 +55,13 @@ def main(argv=None):
     rows.append(("chain re-solved at the nominal parameters", *timed(lambda: mv({}), args.repeats)))
     rows.append(("chain re-solved at a perturbed parameter", *timed(
         lambda: mv({name: jnp.asarray(mv.nominal[name] + 1e-4)}), args.repeats)))
-    rows.append((f"jax.jacfwd of the metrics, {k} parameters", *timed(lambda: mv.jacobian(), args.repeats)))
+    rows.append((f"jax.jacfwd of the metrics, {k} parameters, re-solves", *timed(lambda: mv.jacobian({}),
+                                                                                   args.repeats)))
+    rows.append(("the same at the planner's solutions (no re-solve)", *timed(lambda: mv.jacobian(), args.repeats)))
+    many = [mv] * args.lanes
+    first, med = timed(lambda: sensitivities(many), args.repeats)
+    rows.append((f"sensitivities of {args.lanes} movements (vmapped), per movement", first / args.lanes,
+                 med / args.lanes))
     print(f"{args.task} movement {args.movement}, parameters {args.params}")
     print(f"{'what':<58} {'first s':>8} {'median s':>9}")
     for what, first, med in rows:

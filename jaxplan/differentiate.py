@@ -22,12 +22,13 @@ import jax
 import jax.numpy as jnp
 
 from . import metrics as M
+from . import nlp
 from . import problems as P
-from . import sensitivity, strategies
+from . import sensitivity
 from .ipopt import IpoptSolver
 from .kinematics import points_batched
 from .params import bounce_name, final_name
-from .tasks import TaskPlanner, drive, stage_roles
+from .tasks import TaskPlanner, stage_roles
 from .trajectory import evaluate
 
 PARAMETERS = ("beta", "delta", "zeta_obs", "zeta_tar", "gamma", "psi", "lambda", "T", "t_b")
@@ -46,13 +47,18 @@ class _Link:
     name: str
     stage: str | None
     program: object
-    solve: object
+    solution: object
+    """Its nominal Solution."""
     ref: str | None = None
     """P#a: the stage whose posture is θ_ref (None: the nominal, fixed)."""
     start: str | None = None
     """P#b: the stage whose posture is θ_0 (None: the nominal, fixed)."""
     end: str | None = None
     """P#b: the stage whose posture is θ_f (None: the nominal, fixed)."""
+
+
+def _repose(program, values):
+    return P.repose(program, **values)
 
 
 class DifferentiableMovement:
@@ -71,22 +77,34 @@ class DifferentiableMovement:
             "psi" in overrides or f"m{movement}.psi" in overrides)
         """ψ defaults to γ (params.movement_params): then d/dγ moves ψ of the P#b too."""
         posed = {ps.name: ps for ps in planner.posed}  # the last posing of a refined P#b is the solved one
-        solver = IpoptSolver(planner.preset, {**(planner.solver.options or {}), **SOLVER_OPTIONS})
         finals = list(planner.scene.movements[mi].finals)
         lead, pre, _ = stage_roles(finals)
         links, prev = [], None
         for k, stage in enumerate(finals):
             name = final_name(mi, k)
-            links.append(self._link(name, stage, posed[name].program, solver, solved[name], ref=prev))
+            links.append(_Link(name, stage, posed[name].program, solved[name], ref=prev))
             prev = stage
         name = bounce_name(mi)
-        links.append(self._link(name, None, posed[name].program, solver, solved[name], start=lead, end=pre))
+        links.append(_Link(name, None, posed[name].program, solved[name], start=lead, end=pre))
         self.links = tuple(links)
+        self.signature = (movement, self.params, self.psi_follows_gamma, samples,
+                          tuple((k.name, k.stage, k.ref, k.start, k.end) for k in self.links))
+        """What fixes the structure of the chain (hashable): movements of one signature and one
+        layout per problem differentiate together (`sensitivities`)."""
+        self._resolves = None
 
-    @staticmethod
-    def _link(name, stage, program, solver, solution, **roles):
-        pose = lambda values, p=program: P.repose(p, **values)  # noqa: E731
-        return _Link(name, stage, program, sensitivity.differentiable(pose, solver, solution), **roles)
+    @property
+    def resolves(self) -> tuple:
+        """Per problem of the chain: x*(values) re-solved by IPOPT (tol 1e-10) from its nominal
+        solution as a primal–dual start (sensitivity.differentiable); built on first use."""
+        if self._resolves is None:
+            pl = self.planner
+            own = pl.solver.options if isinstance(pl.solver, IpoptSolver) else {}
+            solver = IpoptSolver(pl.preset, {**(own or {}), **SOLVER_OPTIONS})
+            self._resolves = tuple(
+                sensitivity.differentiable(functools.partial(_repose, k.program), solver, k.solution)
+                for k in self.links)
+        return self._resolves
 
     def _values(self, link: _Link, theta: dict, postures: dict) -> dict:
         if link.stage is not None:  # P#a
@@ -121,33 +139,92 @@ class DifferentiableMovement:
         """The movement's plan stage at parameters theta ({name: value}; missing names: nominal):
         t (K,) s, theta (K, 22) rad, hands (K, 2, 3) mm (right, left), theta_b (22,) rad, the
         per-hand metrics.movement_metrics "right" and "left", and "sync" (metrics.synchrony_metrics,
-        left relative to right), and the solutions x of every problem of the chain. jax.grad,
-        jacfwd and jacrev of a user's function of it apply; not under jax.jit (the chain's solves
-        are host callbacks, run one at a time: XLA's CPU runtime can deadlock when independent
-        callbacks that run compiled code themselves execute concurrently)."""
-        return self._evaluate(self._theta(theta))
+        left relative to right), and the solutions x of every problem of the chain, each re-solved
+        at theta. jax.grad, jacfwd and jacrev of a user's function of it apply; not under jax.jit
+        (the chain's solves are host callbacks, run one at a time: XLA's CPU runtime can deadlock
+        when independent callbacks that run compiled code themselves execute concurrently)."""
+        programs = [k.program for k in self.links]
+        return self._chain(self._theta(theta), programs, self.planner.robot,
+                           lambda i, vals: self.resolves[i](vals))
 
-    def _evaluate(self, theta: dict) -> dict:
+    def _chain(self, theta: dict, programs, robot, solve) -> dict:
+        """The outputs of the chain at theta, with solve(i, values) -> x of problem i."""
         postures, xs = {}, {}
-        for link in self.links[:-1]:
-            x = link.solve(self._values(link, theta, postures))
+        for i, link in enumerate(self.links[:-1]):
+            x = solve(i, self._values(link, theta, postures))
             xs[link.name] = x
-            postures[link.stage] = P.final_posture(x, link.program.data)
+            postures[link.stage] = P.final_posture(x, programs[i].data)
         b = self.links[-1]
         vals = self._values(b, theta, postures)
-        x_b = b.solve(vals)
+        x_b = solve(len(self.links) - 1, vals)
         xs[b.name] = x_b
-        d = P.repose(b.program, **vals).data
-        return {**_stage_outputs(self.planner.robot, P.bounce_boundary(d, x_b), d.bounce, self.samples), "x": xs}
+        d = P.repose(programs[-1], **vals).data
+        return {**_stage_outputs(robot, P.bounce_boundary(d, x_b), d.bounce, self.samples), "x": xs}
+
+    def linearizations(self) -> tuple:
+        """sensitivity.Linearization of every nominal solution of the chain (warns DegenerateWarning)."""
+        return tuple(sensitivity.linearization(k.program, k.solution) for k in self.links)
+
+    def at_nominal(self, theta: dict, programs, robot, lins) -> dict:
+        """The outputs at the nominal solutions (`lins`), differentiable in theta by the implicit
+        function theorem with no solve: pure JAX (jit and vmap over movements of one signature
+        and layouts apply); valid at the nominal theta only."""
+        return self._chain(theta, programs, robot,
+                           lambda i, vals: sensitivity.at_solution(_repose, vals, programs[i], lins[i]))
 
     def jacobian(self, theta: dict | None = None, outputs=None):
-        """(values, Jacobians) at theta (default nominal): `outputs(values) -> pytree` selects what
-        is differentiated (default: the metrics "right", "left" and "sync"); Jacobians by jax.jacfwd,
-        a pytree of the outputs' structure whose leaves are {parameter: d output / d parameter}."""
+        """(values, Jacobians) at theta: `outputs(values) -> pytree` selects what is differentiated
+        (default: the metrics "right", "left" and "sync"); Jacobians by jax.jacfwd, a pytree of the
+        outputs' structure whose leaves are {parameter: d output / d parameter}. theta None (the
+        nominal parameters): at the planner's solutions, no re-solve (`sensitivities`); else
+        through re-solves at theta."""
         select = outputs or _metrics
-        f = lambda th: select(self._evaluate(th))  # noqa: E731
+        if theta is None:
+            return sensitivities([self], select)[0]
+        f = lambda th: select(self(th))  # noqa: E731
         theta = self._theta(theta)
         return f(theta), jax.jacfwd(f)(theta)
+
+
+_JACOBIANS: dict = {}
+
+
+def _lanes_jacobian(mv: DifferentiableMovement, select):
+    """jit(vmap(jacfwd)) of `select` of a signature's outputs at the nominal solutions, over lanes."""
+    key = (mv.signature, select)
+    if key not in _JACOBIANS:
+        def one(lane, robot):
+            theta, programs, lins = lane
+            f = lambda th: (lambda v: (v, v))(select(mv.at_nominal(th, programs, robot, lins)))  # noqa: E731
+            jac, values = jax.jacfwd(f, has_aux=True)(theta)
+            return values, jac
+
+        if len(_JACOBIANS) >= 64:  # a user's `outputs` made anew per call: keep the cache bounded
+            _JACOBIANS.pop(next(iter(_JACOBIANS)))
+        _JACOBIANS[key] = jax.jit(jax.vmap(one, in_axes=(0, None)))
+    return _JACOBIANS[key]
+
+
+def sensitivities(movements, outputs=None) -> list:
+    """[(values, Jacobians)] of DifferentiableMovement.jacobian at the nominal parameters of many
+    movements (e.g. the cases of a sweep), without re-solves: movements of one signature and one
+    layout per problem go through one jax.vmap (lanes padded to nlp.lanes_bucket). Warns
+    DegenerateWarning per degenerate solution; raises SolveFailed if a nominal solve failed."""
+    select = outputs or _metrics
+    movements = list(movements)
+    out = [None] * len(movements)
+    groups = {}
+    for i, mv in enumerate(movements):
+        programs = tuple(k.program for k in mv.links)
+        groups.setdefault((mv.signature, nlp.shape_key(programs)), []).append(i)
+    for idx in groups.values():
+        mv = movements[idx[0]]
+        lanes = [(movements[i]._theta(None), tuple(k.program for k in movements[i].links),
+                  movements[i].linearizations()) for i in idx]
+        fn = _lanes_jacobian(mv, select)
+        for i, (values, jac) in zip(idx, nlp.map_lanes(fn, lanes, mv.planner.robot)[0]):
+            out[i] = (values, jac)
+    return out
 
 
 @functools.partial(jax.jit, static_argnames=("bounce", "samples"))
@@ -185,13 +262,7 @@ def differentiable(target, params=("t_b", "T"), movement: int = 1, overrides=Non
     if planner.solver.__class__ is not IpoptSolver:
         raise ValueError("differentiable: solver must be 'ipopt' (the re-solves use IPOPT)")
     solved = {}
-
-    def solve(posed):
-        out = strategies.solve(planner.policy, planner.solver, posed)
-        solved[posed.name] = out.solution
-        return out
-
-    plan = drive(planner.steps(), solve)
+    plan = planner.plan(solved)
     failed = [r.name for r in plan.problems if not r.success]
     if failed:
         raise sensitivity.SolveFailed(f"the nominal plan failed in {failed}: nothing to differentiate")

@@ -121,7 +121,8 @@ class Program:
 _LAYOUTS: dict = {}
 
 
-def _shape_key(tree):
+def shape_key(tree):
+    """What fixes the compiled shape of a pytree (hashable): its structure, static fields, leaf shapes and dtypes."""
     leaves, treedef = jax.tree_util.tree_flatten(tree)
     return treedef, tuple((onp.shape(x), (x.dtype if hasattr(x, "dtype") else onp.asarray(x).dtype).str)
                           for x in leaves)
@@ -130,7 +131,7 @@ def _shape_key(tree):
 def make_layout(n: int, groups, data) -> Layout:
     """The layout of `groups` for data of this structure (row counts by abstract evaluation; cached)."""
     groups = tuple(groups)
-    key = (n, groups, _shape_key(data))
+    key = (n, groups, shape_key(data))
     if key not in _LAYOUTS:
         fam, group_rows, row = {}, [], 0
         for grp in groups:
@@ -296,7 +297,7 @@ def analyze(p: Program, probes: int = 3, seed: int = 0) -> Structure:
     """The sparse structure of p's layout (cached per layout and data shapes): Jacobian entries of
     each group block, and Hessian entries of each group's (cols × cols) block, nonzero at one of
     `probes` random points in the bounds (Hessian with random multipliers in [0.5, 1.5])."""
-    key = (p.layout, _shape_key(p.data))
+    key = (p.layout, shape_key(p.data))
     if key in _STRUCTURES:
         return _STRUCTURES[key]
     t0 = time.perf_counter()
@@ -332,7 +333,7 @@ def warm_up(p: Program, x) -> float:
     """Compile p's evaluators (and analyze its layout) if not yet done: seconds spent, 0 when all
     was compiled already."""
     before, t0 = compilations(), time.perf_counter()
-    new_layout = (p.layout, _shape_key(p.data)) not in _STRUCTURES
+    new_layout = (p.layout, shape_key(p.data)) not in _STRUCTURES
     analyze(p)
     _, g = values(p, x)
     first(p, x)[3].block_until_ready()
@@ -345,6 +346,16 @@ def lanes_bucket(k: int) -> int:
     """The batch size that k lanes are padded to (the next power of two): a compiled batch serves
     every count up to it."""
     return 1 << max(0, int(k) - 1).bit_length()
+
+
+def map_lanes(fn, lanes, *extra):
+    """fn(stacked lanes, *extra) on the lanes (pytrees of one shape_key) padded to lanes_bucket:
+    (outputs per lane, seconds, compile seconds)."""
+    pad = lanes + [lanes[-1]] * (lanes_bucket(len(lanes)) - len(lanes))
+    stacked = jax.tree_util.tree_map(lambda *v: jnp.stack([jnp.asarray(x) for x in v]), *pad)
+    out, t, tc = timed(fn, stacked, *extra)
+    out = jax.tree_util.tree_map(onp.asarray, out)
+    return [jax.tree_util.tree_map(lambda v: v[k], out) for k in range(len(lanes))], t, tc
 
 
 def stack(programs):

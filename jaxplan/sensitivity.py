@@ -19,6 +19,10 @@ leaves a weakly active pair so) counts as inactive, so the derivative is the one
 of the branch on which it stays inactive, with a `DegenerateWarning` that names it; more strongly
 active rows and bounds than variables (LICQ fails) give the least-squares (minimum-norm) solution
 of the system, with a warning. A solve that does not succeed raises `SolveFailed`: never a silent NaN.
+
+Two ways in: `differentiable(pose, solver, start)` solves at any θ (a host solve, then the tangent);
+`at_solution(repose, θ, program, linearization(program, solution))` differentiates at a solution
+already in hand, with no solve: pure JAX, so it jits and vmaps over stacked programs.
 """
 
 import dataclasses
@@ -31,6 +35,7 @@ import jax.numpy as jnp
 import numpy as onp
 
 from . import nlp
+from ._pytree import pytree_dataclass
 from .solution import STATUS_OK, Solution, status_name
 
 MULT_TOL = 1e-6
@@ -151,6 +156,56 @@ def tangent(pose: Callable, theta, dtheta, x, mult_g, act_arrays):
     return sol[:n]
 
 
+@pytree_dataclass
+class Linearization:
+    """What the derivative at a solution needs, as arrays (stackable over lanes for jax.vmap): x,
+    the multipliers of the differentiated branch and the active set of `active_set`."""
+
+    x: jnp.ndarray
+    """(n,)"""
+    mult_g: jnp.ndarray
+    """(m,) λ of the strongly active rows, 0 elsewhere (the branch on which the others stay inactive)."""
+    slots: jnp.ndarray
+    """(n,) int32"""
+    slot_on: jnp.ndarray
+    """(n,) bool"""
+    lower: jnp.ndarray
+    """(n,) bool"""
+    upper: jnp.ndarray
+    """(n,) bool"""
+
+
+def linearization(p: nlp.Program, sol: Solution, mult_tol=MULT_TOL, gap_tol=GAP_TOL) -> Linearization:
+    """The Linearization of a successful solution of p (host); raises SolveFailed for a failed one,
+    warns DegenerateWarning (module docstring)."""
+    if int(sol.status) not in STATUS_OK:
+        raise SolveFailed(f"status {int(sol.status)} ({status_name(sol.status)}): no derivative at a failed solve")
+    act = active_set(p, sol.x, sol.g, sol.mult_g, sol.mult_lower, sol.mult_upper, mult_tol, gap_tol)
+    _warn_degenerate(p, act)
+    lam = onp.where(act.rows, onp.asarray(sol.mult_g, float), 0.0)
+    return Linearization(onp.asarray(sol.x, float), lam, act.slots, act.slot_on, act.lower, act.upper)
+
+
+def _act(lin: Linearization):
+    return lin.slots, lin.slot_on, lin.lower, lin.upper
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(0,))
+def at_solution(repose: Callable, theta, program: nlp.Program, lin: Linearization):
+    """x*(θ) of the program repose(program, θ) at the θ where `lin` linearizes its solution: the value
+    is lin.x (no solve: valid at that θ only), the tangent the implicit function theorem's. Pure JAX
+    (jit, vmap over stacked programs and linearizations, jacfwd, jacrev); derivatives are taken in θ
+    only (program and lin are constants). repose: a hashable function (program, θ) -> Program."""
+    return lin.x
+
+
+@at_solution.defjvp
+def _at_solution_jvp(repose, primals, tangents):
+    theta, program, lin = primals
+    pose = functools.partial(repose, program)
+    return lin.x, tangent(pose, theta, tangents[0], lin.x, lin.mult_g, _act(lin))
+
+
 def differentiable(pose: Callable, solver, start, warm=None, mult_tol=MULT_TOL, gap_tol=GAP_TOL) -> Callable:
     """x*(θ): the solution of the program pose(θ) (a pure function of a parameter pytree θ to an
     nlp.Program of one layout) by `solver` (ipopt.IpoptSolver, ipm.IpmSolver: any with
@@ -174,10 +229,8 @@ def differentiable(pose: Callable, solver, start, warm=None, mult_tol=MULT_TOL, 
         if int(sol.status) not in STATUS_OK:
             raise SolveFailed(f"solve of the differentiated program: status {int(sol.status)} "
                               f"({status_name(sol.status)}): {stats.message}")
-        act = active_set(p, sol.x, sol.g, sol.mult_g, sol.mult_lower, sol.mult_upper, mult_tol, gap_tol)
-        _warn_degenerate(p, act)
-        lam = onp.where(act.rows, onp.asarray(sol.mult_g, float), 0.0)  # the branch: inactive rows hold 0
-        return onp.asarray(sol.x, float), lam, act.slots, act.slot_on, act.lower, act.upper
+        lin = linearization(p, sol, mult_tol, gap_tol)
+        return lin.x, lin.mult_g, *_act(lin)
 
     def primal(theta):
         if not any(isinstance(a, jax.core.Tracer) for a in jax.tree_util.tree_leaves(theta)):

@@ -155,16 +155,6 @@ _IK_FIRST = jax.jit(jax.vmap(lambda a: ik.hand_pose_ik(*a)))
 _IK_MULTI = jax.jit(jax.vmap(lambda a, seed: ik.multi_start_ik(*a, seed=seed), (0, None)))
 
 
-def _lanes(fn, lanes, *extra):
-    """fn(stacked lanes, *extra) on the lanes padded to nlp.lanes_bucket: (outputs per lane, seconds,
-    compile seconds)."""
-    pad = lanes + [lanes[-1]] * (nlp.lanes_bucket(len(lanes)) - len(lanes))
-    stacked = jax.tree_util.tree_map(lambda *v: jnp.stack([jnp.asarray(x) for x in v]), *pad)
-    out, t, tc = nlp.timed(fn, stacked, *extra)
-    out = jax.tree_util.tree_map(onp.asarray, out)
-    return [jax.tree_util.tree_map(lambda v: v[k], out) for k in range(len(lanes))], t, tc
-
-
 def ik_start_many(programs, x0s, seed: int = 0) -> list:
     """Hand-pose IK of posed P#a from their x0, all lanes in one vmapped call (then the multi-start
     IK, vmapped, for the lanes that did not converge): [(x (14,), info), ...] with the residuals,
@@ -177,7 +167,7 @@ def ik_start_many(programs, x0s, seed: int = 0) -> list:
     for fn, extra in calls:
         if not todo:
             break
-        outs, t, tc = _lanes(fn, [args[i] for i in todo], *extra)
+        outs, t, tc = nlp.map_lanes(fn, [args[i] for i in todo], *extra)
         left = []
         for k, (i, (q, res)) in enumerate(zip(todo, outs)):
             info = infos[i]

@@ -148,8 +148,9 @@ def check_cases(target: Target, cases) -> list:
 # --------------------------------------------------------------------------- rows
 
 
-def columns(target: Target, cases: list, scope: str) -> list:
-    """[(name, arrow type)] of the sweep table of a target and its cases."""
+def columns(target: Target, cases: list, scope: str, sensitivity=()) -> list:
+    """[(name, arrow type)] of the sweep table of a target and its cases (and the derivative columns
+    of `sensitivity_row` when parameters are differentiated)."""
     cols = [("case", "int64")]
     names = []
     for c in cases:
@@ -168,7 +169,58 @@ def columns(target: Target, cases: list, scope: str) -> list:
         for side in SIDES:
             cols += [(f"{s}.{side}.{m}", "float64") for m in HAND_METRICS]
         cols += [(f"{s}.sync.{m}", "float64") for m in SYNC_METRICS]
+    if sensitivity:
+        cols.append(("sensitivity_warnings", "string"))
+        for s in segs:
+            for who, names in [*((side, HAND_METRICS) for side in SIDES), ("sync", SYNC_METRICS)]:
+                cols += [(f"{s}.{who}.{m}.d_{p}", "float64") for m in names for p in sensitivity]
     return cols
+
+
+SENSITIVITY_SAMPLES = 201
+"""Samples of eq. (1) over [0, T] at which the differentiated metrics are computed (differentiate)."""
+
+
+def check_sensitivity(value) -> list:
+    """The parameters of a sweep's sensitivity columns (names of differentiate.PARAMETERS), as a list."""
+    from .differentiate import PARAMETERS
+
+    if value is None:
+        return []
+    names = [value] if isinstance(value, str) else value
+    if not isinstance(names, (list, tuple)) or not all(isinstance(k, str) for k in names) \
+            or any(k not in PARAMETERS for k in names) or len(set(names)) != len(names):
+        raise ValueError(f"sensitivity = {value!r}: expected distinct parameter names among {list(PARAMETERS)}")
+    return list(names)
+
+
+def sensitivity_rows(cases) -> list:
+    """The derivative fields of solved cases, [(planner, solved, overrides)] -> [row dict]: for every
+    movement mK of the plan, d(metric)/d(parameter) of its plan stage at the case's solutions
+    (`differentiate.sensitivities`: no re-solve; cases of one problem layout in one vmapped call),
+    columns `mK.right.<metric>.d_<parameter>` (left, sync alike), and `sensitivity_warnings`: the
+    DegenerateWarning messages of the case (one-sided derivatives), "" when none."""
+    import warnings
+
+    from .differentiate import DifferentiableMovement, sensitivities
+    from .sensitivity import DegenerateWarning
+
+    movements, rows, owner = [], [], []
+    for c, (planner, solved, overrides, params) in enumerate(cases):
+        notes = []
+        for k in range(1, planner.movements + 1):
+            mv = DifferentiableMovement(planner, k, params, SENSITIVITY_SAMPLES, solved, overrides)
+            with warnings.catch_warnings(record=True) as caught:
+                warnings.simplefilter("always", DegenerateWarning)
+                mv.linearizations()
+            notes += [f"m{k}: {w.message}" for w in caught if issubclass(w.category, DegenerateWarning)]
+            movements.append(mv)
+            owner.append(c)
+        rows.append({"sensitivity_warnings": "; ".join(notes)})
+    for mv, c, (_, jac) in zip(movements, owner, sensitivities(movements)):
+        rows[c].update({f"m{mv.movement}.{who}.{m}.d_{p}": float(d) for who, ms in jac.items()
+                        for m, by in ms.items() for p, d in by.items()})
+    return rows
 
 
 def plan_row(robot, plan, scope: str = "plan") -> dict:
@@ -207,17 +259,36 @@ def case_planner(robot, target: Target, case: dict, o: dict, solver: str = "ipop
 class _PlannerBackend:
     """What the backends share: the planner's options, checked (params.check_options), and the robot."""
 
-    def _configure(self, robot, own: dict, **planner):
+    def _configure(self, robot, own: dict, sensitivity=None, **planner):
         check_options(**planner)
         self.opts = {**own, **planner, "robot": str(robot)}
+        if sensitivity:  # absent when off: the spec of a sweep without derivatives is as before
+            self.opts["sensitivity"] = check_sensitivity(sensitivity)
         self.robot = load_robot(robot)
 
     def options(self) -> dict:
         return dict(self.opts)
 
+    def _with_sensitivities(self, rows: dict, solved: dict):
+        """Add the derivative columns to the rows of solved cases: solved {index: (planner,
+        solutions, overrides)}; a failure of the derivative leaves the row, with the reason in error."""
+        params = self.opts.get("sensitivity")
+        todo = [i for i in solved if params and rows[i].get("status") in ("solved", "verification-failed")]
+        if not todo:
+            return
+        try:
+            for i, extra in zip(todo, sensitivity_rows([(*solved[i], params) for i in todo])):
+                rows[i].update(extra)
+        except KeyboardInterrupt:
+            raise
+        except Exception as err:
+            for i in todo:
+                rows[i]["error"] = f"sensitivity: {type(err).__name__}: {err}"
+
 
 class IpoptBackend(_PlannerBackend):
-    """Solves cases one by one with IPOPT (tasks.TaskPlanner), verifies each plan, computes metrics.
+    """Solves cases one by one with IPOPT (tasks.TaskPlanner), verifies each plan, computes metrics
+    (and with `sensitivity=[parameters]` their derivatives at each case's solutions, `sensitivity_rows`).
 
     A case that raises (an unreachable target, say) gives a row with status "error" and the message;
     an IPOPT failure gives status "solver-failed" with each problem's status. Cases are independent
@@ -227,8 +298,8 @@ class IpoptBackend(_PlannerBackend):
     name = "ipopt"
 
     def __init__(self, preset="default", bounce="paper", collision="box", refine=True, screen=10.0,
-                 verify=True, robot="aros", start="ik", known_optimum=True, least_distance=True):
-        self._configure(robot, {}, preset=preset, bounce=bounce, collision=collision, refine=refine,
+                 verify=True, robot="aros", start="ik", known_optimum=True, least_distance=True, sensitivity=None):
+        self._configure(robot, {}, sensitivity, preset=preset, bounce=bounce, collision=collision, refine=refine,
                         screen=screen, verify=verify, start=start, known_optimum=known_optimum,
                         least_distance=least_distance)
 
@@ -239,8 +310,11 @@ class IpoptBackend(_PlannerBackend):
         o = self.opts
         for index, case in cases:
             start = time.perf_counter()
+            solved = {}
             try:
-                plan = case_planner(self.robot, target, case, o).plan()
+                planner, sols = case_planner(self.robot, target, case, o), {}
+                plan = planner.plan(sols)
+                solved[index] = (planner, sols, split_case(target, case)[1])
                 if o["verify"]:
                     plan = dataclasses.replace(plan, verification=verify_plan(self.robot, plan))
                 row = plan_row(self.robot, plan, scope)
@@ -248,6 +322,7 @@ class IpoptBackend(_PlannerBackend):
                 raise
             except Exception as err:  # a failed case is a row, never a crash of the sweep
                 row = {"status": "error", "error": f"{type(err).__name__}: {err}"}
+            self._with_sensitivities({index: row}, solved)
             row["plan_time_s"] = time.perf_counter() - start
             yield index, row
 
@@ -276,25 +351,26 @@ class JaxBackend(_PlannerBackend):
     in IpoptBackend; a chunk's rows are yielded (and written) when the chunk finishes; each row's
     plan_time_s is its share of the chunk's wall time. Cases are independent of their chunk (no warm
     start between cases), so a resumed sweep gives the rows an uninterrupted one does, up to the
-    batched arithmetic's roundoff.
+    batched arithmetic's roundoff. `sensitivity=[parameters]`: the derivative columns of
+    `sensitivity_rows`, the solved lanes of a chunk differentiated in one vmapped call per layout.
     """
 
     name = "jax"
 
     def __init__(self, chunk=64, preset="default", bounce="paper", collision="box", refine=True, screen=10.0,
-                 verify="jax", robot="aros", start="ik", known_optimum=True, least_distance=True):
+                 verify="jax", robot="aros", start="ik", known_optimum=True, least_distance=True, sensitivity=None):
         if isinstance(chunk, bool) or not isinstance(chunk, int) or chunk < 1:
             raise ValueError(f"chunk = {chunk!r}: expected an integer >= 1 (cases solved together)")
         if verify is not False and verify not in VERIFY_METHODS:
             raise ValueError(f"verify = {verify!r}: expected one of {list(VERIFY_METHODS)} or False")
-        self._configure(robot, {"chunk": chunk, "verify": verify}, preset=preset, bounce=bounce, collision=collision,
-                        refine=refine, screen=screen, start=start, known_optimum=known_optimum,
-                        least_distance=least_distance)
+        self._configure(robot, {"chunk": chunk, "verify": verify}, sensitivity, preset=preset, bounce=bounce,
+                        collision=collision, refine=refine, screen=screen, start=start,
+                        known_optimum=known_optimum, least_distance=least_distance)
 
     def run(self, target: Target, cases, scope: str = "plan"):
         """Yield (index, row) for each (index, case) of `cases`, a chunk at a time."""
         from .strategies import solve_many
-        from .tasks import drive_many
+        from .tasks import drive_many, recording
         from .verify import verify_plan
 
         o = self.opts
@@ -302,17 +378,18 @@ class JaxBackend(_PlannerBackend):
         for a in range(0, len(cases), o["chunk"]):
             chunk = cases[a:a + o["chunk"]]
             start = time.perf_counter()
-            rows, planners = {}, {}
+            rows, planners, solved = {}, {}, {}
             for index, case in chunk:
                 try:
                     planners[index] = case_planner(self.robot, target, case, o, solver="ipm")
+                    solved[index] = (planners[index], {}, split_case(target, case)[1])
                 except Exception as err:
                     rows[index] = {"status": "error", "error": f"{type(err).__name__}: {err}"}
             order = list(planners)
             if order:
                 first = planners[order[0]]
                 try:
-                    plans = drive_many([_guarded(planners[i].steps()) for i in order],
+                    plans = drive_many([_guarded(recording(planners[i].steps(), solved[i][1])) for i in order],
                                        lambda batch: solve_many(first.policy, first.solver, batch))
                 except KeyboardInterrupt:
                     raise
@@ -330,6 +407,7 @@ class JaxBackend(_PlannerBackend):
                         raise
                     except Exception as err:
                         rows[index] = {"status": "error", "error": f"{type(err).__name__}: {err}"}
+                self._with_sensitivities(rows, solved)
             share = (time.perf_counter() - start) / len(chunk)
             for index, _ in chunk:
                 rows[index]["plan_time_s"] = share
@@ -569,7 +647,11 @@ def sweep(target, grid: dict | None = None, cases: list | None = None, out=None,
         from .cluster import ClusterBackend
 
         backend = ClusterBackend(backend, cluster, rebuild=type(backend) in BACKENDS.values())
-    cols = columns(t, case_list, scope)
+    sens = backend.options().get("sensitivity") or []
+    if sens and scope != "plan":
+        raise ValueError(f"sensitivity = {sens}: derivatives are of the plan stage; expected scope 'plan', "
+                         f"got {scope!r}")
+    cols = columns(t, case_list, scope, sens)
     spec = {"version": SPEC_VERSION, "target": t.label, "scene_file": str(t.scene.path),
             "scope": scope, "backend": backend.name, "options": backend.options(), "cases": case_list}
     spec = json.loads(json.dumps(spec))  # the spec as it reads back from sweep.json

@@ -220,9 +220,11 @@ class TaskPlanner:
         return result, bd, sorted(extra)
 
     # ----------------------------------------------------------------- a whole task
-    def plan(self) -> Plan:
-        """The task planned serially: every posed problem solved by the policy with IPOPT."""
-        return drive(self.steps(), lambda posed: S.solve(self.policy, self.solver, posed))
+    def plan(self, solved: dict | None = None) -> Plan:
+        """The task planned serially: every posed problem solved by the policy and the solver;
+        `solved`: a dict that receives each problem's Solution by name (`recording`)."""
+        steps = self.steps() if solved is None else recording(self.steps(), solved)
+        return drive(steps, lambda posed: S.solve(self.policy, self.solver, posed))
 
     def steps(self):
         """The planner as a generator: yields `strategies.Posed` problems in solving order, receives
@@ -372,6 +374,19 @@ def drive(steps, solve):
         posed = next(steps)
         while True:
             posed = steps.send(solve(posed))
+    except StopIteration as stop:
+        return stop.value
+
+
+def recording(steps, solved: dict):
+    """A planner generator that also records each problem's Solution in `solved` by name (a refined
+    P#b: its last solve), e.g. for derivatives at the plan's solutions (differentiate)."""
+    try:
+        posed = next(steps)
+        while True:
+            answer = yield posed
+            solved[posed.name] = answer.solution
+            posed = steps.send(answer)
     except StopIteration as stop:
         return stop.value
 

@@ -6,6 +6,7 @@ import pandas as pd
 import pytest
 
 from jaxplan import ipm, strategies
+from jaxplan.differentiate import differentiable
 from jaxplan.meshes import sphere_box_distance
 from jaxplan.scene import Box
 from jaxplan.sweeps import JaxBackend, sweep
@@ -13,6 +14,7 @@ from jaxplan.tasks import TaskPlanner
 from jaxplan.verify import box_clearances
 from test_sweeps import Interrupting, _deterministic
 
+SENS = ["T", "beta"]
 CASES = [{"T": 1.2}, {"T": 1.5, "offset.GreenColumn_targetRight.x": 3000.0}, {"T": 1.8}]
 
 
@@ -52,7 +54,8 @@ def test_lanes_solved_together_equal_lanes_solved_alone():
 
 
 def test_jax_backend_grid_resume_failing_lane_and_agreement_with_ipopt(tmp_path):
-    whole = sweep("task1:m1", cases=CASES, out=tmp_path / "whole", backend="jax", chunk=2, progress=False)
+    whole = sweep("task1:m1", cases=CASES, out=tmp_path / "whole", backend="jax", chunk=2, progress=False,
+                  sensitivity=SENS)
     df = whole.frame
     assert list(df.case) == [0, 1, 2] and whole.ran == 3
     assert list(df.status) == ["solved", "error", "solved"]  # the unreachable lane fails alone
@@ -63,21 +66,33 @@ def test_jax_backend_grid_resume_failing_lane_and_agreement_with_ipopt(tmp_path)
 
     # interrupted after the first chunk's rows, then resumed: the same table
     with pytest.raises(KeyboardInterrupt):
-        sweep("task1:m1", cases=CASES, out=tmp_path / "cut", backend=Interrupting(JaxBackend(chunk=2), 2),
-              progress=False)
+        sweep("task1:m1", cases=CASES, out=tmp_path / "cut",
+              backend=Interrupting(JaxBackend(chunk=2, sensitivity=SENS), 2), progress=False)
     assert len((tmp_path / "cut" / "results.csv").read_text().splitlines()) == 3
-    resumed = sweep("task1:m1", cases=CASES, out=tmp_path / "cut", solver="ipm", chunk=2, progress=False)
+    resumed = sweep("task1:m1", cases=CASES, out=tmp_path / "cut", solver="ipm", chunk=2, progress=False,
+                    sensitivity=SENS)
     assert (resumed.ran, resumed.skipped) == (1, 2)
     pd.testing.assert_frame_equal(_deterministic(resumed.frame), _deterministic(df))
 
     # the IPOPT backend on the same cases: the same statuses, and the same optima
-    ref = sweep("task1:m1", cases=CASES, out=tmp_path / "ipopt", progress=False).frame
+    ref = sweep("task1:m1", cases=CASES, out=tmp_path / "ipopt", progress=False, sensitivity=SENS).frame
     assert list(ref.status) == list(df.status)
     for name in ("P1a1", "P1a2", "P1b"):
         a, b = df[f"{name}.objective"][[0, 2]].to_numpy(), ref[f"{name}.objective"][[0, 2]].to_numpy()
         assert onp.all(onp.abs(a - b) <= 1e-6 * onp.abs(b) + 1e-9), name
     onp.testing.assert_allclose(df["m1.right.time_to_peak_ratio"][[0, 2]], ref["m1.right.time_to_peak_ratio"][[0, 2]],
                                 atol=1e-4)
+
+    # the sensitivity columns: both backends, and the derivative of the movement planned alone
+    cols = [c for c in df.columns if ".d_" in c]
+    assert len(cols) == 31 * len(SENS) and df[cols].iloc[[0, 2]].notna().all().all() and df[cols].iloc[1].isna().all()
+    onp.testing.assert_allclose(df[cols].iloc[[0, 2]], ref[cols].iloc[[0, 2]], rtol=1e-5, atol=1e-6)
+    values, jac = differentiable("task1", params=SENS, movement=1, overrides=CASES[2]).jacobian()
+    for who, metric in (("right", "peak_speed"), ("left", "path_length"), ("sync", "peak_speed_lag")):
+        for p in SENS:
+            want = float(jac[who][metric][p])
+            assert abs(df[f"m1.{who}.{metric}.d_{p}"][2] - want) <= 1e-7 * (1 + abs(want)), (who, metric, p)
+    assert abs(df["m1.right.peak_speed.d_T"][2] + df["m1.right.peak_speed"][2] / 1.8) <= 1e-3  # v ∝ 1/T (eq. 1)
 
 
 @pytest.mark.parametrize("kwargs, msg", [
@@ -87,6 +102,9 @@ def test_jax_backend_grid_resume_failing_lane_and_agreement_with_ipopt(tmp_path)
     (dict(backend="jax", chunk=0), "chunk = 0"),
     (dict(backend="jax", verify="mesh"), "verify = 'mesh'"),
     (dict(backend="jax", retries=2), "unknown options \\['retries'\\] of the jax backend"),
+    (dict(sensitivity=["t_b", "speed"]), "sensitivity = \\['t_b', 'speed'\\]"),
+    (dict(backend="jax", sensitivity=["T", "T"]), "distinct parameter names"),
+    (dict(sensitivity="T", scope="task"), "expected scope 'plan'"),
 ])
 def test_bad_backend_options_are_refused_before_solving(tmp_path, kwargs, msg):
     with pytest.raises(ValueError, match=msg):

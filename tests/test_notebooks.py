@@ -11,12 +11,15 @@ NOTEBOOKS = sorted((ROOT / "notebooks").glob("*.ipynb"))
 # Task 2's reproduction is the slow half of notebook 1 and is covered by test_tasks; the by-hand
 # default plans both tasks. Notebook 2 (its full grid on the batched backend) runs in
 # test_notebooks_batched.py, a file of its own, so that the two notebook files share the workers.
-PARAMS = {"01_reproduce_tasks": {"TASKS": ["task1"]}}
+# Notebook 4 calibrates movement 1 only (each further movement re-plans the ones before it).
+PARAMS = {"01_reproduce_tasks": {"TASKS": ["task1"]},
+          "04_gradients": {"MOVEMENTS": [1], "TB_GRID": [0.4, 0.5, 0.6], "PLANS": 3}}
 IN_OWN_FILE = ("02_sweep_tb_T",)
 
 
-def test_there_are_three_notebooks():
-    assert [p.stem for p in NOTEBOOKS] == ["01_reproduce_tasks", "02_sweep_tb_T", "03_sweep_clearances"]
+def test_there_are_four_notebooks():
+    assert [p.stem for p in NOTEBOOKS] == ["01_reproduce_tasks", "02_sweep_tb_T", "03_sweep_clearances",
+                                           "04_gradients"]
 
 
 @pytest.mark.parametrize("path", NOTEBOOKS, ids=lambda p: p.stem)

@@ -9,7 +9,7 @@ import pytest
 
 from jaxplan import problems as P
 from jaxplan import sensitivity as S
-from jaxplan.differentiate import differentiable
+from jaxplan.differentiate import differentiable, sensitivities
 from jaxplan.ipopt import IpoptSolver
 from jaxplan.nlp import Group, program
 
@@ -41,6 +41,28 @@ def test_active_row_closed_form_in_every_mode():
     assert onp.allclose(g, jax.grad(lambda t: jnp.sum(_exact(t) ** 3))(th), atol=1e-6)
     lanes = jnp.stack([th, th * 1.2, th * 0.8])
     assert onp.allclose(jax.vmap(jax.jacfwd(f))(lanes), jax.vmap(jax.jacfwd(_exact))(lanes), atol=1e-6)
+
+
+def test_derivative_at_a_known_solution_without_a_solve_in_every_mode():
+    """sensitivity.at_solution: the value is the given solution, the tangent the implicit function
+    theorem's; jit, jacrev and vmap over stacked programs and linearizations of distinct lanes."""
+    pose = _disc()
+    repose = lambda prog, th: pose(th)  # noqa: E731  (the disc's program is a function of θ alone)
+    ths = [jnp.array([2.0, 1.0, 1.5]), jnp.array([-1.0, 3.0, 2.0]), jnp.array([0.5, -2.0, 0.7])]
+    progs, lins = [], []
+    for th in ths:
+        sol, _ = IpoptSolver().solve(pose(th), onp.zeros(2))
+        progs.append(pose(th))
+        lins.append(S.linearization(progs[-1], sol))
+    f = lambda th, prog, lin: S.at_solution(repose, th, prog, lin)  # noqa: E731
+    for th, prog, lin in zip(ths, progs, lins):
+        want = jax.jacfwd(_exact)(th)
+        assert onp.allclose(f(th, prog, lin), _exact(th), atol=1e-8)
+        for jac in (jax.jacfwd(f), jax.jacrev(f), jax.jit(jax.jacfwd(f))):
+            assert onp.allclose(jac(th, prog, lin), want, atol=1e-7)
+    stack = lambda trees: jax.tree_util.tree_map(lambda *a: jnp.stack(a), *trees)  # noqa: E731
+    lanes = jax.jit(jax.vmap(jax.jacfwd(f)))(jnp.stack(ths), stack(progs), stack(lins))
+    assert onp.allclose(lanes, jax.vmap(jax.jacfwd(_exact))(jnp.stack(ths)), atol=1e-7)
 
 
 def test_active_bound_and_inactive_row():
@@ -123,11 +145,24 @@ def test_final_posture_derivatives_against_re_solves(movement2):
     assert onp.abs(onp.asarray(jac["P1a2"]["beta"])).max() > 1e-4
 
 
+def _selected(o):
+    """What the movement tests differentiate (one function: one compilation of the Jacobian)."""
+    return {"tpr": o["right"]["time_to_peak_ratio"], "ldlj": o["left"]["log_dimensionless_jerk"],
+            "lag": o["sync"]["peak_speed_lag"], "tp_r": o["right"]["time_to_peak_ratio"] * o["t"][-1], "x": o["x"]}
+
+
 def test_bounce_derivatives_against_re_solves(movement2):
-    """P2b, arm–arm rows active: d/dt_b, d/dζ_obs, d/dγ (through ψ = γ); T does not enter its rows."""
+    """P2b, arm–arm rows active: d/dt_b, d/dζ_obs, d/dγ (through ψ = γ); T does not enter its rows.
+    The derivative at the planner's solutions (jacobian() at the nominal parameters, no re-solve)
+    equals the one through re-solves."""
     jac = _check_problems(movement2, {"t_b": 1e-5, "gamma": 1e-3, "zeta_obs": 1e-3}, ("P2b",))
     assert onp.abs(onp.asarray(jac["P2b"]["gamma"])).max() > 1e-4
     assert onp.abs(onp.asarray(jac["P2b"]["T"])).max() <= 1e-9
+    at = movement2.jacobian(outputs=_selected)[1]["x"]
+    for prob in ("P2a1", "P2a2", "P2b"):
+        for name in movement2.params:
+            d, want = onp.asarray(at[prob][name]), onp.asarray(jac[prob][name])
+            assert onp.abs(d - want).max() <= 1e-5 * max(onp.abs(want).max(), 1e-3), (prob, name)
 
 
 def test_weakly_active_bound_of_a_task_problem_warns(movement2):
@@ -138,12 +173,12 @@ def test_weakly_active_bound_of_a_task_problem_warns(movement2):
 
 
 def test_movement_metric_derivatives_against_re_solves(movement2):
+    """The library's derivative (jacobian() at the planner's solutions) against central differences
+    of re-solved movements."""
     mv = movement2
-    sel = lambda o: {"tpr": o["right"]["time_to_peak_ratio"], "ldlj": o["left"]["log_dimensionless_jerk"],  # noqa: E731
-                     "lag": o["sync"]["peak_speed_lag"], "tp_r": o["right"]["time_to_peak_ratio"] * o["t"][-1]}
     theta = {k: jnp.asarray(v) for k, v in mv.nominal.items()}
-    values, jac = mv.jacobian(outputs=sel)
-    f = lambda th: sel(mv(th))  # noqa: E731
+    values, jac = mv.jacobian(outputs=_selected)
+    f = lambda th: _selected(mv(th))  # noqa: E731
     for out, name, h in (("tpr", "t_b", 1e-5), ("tp_r", "t_b", 1e-5), ("ldlj", "T", 1e-5), ("lag", "gamma", 1e-3),
                          ("lag", "T", 1e-5), ("ldlj", "t_b", 1e-5)):
         fd = float(_fd(f, theta, name, h)[out])
@@ -158,14 +193,19 @@ def test_movement_metric_derivatives_against_re_solves(movement2):
 
 def test_known_optimum_bounce_derivative_comes_from_eq1_alone(task1):
     """Task 1's P1b is a known optimum (θ_b = θ_0, no active row): dθ_b/dp = 0, the bounce term
-    vanishes, so d/dt_b of every metric is 0 and T only rescales time: d(peak speed)/dT = −v/T."""
-    mv = differentiable(task1, params=("t_b", "T"), movement=1, samples=101)
+    vanishes, so d/dt_b of every metric is 0 and T only rescales time: d(peak speed)/dT = −v/T.
+    Two cases (T = 1.2 and 1.6 s) differentiated together (`sensitivities`: one vmapped call) equal
+    the closed form each."""
+    mvs = [differentiable(task1, params=("t_b", "T"), movement=1, samples=101, overrides={"T": T})
+           for T in (1.2, 1.6)]
     sel = lambda o: {"theta_b": o["theta_b"], "peak": o["right"]["peak_speed"],  # noqa: E731
                      "tpr": o["left"]["time_to_peak_ratio"]}
-    values, jac = mv.jacobian(outputs=sel)
-    assert onp.allclose(values["theta_b"], mv.links[-1].program.data.boundary.theta_0, atol=1e-7)
-    for name in ("t_b", "T"):
-        assert onp.abs(onp.asarray(jac["theta_b"][name])).max() <= 1e-9
-    assert abs(float(jac["peak"]["t_b"])) <= 1e-9 and abs(float(jac["tpr"]["t_b"])) <= 1e-9
-    T = mv.nominal["T"]
-    assert abs(float(jac["peak"]["T"]) + float(values["peak"]) / T) <= 1e-9 * float(values["peak"])
+    both = sensitivities(mvs, sel)
+    for mv, (values, jac) in zip(mvs, both):
+        assert onp.allclose(values["theta_b"], mv.links[-1].program.data.boundary.theta_0, atol=1e-7)
+        for name in ("t_b", "T"):
+            assert onp.abs(onp.asarray(jac["theta_b"][name])).max() <= 1e-9
+        assert abs(float(jac["peak"]["t_b"])) <= 1e-9 and abs(float(jac["tpr"]["t_b"])) <= 1e-9
+        T = mv.nominal["T"]
+        assert abs(float(jac["peak"]["T"]) + float(values["peak"]) / T) <= 1e-9 * float(values["peak"])
+    assert abs(float(both[0][1]["peak"]["T"]) - float(both[1][1]["peak"]["T"])) > 1.0  # distinct lanes
