@@ -62,20 +62,25 @@ def safe_norm(x, axis=-1):
 def _stencil_weights(t, order):
     """Finite-difference weights (N, 5) and indices (N, 5) of 5-point stencils for d^order/dt^order.
 
-    Centred stencils inside, shifted (one-sided) ones at the ends; weights from the Taylor
-    (Vandermonde) system on the actual, possibly non-uniform, times. Accuracy O(h^(5-order)).
+    Centred stencils inside, shifted (one-sided) ones at the ends; the weights solve the Taylor
+    (Vandermonde) system on the actual, possibly non-uniform, times, in closed form: w_j = l_j^(k)(0)
+    of the Lagrange basis polynomials l_j(x) = Π_{m≠j} (x − d_m)/(d_j − d_m) (elementwise; a batched
+    LU of the 5×5 systems deadlocked jaxlib's CPU LAPACK kernels under vmap). Accuracy O(h^(5-order)).
     """
     n = t.shape[0]
     start = jnp.clip(jnp.arange(n) - 2, 0, n - 5)
     idx = start[:, None] + jnp.arange(5)[None, :]
     h = (t[-1] - t[0]) / (n - 1)
     d = (t[idx] - t[:, None]) / h  # (N, 5), scaled for conditioning
-    q = jnp.arange(5)
-    fact = jnp.array([1.0, 1.0, 2.0, 6.0, 24.0])
-    A = d[:, None, :] ** q[None, :, None] / fact[None, :, None]  # A[i, q, j] = d_j^q / q!
-    e = jnp.zeros(5).at[order].set(1.0)
-    w = jnp.linalg.solve(A, jnp.broadcast_to(e, (n, 5))[..., None])[..., 0]
-    return w / h ** order, idx
+    w = []
+    for j in range(5):
+        others = [m for m in range(5) if m != j]
+        c = jnp.zeros((n, 5), d.dtype).at[:, 0].set(1.0)  # ascending coefficients of Π_{m≠j} (x − d_m)
+        for m in others:
+            c = jnp.concatenate([jnp.zeros((n, 1), d.dtype), c[:, :-1]], axis=1) - d[:, m:m + 1] * c
+        denom = jnp.prod(jnp.stack([d[:, j] - d[:, m] for m in others], axis=1), axis=1)
+        w.append(math.factorial(order) * c[:, order] / denom)
+    return jnp.stack(w, axis=1) / h ** order, idx
 
 
 def derivative(t, x, order=1):

@@ -122,11 +122,12 @@ def _rel(a, b):
     return float(onp.abs(a - b).max() / max(onp.abs(b).max(), 1e-300))
 
 
-def _check_problems(mv, steps, problems):
-    """dx*/dp of `problems` by jacfwd through the chain against central differences of re-solves."""
+def _check_problems(mv, steps, problems, jac=None):
+    """dx*/dp of `problems` (default: by jacfwd through the chain's re-solves; or `jac`, {problem:
+    {parameter: dx*/dp}}) against central differences of re-solves."""
     theta = {k: jnp.asarray(v) for k, v in mv.nominal.items()}
     xs = lambda th: mv(th)["x"]  # noqa: E731
-    jac = jax.jacfwd(xs)(theta)
+    jac = jax.jacfwd(xs)(theta) if jac is None else jac
     for name, h in steps.items():
         fd = _fd(xs, theta, name, h)
         for prob in problems:
@@ -152,24 +153,20 @@ def _selected(o):
 
 
 def test_bounce_derivatives_against_re_solves(movement2):
-    """P2b, arm–arm rows active: d/dt_b, d/dζ_obs, d/dγ (through ψ = γ); T does not enter its rows.
-    The derivative at the planner's solutions (jacobian() at the nominal parameters, no re-solve)
-    equals the one through re-solves."""
-    jac = _check_problems(movement2, {"t_b": 1e-5, "gamma": 1e-3, "zeta_obs": 1e-3}, ("P2b",))
-    assert onp.abs(onp.asarray(jac["P2b"]["gamma"])).max() > 1e-4
-    assert onp.abs(onp.asarray(jac["P2b"]["T"])).max() <= 1e-9
+    """P2b, arm–arm rows active: d/dt_b, d/dζ_obs, d/dγ (through ψ = γ) at the planner's solutions
+    (jacobian() at the nominal parameters: no re-solve; P1a's test covers the re-solving path); T
+    does not enter its rows."""
     at = movement2.jacobian(outputs=_selected)[1]["x"]
-    for prob in ("P2a1", "P2a2", "P2b"):
-        for name in movement2.params:
-            d, want = onp.asarray(at[prob][name]), onp.asarray(jac[prob][name])
-            assert onp.abs(d - want).max() <= 1e-5 * max(onp.abs(want).max(), 1e-3), (prob, name)
+    _check_problems(movement2, {"t_b": 1e-5, "gamma": 1e-3, "zeta_obs": 1e-3}, ("P2b",), jac=at)
+    assert onp.abs(onp.asarray(at["P2b"]["gamma"])).max() > 1e-4
+    assert onp.abs(onp.asarray(at["P2b"]["T"])).max() <= 1e-9
 
 
 def test_weakly_active_bound_of_a_task_problem_warns(movement2):
     """P2a1 leaves a joint 3e-5 rad from its limit with a multiplier of 4e-7: a weakly active bound
     (its derivative is the free branch's, documented), reported."""
     with pytest.warns(S.DegenerateWarning, match="bounds of variables"):
-        jax.jacfwd(lambda th: movement2(th)["x"]["P2a1"])({k: jnp.asarray(v) for k, v in movement2.nominal.items()})
+        movement2.jacobian(outputs=_selected)
 
 
 def test_movement_metric_derivatives_against_re_solves(movement2):
