@@ -150,7 +150,7 @@ def check_cases(target: Target, cases) -> list:
 
 def columns(target: Target, cases: list, scope: str, sensitivity=()) -> list:
     """[(name, arrow type)] of the sweep table of a target and its cases (and the derivative columns
-    of `sensitivity_row` when parameters are differentiated)."""
+    of `sensitivity_rows` when parameters are differentiated)."""
     cols = [("case", "int64")]
     names = []
     for c in cases:
@@ -195,10 +195,10 @@ def check_sensitivity(value) -> list:
 
 
 def sensitivity_rows(cases) -> list:
-    """The derivative fields of solved cases, [(planner, solved, overrides)] -> [row dict]: for every
-    movement mK of the plan, d(metric)/d(parameter) of its plan stage at the case's solutions
-    (`differentiate.sensitivities`: no re-solve; cases of one problem layout in one vmapped call),
-    columns `mK.right.<metric>.d_<parameter>` (left, sync alike), and `sensitivity_warnings`: the
+    """The derivative fields of solved cases, [(planner, solutions, overrides, parameters)] -> [row
+    dict]: for every movement mK of the plan, d(metric)/d(parameter) of its plan stage at the case's
+    solutions (`differentiate.sensitivities`: no re-solve; cases of one problem layout in one vmapped
+    call), columns `mK.right.<metric>.d_<parameter>` (left, sync alike), and `sensitivity_warnings`: the
     DegenerateWarning messages of the case (one-sided derivatives), "" when none."""
     import warnings
 
