@@ -7,7 +7,9 @@ and ends at its pre_* posture; eq. (1) then depends on T and t_b directly. `diff
 task once at the nominal parameters, then replays the movement's chain as a pure function of the
 parameters: each problem re-posed (`problems.repose`) and re-solved from its nominal solution as a
 primal–dual start (`sensitivity.differentiable`: the implicit function theorem at each solution).
-jax.jacfwd, jacrev and grad apply through the whole movement, also inside a user's own loss.
+jax.jacfwd, jacrev and grad apply through the whole movement, also inside a user's own loss. At the
+nominal parameters the chain needs no re-solve: `jacobian()` and `sensitivities` differentiate at
+the planner's solutions (`sensitivity.at_solution`), one pure JAX program that vmaps over cases.
 
 The derivative is that of the nominal branch: the same local minima, the same row screening,
 refinement samples and active sets (an active-set change within a step is a non-smooth point, see
