@@ -81,3 +81,59 @@ def test_cache_command_shows_and_clears(tmp_path, monkeypatch, capsys):
     monkeypatch.setenv("JAXPLAN_CACHE", "off")
     assert _cache(argparse.Namespace(clear=False, all=False)) == 0
     assert "off" in capsys.readouterr().out
+
+
+EVALUATE = """
+import json, sys
+import jax.numpy as jnp
+import numpy as onp
+import jaxplan
+from jaxplan import nlp
+
+def disc_fn(x, th):
+    return jnp.sum((x - th[:2]) ** 2), (jnp.stack([th[2] - jnp.sum(x ** 2)]),)
+
+CLOSED = 3.0
+def make_closure():
+    return lambda x, th: (jnp.sum((x - CLOSED) ** 2), (jnp.stack([th[2] - jnp.sum(x ** 2)]),))
+
+fn = disc_fn if sys.argv[1] == "module" else make_closure()
+p = nlp.program(2, [nlp.Group((0, 1), fn, ("disc",))], jnp.array([2.0, 1.0, 1.5]), -5 * jnp.ones(2), 5 * jnp.ones(2))
+x, lam = onp.array([0.3, -0.4]), onp.array([0.7])
+f, g = nlp.values(p, x)
+_, grad, _, J = nlp.first(p, x)
+H = nlp.hessian(p, x, lam)
+print(json.dumps({"traces": dict(nlp.TRACES), "f": float(f), "g": onp.asarray(g).tolist(),
+                  "grad": onp.asarray(grad).tolist(), "J": onp.asarray(J).tolist(), "H": onp.asarray(H).tolist()}))
+"""
+
+
+def _evaluate(tmp_path, kind, **env):
+    import json
+
+    env = {"JAXPLAN_CACHE": str(tmp_path / "c"), **env}
+    out = subprocess.run([sys.executable, "-c", EVALUATE, kind], env=_env(**env), capture_output=True, text=True,
+                         timeout=300, check=True)
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def test_evaluators_are_kept_across_processes_and_equal_the_traced_ones(tmp_path):
+    """A new process loads the exported evaluators (no trace) and gets what tracing gave; an entry
+    that cannot be read is exported again; a closure's structure has no stable name (traced, no entry)."""
+    first = _evaluate(tmp_path, "module")
+    entries = sorted((tmp_path / "c").glob("jax-*/exported/*.bin"))
+    assert [e.name.split("-")[0] for e in entries] == ["first", "hessian", "values"]
+    assert first["traces"] == {"values": 1, "first": 1, "hessian": 1}
+    second = _evaluate(tmp_path, "module")
+    assert second["traces"] == {}  # loaded, not traced
+    assert {k: v for k, v in second.items() if k != "traces"} == {k: v for k, v in first.items() if k != "traces"}
+    assert abs(first["f"] - ((0.3 - 2.0) ** 2 + (-0.4 - 1.0) ** 2)) <= 1e-12
+    assert abs(first["H"][0][0] - 0.6) <= 1e-12 and abs(first["H"][1][1] - 0.6) <= 1e-12 and first["H"][0][1] == 0.0
+    entries[0].write_bytes(b"not an export")  # a damaged entry: exported again, never an error
+    third = _evaluate(tmp_path, "module")
+    assert third["traces"] == {"first": 1} and third["J"] == first["J"]
+    closure = _evaluate(tmp_path, "closure")
+    assert closure["traces"] == {"values": 1, "first": 1, "hessian": 1}
+    assert len(list((tmp_path / "c").glob("jax-*/exported/*.bin"))) == 3
+    off = _evaluate(tmp_path, "module", JAXPLAN_CACHE="off")
+    assert off["traces"] == {"values": 1, "first": 1, "hessian": 1} and off["H"] == first["H"]
