@@ -289,7 +289,10 @@ class Evaluator:
         except Exception:  # absent or unreadable: export it (again)
             treedef = jax.tree_util.tree_structure(p)
             flat = jax.jit(lambda leaves, *a: self.fn(jax.tree_util.tree_unflatten(treedef, leaves), *a))
-            exported = jax.export.export(flat)(jax.tree_util.tree_leaves(p), *args)
+            try:
+                exported = jax.export.export(flat)(jax.tree_util.tree_leaves(p), *args)
+            except Exception:  # not serializable (e.g. a host callback in a group): traced as by jax.jit
+                return self.jit
             try:
                 path.parent.mkdir(parents=True, exist_ok=True)
                 tmp = path.with_suffix(f".{os.getpid()}.tmp")

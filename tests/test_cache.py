@@ -85,6 +85,7 @@ def test_cache_command_shows_and_clears(tmp_path, monkeypatch, capsys):
 
 EVALUATE = """
 import json, sys
+import jax
 import jax.numpy as jnp
 import numpy as onp
 import jaxplan
@@ -97,14 +98,21 @@ CLOSED = 3.0
 def make_closure():
     return lambda x, th: (jnp.sum((x - CLOSED) ** 2), (jnp.stack([th[2] - jnp.sum(x ** 2)]),))
 
-fn = disc_fn if sys.argv[1] == "module" else make_closure()
+def callback_fn(x, th):
+    r = jax.pure_callback(lambda v: onp.asarray(th_host - onp.sum(v ** 2)), jax.ShapeDtypeStruct((1,), jnp.float64), x)
+    return jnp.sum((x - th[:2]) ** 2), (r,)
+
+th_host = onp.array([1.5])
+fn = {"module": disc_fn, "closure": make_closure(), "callback": callback_fn}[sys.argv[1]]
 p = nlp.program(2, [nlp.Group((0, 1), fn, ("disc",))], jnp.array([2.0, 1.0, 1.5]), -5 * jnp.ones(2), 5 * jnp.ones(2))
 x, lam = onp.array([0.3, -0.4]), onp.array([0.7])
 f, g = nlp.values(p, x)
-_, grad, _, J = nlp.first(p, x)
-H = nlp.hessian(p, x, lam)
-print(json.dumps({"traces": dict(nlp.TRACES), "f": float(f), "g": onp.asarray(g).tolist(),
-                  "grad": onp.asarray(grad).tolist(), "J": onp.asarray(J).tolist(), "H": onp.asarray(H).tolist()}))
+out = {"f": float(f), "g": onp.asarray(g).tolist()}
+if sys.argv[1] != "callback":  # a callback has no derivative
+    _, grad, _, J = nlp.first(p, x)
+    H = nlp.hessian(p, x, lam)
+    out.update(grad=onp.asarray(grad).tolist(), J=onp.asarray(J).tolist(), H=onp.asarray(H).tolist())
+print(json.dumps({"traces": dict(nlp.TRACES), **out}))
 """
 
 
@@ -134,6 +142,10 @@ def test_evaluators_are_kept_across_processes_and_equal_the_traced_ones(tmp_path
     assert third["traces"] == {"first": 1} and third["J"] == first["J"]
     closure = _evaluate(tmp_path, "closure")
     assert closure["traces"] == {"values": 1, "first": 1, "hessian": 1}
+    assert len(list((tmp_path / "c").glob("jax-*/exported/*.bin"))) == 3
+    callback = _evaluate(tmp_path, "callback")  # a host callback cannot be exported: traced, no entry
+    # traced twice: in the export that fails, then by jax.jit
+    assert callback["traces"] == {"values": 2} and callback["g"] == first["g"] and callback["f"] == first["f"]
     assert len(list((tmp_path / "c").glob("jax-*/exported/*.bin"))) == 3
     off = _evaluate(tmp_path, "module", JAXPLAN_CACHE="off")
     assert off["traces"] == {"values": 1, "first": 1, "hessian": 1} and off["H"] == first["H"]
