@@ -207,25 +207,25 @@ def _lanes_jacobian(mv: DifferentiableMovement, select):
     return _JACOBIANS[key]
 
 
-def sensitivities(movements, outputs=None) -> list:
+def sensitivities(movements, outputs=None, linearizations=None) -> list:
     """[(values, Jacobians)] of DifferentiableMovement.jacobian at the nominal parameters of many
     movements (e.g. the cases of a sweep), without re-solves: movements of one signature and one
-    layout per problem go through one jax.vmap (lanes padded to nlp.lanes_bucket). Warns
-    DegenerateWarning per degenerate solution; raises SolveFailed if a nominal solve failed."""
+    layout per problem go through one jax.vmap (lanes padded to nlp.lanes_bucket). `linearizations`:
+    each movement's `linearizations()` if already computed (default: computed here, which warns
+    DegenerateWarning per degenerate solution); raises SolveFailed if a nominal solve failed."""
     select = outputs or _metrics
     movements = list(movements)
+    lins = [mv.linearizations() for mv in movements] if linearizations is None else list(linearizations)
     out = [None] * len(movements)
     groups = {}
-    for i, mv in enumerate(movements):
+    for i, (mv, lin) in enumerate(zip(movements, lins)):
         programs = tuple(k.program for k in mv.links)
-        groups.setdefault((mv.signature, nlp.shape_key(programs)), []).append(i)
-    for idx in groups.values():
-        mv = movements[idx[0]]
-        lanes = [(movements[i]._theta(None), tuple(k.program for k in movements[i].links),
-                  movements[i].linearizations()) for i in idx]
-        fn = _lanes_jacobian(mv, select)
-        for i, (values, jac) in zip(idx, nlp.map_lanes(fn, lanes, mv.planner.robot)[0]):
-            out[i] = (values, jac)
+        groups.setdefault((mv.signature, nlp.shape_key(programs)), []).append((i, (mv._theta(None), programs, lin)))
+    for members in groups.values():
+        mv = movements[members[0][0]]
+        lanes = [lane for _, lane in members]
+        for (i, _), result in zip(members, nlp.map_lanes(_lanes_jacobian(mv, select), lanes, mv.planner.robot)[0]):
+            out[i] = result
     return out
 
 

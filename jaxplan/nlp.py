@@ -283,7 +283,6 @@ class Evaluator:
         platform = jax.default_backend()  # an export runs on the platform it was made for
         digest = hashlib.sha256(f"{self.name}|{platform}|{_SOURCES}|{stable}".encode()).hexdigest()[:32]
         path = Path(CACHE) / "exported" / f"{self.name}-{digest}.bin"
-        exported = None
         try:
             exported = jax.export.deserialize(bytearray(path.read_bytes()))
         except Exception:  # absent or unreadable: export it (again)

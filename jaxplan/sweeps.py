@@ -205,19 +205,19 @@ def sensitivity_rows(cases) -> list:
     from .differentiate import DifferentiableMovement, sensitivities
     from .sensitivity import DegenerateWarning
 
-    movements, rows, owner = [], [], []
+    movements, lins, rows, owner = [], [], [], []
     for c, (planner, solved, overrides, params) in enumerate(cases):
         notes = []
         for k in range(1, planner.movements + 1):
             mv = DifferentiableMovement(planner, k, params, SENSITIVITY_SAMPLES, solved, overrides)
             with warnings.catch_warnings(record=True) as caught:
                 warnings.simplefilter("always", DegenerateWarning)
-                mv.linearizations()
+                lins.append(mv.linearizations())
             notes += [f"m{k}: {w.message}" for w in caught if issubclass(w.category, DegenerateWarning)]
             movements.append(mv)
             owner.append(c)
         rows.append({"sensitivity_warnings": "; ".join(notes)})
-    for mv, c, (_, jac) in zip(movements, owner, sensitivities(movements)):
+    for mv, c, (_, jac) in zip(movements, owner, sensitivities(movements, linearizations=lins)):
         rows[c].update({f"m{mv.movement}.{who}.{m}.d_{p}": float(d) for who, ms in jac.items()
                         for m, by in ms.items() for p, d in by.items()})
     return rows
