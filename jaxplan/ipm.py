@@ -21,9 +21,21 @@ by the filter (a fixed-size buffer, cleared when μ changes, augmented after non
 decreases monotonically (Fiacco–McCormick: when the barrier problem's error is below
 κ_ε μ, μ ← max(tol/10, min(κ_μ μ, μ^θ_μ)), as IPOPT's monotone mode). The stopping test is
 IPOPT's scaled KKT error (s_max = 100) ≤ tol, or ≤ acceptable_tol for `acceptable_iter`
-iterations in a row. Every lane ends with a status of `solution.STATUS`: 0 optimal, 1 acceptable,
-−1 iteration limit, 3 stalled (no acceptable step), −13 non-finite values; never an exception.
-Masked rows carry s = 1, z = 0 and never constrain. Float64.
+iterations in a row.
+
+When the line search finds no acceptable step above IPOPT's α_min, the lane enters a restoration
+phase (IPOPT's, with one elastic variable per row since the rows are one-sided):
+
+    min ρ Σ n + (ζ/2)‖D_R(x − x_R)‖²  s.t.  c∘g(x) + n − s = 0, s, n > 0, lower ≤ x ≤ upper,
+
+ζ = √μ, D_R = diag(min(1, 1/|x_R|)), μ_R = max(μ, ‖c∘g − s‖_∞) to begin with; the same iteration
+(n is eliminated with s: D = 1/(s/z + n/w), w the multipliers of n ≥ 0), its own filter. It
+returns to the main problem at the first accepted point with θ ≤ κ_resto θ(x_R) that the main
+filter (augmented with x_R) accepts, with slacks max(c∘g, ε) and multipliers centred as at a start.
+Every lane ends with a status of `solution.STATUS`: 0 optimal, 1 acceptable, −1 iteration limit,
+2 infeasible (restoration converged to a point of local infeasibility), −2 restoration failed (no
+acceptable step in it), 3 stalled (no Newton step: the factorization or step not finite), −13
+non-finite values; never an exception. Masked rows carry s = 1, z = 0 and never constrain. Float64.
 """
 
 import dataclasses
@@ -40,6 +52,7 @@ from .solution import Solution
 RUNNING = -2  # a lane's status while it iterates
 FILTER = 32  # entries of the line search's filter (a ring buffer)
 S_MAX = 100.0  # IPOPT's s_max of the scaled stopping test
+RESTO_SLACK = 1e-8  # the smallest slack (relative) that restoration hands back to the main phase
 
 
 @dataclasses.dataclass(frozen=True)
@@ -68,6 +81,11 @@ class IpmConfig:
     with it (tol 1e-10; measured)."""
     mult_push: float = 1e-3
     """A primal–dual start's row multipliers: at least this fraction of their centred value μ/s."""
+    resto_penalty: float = 1000.0
+    """ρ of the restoration problem min ρ Σ n + (ζ/2)‖D_R(x − x_R)‖², ζ = √μ (IPOPT's resto_penalty_parameter)."""
+    resto_kappa: float = 0.9
+    """Restoration returns when θ ≤ resto_kappa·θ(x_R) at a point the main filter accepts (IPOPT's
+    required_infeasibility_reduction)."""
     mult_init_max: float = 1.0
     """Row multipliers start centred, z = μ/s, but at most this (IPOPT starts the slacks' bound
     multipliers at 1): rows violated at the start (s pushed to its floor) do not start with large
@@ -100,6 +118,24 @@ class IpmState:
     """Last primal step length (after the line search)."""
     alpha_d: jnp.ndarray
     """Last dual step length."""
+    resto: jnp.ndarray
+    """True while the lane is in the restoration phase."""
+    n: jnp.ndarray
+    """(m,) the restoration phase's elastic variables (0 outside it)."""
+    w: jnp.ndarray
+    """(m,) their bound multipliers."""
+    mu_main: jnp.ndarray
+    """The main phase's μ, kept while restoration runs with its own."""
+    x_ref: jnp.ndarray
+    """(n,) x_R: where restoration began (its proximity term's centre)."""
+    theta_ref: jnp.ndarray
+    """θ at x_R: restoration returns once θ ≤ resto_kappa·θ(x_R)."""
+    rfilter_theta: jnp.ndarray
+    """(FILTER,) the restoration problem's own filter."""
+    rfilter_phi: jnp.ndarray
+    rfilter_next: jnp.ndarray
+    resto_iter: jnp.ndarray
+    """Iterations spent in restoration."""
 
 
 def _bound_masks(p):
@@ -138,50 +174,81 @@ def relaxed(p, factor):
     return _Relaxed(dataclasses.replace(p, lower=lo, upper=up), factor * p.row_scale)
 
 
-def _theta_phi(p, x, s, mu):
-    """(θ = ‖c∘g − s‖₁ over the masked rows, φ_μ barrier objective); φ_μ = inf where a log argument
-    is not positive or a value is not finite."""
+def _merit(p, x, s, n, resto, mu, mu_main, x_ref, rho):
+    """(θ, φ) of the problem the lane solves (the main one or, with `resto`, restoration's), and
+    (θ_o, φ_o, s_o) of the main problem at the same point with the main phase's μ:
+    θ = ‖c∘g + n − s‖₁ over the masked rows (n = 0 outside restoration), φ = f − μ (Σ ln s +
+    Σ ln(x − lower) + Σ ln(upper − x)) with, in restoration, f replaced by ρ Σ n + (ζ/2)‖D_R(x − x_R)‖²
+    and − μ Σ ln n added (ζ = √μ). s_o is the slack the main problem would take here: s itself outside
+    restoration, max(c∘g, ε·max(1, |c∘g|)) in it (ε = RESTO_SLACK: n ≥ μ/ρ keeps every row's
+    c∘g − s ≠ 0, so restoration's own slacks would leave m·μ/ρ of θ on rows that hold);
+    θ_o = ‖c∘g − s_o‖₁, φ_o as φ with f, s_o and μ_main. Values are inf where a log argument is not
+    positive or a value is not finite."""
     f, g = nlp.objective_and_rows(p, x)
     m = p.row_mask
+    el = m & resto
     bl, bu = _bound_masks(p)
     dl, du = _gaps(p, x)
     gt = _scaled_rows(p, g)
-    ok = jnp.all(jnp.where(bl, dl > 0, True)) & jnp.all(jnp.where(bu, du > 0, True)) & jnp.all(s > 0)
+    ok = jnp.all(jnp.where(bl, dl > 0, True)) & jnp.all(jnp.where(bu, du > 0, True)) & jnp.all(s > 0) \
+        & jnp.all(jnp.where(el, n > 0, True))
     barrier = (jnp.sum(jnp.where(m, jnp.log(jnp.where(m, s, 1.0)), 0.0))
                + jnp.sum(jnp.where(bl, jnp.log(jnp.where(bl & (dl > 0), dl, 1.0)), 0.0))
                + jnp.sum(jnp.where(bu, jnp.log(jnp.where(bu & (du > 0), du, 1.0)), 0.0)))
-    phi = f - mu * barrier
-    theta = jnp.sum(jnp.where(m, jnp.abs(gt - s), 0.0))
-    good = ok & jnp.isfinite(phi) & jnp.isfinite(theta)
-    return jnp.where(good, theta, jnp.inf), jnp.where(good, phi, jnp.inf)
+    log_n = jnp.sum(jnp.where(el, jnp.log(jnp.where(el & (n > 0), n, 1.0)), 0.0))
+    d_ref = _resto_scaling(x_ref)
+    resto_f = rho * jnp.sum(jnp.where(el, n, 0.0)) + 0.5 * jnp.sqrt(mu) * jnp.sum((d_ref * (x - x_ref)) ** 2)
+    phi = jnp.where(resto, resto_f - mu * log_n, f) - mu * barrier
+    s_o = jnp.where(m, jnp.where(resto, jnp.maximum(gt, RESTO_SLACK * jnp.maximum(1.0, jnp.abs(gt))), s), 1.0)
+    barrier_o = barrier + jnp.where(resto, jnp.sum(jnp.where(m, jnp.log(s_o) - jnp.log(jnp.where(m, s, 1.0)), 0.0)),
+                                    0.0)
+    phi_o = f - mu_main * barrier_o
+    theta_o = jnp.sum(jnp.where(m, jnp.abs(gt - s_o), 0.0))
+    theta = jnp.sum(jnp.where(m, jnp.abs(gt + jnp.where(el, n, 0.0) - s), 0.0))
+    good = ok & jnp.isfinite(phi) & jnp.isfinite(theta) & jnp.isfinite(phi_o)
+    inf = jnp.inf
+    return (jnp.where(good, theta, inf), jnp.where(good, phi, inf), jnp.where(good, theta_o, inf),
+            jnp.where(good, phi_o, inf), s_o)
 
 
-def _residuals(p, grad, gt, Jt, st: IpmState, mu):
-    """(r_d, r_p, r_c, r_l, r_u) of the barrier problem with parameter mu at the state (masked)."""
+def _resto_scaling(x_ref):
+    """D_R = min(1, 1/|x_R|) (IPOPT's restoration proximity scaling)."""
+    return jnp.minimum(1.0, 1.0 / jnp.maximum(jnp.abs(x_ref), 1e-300))
+
+
+def _residuals(p, grad, gt, Jt, st: IpmState, mu, rho):
+    """(r_d, r_p, r_c, r_l, r_u, r_n, r_w) of the barrier problem with parameter mu at the state
+    (masked): `grad` is the gradient of the lane's objective (restoration's in restoration), r_n =
+    ρ − z − w and r_w = n∘w − μ the elastic variables' dual and complementarity residuals (0
+    outside restoration)."""
     m = p.row_mask
+    el = m & st.resto
     bl, bu = _bound_masks(p)
     dl, du = _gaps(p, st.x)
     z, s = jnp.where(m, st.z, 0.0), jnp.where(m, st.s, 1.0)
     zl, zu = jnp.where(bl, st.zl, 0.0), jnp.where(bu, st.zu, 0.0)
     r_d = grad - Jt.T @ z - zl + zu
-    return (r_d, jnp.where(m, gt - s, 0.0), jnp.where(m, s * z - mu, 0.0), jnp.where(bl, dl * zl - mu, 0.0),
-            jnp.where(bu, du * zu - mu, 0.0))
+    return (r_d, jnp.where(m, gt + jnp.where(el, st.n, 0.0) - s, 0.0), jnp.where(m, s * z - mu, 0.0),
+            jnp.where(bl, dl * zl - mu, 0.0), jnp.where(bu, du * zu - mu, 0.0),
+            jnp.where(el, rho - z - st.w, 0.0), jnp.where(el, st.n * st.w - mu, 0.0))
 
 
 def _error(p, st: IpmState, residuals):
-    """IPOPT's scaled KKT error from `_residuals`."""
-    r_d, r_p, r_cs, r_l, r_u = residuals
+    """IPOPT's scaled KKT error from `_residuals` (of the restoration problem in restoration)."""
+    r_d, r_p, r_cs, r_l, r_u, r_n, r_w = residuals
     m = p.row_mask
+    el = m & st.resto
     bl, bu = _bound_masks(p)
     zl, zu = jnp.where(bl, st.zl, 0.0), jnp.where(bu, st.zu, 0.0)
-    z = jnp.where(m, st.z, 0.0)
-    r_c = jnp.concatenate([r_cs, r_l, r_u])
-    count = jnp.sum(m) + jnp.sum(bl) + jnp.sum(bu)
-    total = jnp.sum(jnp.abs(z)) + jnp.sum(jnp.abs(zl)) + jnp.sum(jnp.abs(zu))
+    z, w = jnp.where(m, st.z, 0.0), jnp.where(el, st.w, 0.0)
+    r_c = jnp.concatenate([r_cs, r_l, r_u, r_w])
+    count = jnp.sum(m) + jnp.sum(bl) + jnp.sum(bu) + jnp.sum(el)
+    total = jnp.sum(jnp.abs(z)) + jnp.sum(jnp.abs(zl)) + jnp.sum(jnp.abs(zu)) + jnp.sum(jnp.abs(w))
     s_d = jnp.maximum(S_MAX, total / jnp.maximum(count, 1)) / S_MAX
-    bound_total = jnp.sum(jnp.abs(zl)) + jnp.sum(jnp.abs(zu))
-    s_c = jnp.maximum(S_MAX, bound_total / jnp.maximum(jnp.sum(bl) + jnp.sum(bu), 1)) / S_MAX
-    return jnp.maximum(jnp.maximum(jnp.max(jnp.abs(r_d)) / s_d, jnp.max(jnp.abs(r_p), initial=0.0)),
+    bound_total = jnp.sum(jnp.abs(zl)) + jnp.sum(jnp.abs(zu)) + jnp.sum(jnp.abs(w))
+    s_c = jnp.maximum(S_MAX, bound_total / jnp.maximum(jnp.sum(bl) + jnp.sum(bu) + jnp.sum(el), 1)) / S_MAX
+    dual = jnp.maximum(jnp.max(jnp.abs(r_d)), jnp.max(jnp.abs(r_n), initial=0.0))
+    return jnp.maximum(jnp.maximum(dual / s_d, jnp.max(jnp.abs(r_p), initial=0.0)),
                        jnp.max(jnp.abs(r_c), initial=0.0) / s_c)
 
 
@@ -275,102 +342,189 @@ def init_state(p, start: Start, cfg: IpmConfig) -> IpmState:
                     filter_next=jnp.asarray(0), theta_max=1e4 * jnp.maximum(1.0, theta0),
                     theta_min=1e-4 * jnp.maximum(1.0, theta0), delta=zero,
                     it=jnp.asarray(0), status=jnp.asarray(RUNNING), acceptable=jnp.asarray(0),
-                    error=jnp.asarray(jnp.inf, jnp.float64), alpha_p=zero, alpha_d=zero)
+                    error=jnp.asarray(jnp.inf, jnp.float64), alpha_p=zero, alpha_d=zero,
+                    resto=jnp.asarray(False), n=jnp.zeros_like(s), w=jnp.zeros_like(s), mu_main=mu, x_ref=x,
+                    theta_ref=zero, rfilter_theta=empty, rfilter_phi=empty, rfilter_next=jnp.asarray(0),
+                    resto_iter=jnp.asarray(0))
+
+
+def _enter_restoration(p, st: IpmState, gt, mu, theta0, phi0, cfg: IpmConfig) -> IpmState:
+    """The restoration phase's start at st.x (IPOPT's): μ_R = max(μ, ‖c∘g − s‖_∞); elastic
+    n = max(s − c∘g, 0) + μ_R/ρ and slacks s = c∘g + n (the rows c∘g + n − s = 0 hold), multipliers
+    centred (z = min(μ_R/s, ρ/2), w = μ_R/n, z_l, z_u likewise); the main filter keeps (θ, φ) of x_R,
+    so that restoration returns to a point that improves on it."""
+    m = p.row_mask
+    rho = cfg.resto_penalty
+    bl, bu = _bound_masks(p)
+    s = jnp.where(m, st.s, 1.0)
+    mu_r = jnp.maximum(mu, jnp.max(jnp.where(m, jnp.abs(gt - s), 0.0)))
+    n = jnp.where(m, jnp.maximum(s - gt, 0.0) + mu_r / rho, 0.0)
+    s_r = jnp.where(m, gt + n, 1.0)
+    dl, du = _gaps(p, st.x)
+    slot = st.filter_next % FILTER
+    empty = jnp.full(FILTER, jnp.inf)
+    return dataclasses.replace(
+        st, resto=jnp.asarray(True), mu=mu_r, mu_main=mu, x_ref=st.x, theta_ref=theta0, n=n, s=s_r,
+        z=jnp.where(m, jnp.minimum(mu_r / s_r, 0.5 * rho), 0.0), w=jnp.where(m, mu_r / jnp.where(m, n, 1.0), 0.0),
+        zl=jnp.where(bl, mu_r / dl, 0.0), zu=jnp.where(bu, mu_r / du, 0.0),
+        filter_theta=st.filter_theta.at[slot].set((1.0 - 1e-5) * theta0),
+        filter_phi=st.filter_phi.at[slot].set(phi0 - 1e-8 * theta0), filter_next=st.filter_next + 1,
+        rfilter_theta=empty, rfilter_phi=empty, rfilter_next=jnp.asarray(0), delta=jnp.asarray(0.0, jnp.float64),
+        acceptable=jnp.asarray(0), alpha_p=jnp.asarray(0.0, jnp.float64), alpha_d=jnp.asarray(0.0, jnp.float64),
+        it=st.it + 1)
+
+
+def _alpha_min(theta0, dphi, theta_min):
+    """IPOPT's smallest step length before restoration: γ_α·min(γ_θ, γ_φ θ/(−∇φᵀd), δ θ^s_θ/(−∇φᵀd)^s_φ)
+    (the last term only where θ ≤ θ_min), γ_α γ_θ for an ascent direction."""
+    descent = dphi < 0
+    neg = jnp.where(descent, -dphi, 1.0)
+    a = jnp.minimum(1e-5, 1e-8 * theta0 / neg)
+    a = jnp.where(theta0 <= theta_min, jnp.minimum(a, theta0 ** 1.1 / neg ** 2.3), a)
+    return 0.05 * jnp.where(descent, a, 1e-5)
 
 
 def _iteration(p, st: IpmState, cfg: IpmConfig) -> IpmState:
     m = p.row_mask
+    resto = st.resto
+    el = m & resto
+    rho = cfg.resto_penalty
     bl, bu = _bound_masks(p)
-    f, grad, g, J = nlp.first_order(p, st.x)
+    f, grad_f, g, J = nlp.first_order(p, st.x)
     c = p.row_scale
     gt, Jt = c * g + p.relax, c[:, None] * J
-    finite = jnp.isfinite(f) & jnp.all(jnp.isfinite(grad)) & jnp.all(jnp.where(m, jnp.isfinite(gt), True)) \
+    finite = jnp.isfinite(f) & jnp.all(jnp.isfinite(grad_f)) & jnp.all(jnp.where(m, jnp.isfinite(gt), True)) \
         & jnp.all(jnp.where(m[:, None], jnp.isfinite(Jt), True))
     gt = jnp.where(m, gt, 0.0)
     Jt = jnp.where(m[:, None], Jt, 0.0)
-    err0 = _error(p, st, _residuals(p, grad, gt, Jt, st, 0.0))
+    d_ref2 = _resto_scaling(st.x_ref) ** 2
+
+    def grad_obj(mu_):
+        """∇ of the lane's objective: f's, or restoration's proximity term's (ζ = √μ)."""
+        return jnp.where(resto, jnp.sqrt(mu_) * d_ref2 * (st.x - st.x_ref), grad_f)
+
+    err0 = _error(p, st, _residuals(p, grad_obj(st.mu), gt, Jt, st, 0.0, rho))
     # μ update (monotone): the barrier problem solved well enough
-    err_mu = _error(p, st, _residuals(p, grad, gt, Jt, st, st.mu))
+    err_mu = _error(p, st, _residuals(p, grad_obj(st.mu), gt, Jt, st, st.mu, rho))
     mu = jnp.where(err_mu <= cfg.kappa_eps * st.mu,
                    jnp.maximum(cfg.tol / 10.0, jnp.minimum(cfg.kappa_mu * st.mu, st.mu ** cfg.theta_mu)), st.mu)
-    # the Newton system, condensed
+    # the Newton system, condensed (the elastic variables eliminated with the slacks)
     z = jnp.where(m, st.z, 0.0)
     s = jnp.where(m, st.s, 1.0)
+    n = jnp.where(el, st.n, 0.0)
+    w = jnp.where(el, st.w, 1.0)
     dl, du = _gaps(p, st.x)
     zl, zu = jnp.where(bl, st.zl, 0.0), jnp.where(bu, st.zu, 0.0)
-    r_d, r_p, r_c, r_l, r_u = _residuals(p, grad, gt, Jt, st, mu)
-    D = jnp.where(m, z / s, 0.0)
+    grad = grad_obj(mu)
+    r_d, r_p, r_c, r_l, r_u, r_n, r_w = _residuals(p, grad, gt, Jt, st, mu, rho)
+    denom = s + jnp.where(el, z * n / w, 0.0)  # s/z + n/w = denom/z
+    D = jnp.where(m, z / denom, 0.0)
+    Dr = jnp.where(m, D * r_p + r_c / denom - jnp.where(el, z * (r_w + n * r_n) / (w * denom), 0.0), 0.0)
     sigma_x = jnp.where(bl, zl / dl, 0.0) + jnp.where(bu, zu / du, 0.0)
-    H = nlp.lagrangian_hessian(p, st.x, -c * z, jnp.asarray(1.0, jnp.float64))
-    K = H + (Jt * D[:, None]).T @ Jt + jnp.diag(sigma_x)
-    rhs = -r_d - Jt.T @ (r_c / s + D * r_p) - jnp.where(bl, r_l / dl, 0.0) + jnp.where(bu, r_u / du, 0.0)
+    H = nlp.lagrangian_hessian(p, st.x, -c * z, jnp.where(resto, 0.0, 1.0))
+    K = H + (Jt * D[:, None]).T @ Jt + jnp.diag(sigma_x + jnp.where(resto, jnp.sqrt(mu) * d_ref2, 0.0))
+    rhs = -r_d - Jt.T @ Dr - jnp.where(bl, r_l / dl, 0.0) + jnp.where(bu, r_u / du, 0.0)
     L, delta, factored = _cholesky(0.5 * (K + K.T), st.delta, cfg)
     dx = _chol_solve(L, rhs)
-    ds = jnp.where(m, Jt @ dx + r_p, 0.0)
-    dz = jnp.where(m, -(r_c + z * ds) / s, 0.0)
+    dz = jnp.where(m, -(D * (Jt @ dx) + Dr), 0.0)
+    dw = jnp.where(el, r_n - dz, 0.0)
+    dn = jnp.where(el, -(r_w + n * dw) / w, 0.0)
+    ds = jnp.where(m, Jt @ dx + r_p + dn, 0.0)
     dzl = jnp.where(bl, -(r_l + zl * dx) / dl, 0.0)
     dzu = jnp.where(bu, -(r_u - zu * dx) / du, 0.0)
     tau = jnp.maximum(cfg.tau_min, 1.0 - mu)
-    a_p = jnp.minimum(jnp.minimum(_max_step(s, ds, tau, m), _max_step(dl, dx, tau, bl)),
-                      _max_step(du, -dx, tau, bu))
-    a_d = jnp.minimum(jnp.minimum(_max_step(z, dz, tau, m), _max_step(zl, dzl, tau, bl)),
-                      _max_step(zu, dzu, tau, bu))
-    # filter line search (IPOPT's: switching condition, Armijo or sufficient decrease, filter)
+    a_p = jnp.minimum(jnp.minimum(jnp.minimum(_max_step(s, ds, tau, m), _max_step(dl, dx, tau, bl)),
+                                  _max_step(du, -dx, tau, bu)), _max_step(n, dn, tau, el))
+    a_d = jnp.minimum(jnp.minimum(jnp.minimum(_max_step(z, dz, tau, m), _max_step(zl, dzl, tau, bl)),
+                                  _max_step(zu, dzu, tau, bu)), _max_step(w, dw, tau, el))
+    # filter line search (IPOPT's: switching condition, Armijo or sufficient decrease, filter), on the
+    # lane's problem and its own filter (restoration has one of its own)
     reset = mu != st.mu
-    f_theta = jnp.where(reset, jnp.inf, st.filter_theta)
-    f_phi = jnp.where(reset, jnp.inf, st.filter_phi)
-    theta0, phi0 = _theta_phi(p, st.x, s, mu)
+    f_theta = jnp.where(reset, jnp.inf, jnp.where(resto, st.rfilter_theta, st.filter_theta))
+    f_phi = jnp.where(reset, jnp.inf, jnp.where(resto, st.rfilter_phi, st.filter_phi))
+    theta_max = jnp.where(resto, 1e4, st.theta_max)
+    theta_min = jnp.where(resto, 1e-4, st.theta_min)
+    mu_main = jnp.where(resto, st.mu_main, mu)
+
+    def merit(x_, s_, n_):
+        return _merit(p, x_, s_, n_, resto, mu, mu_main, st.x_ref, rho)
+
+    theta0, phi0 = merit(st.x, s, n)[:2]
     grad_phi = grad - mu * jnp.where(bl, 1.0 / dl, 0.0) + mu * jnp.where(bu, 1.0 / du, 0.0)
-    dphi = grad_phi @ dx - mu * jnp.sum(jnp.where(m, ds / s, 0.0))
+    dphi = grad_phi @ dx - mu * jnp.sum(jnp.where(m, ds / s, 0.0)) \
+        + jnp.sum(jnp.where(el, rho * dn - mu * dn / jnp.where(el, n, 1.0), 0.0))
+    alpha_min = _alpha_min(theta0, dphi, theta_min)
 
     def acceptable(alpha):
-        theta_t, phi_t = _theta_phi(p, st.x + alpha * dx, s + alpha * ds, mu)
+        theta_t, phi_t, theta_o, phi_o, s_o = merit(st.x + alpha * dx, s + alpha * ds, n + alpha * dn)
         switching = (dphi < 0) & (alpha * (-dphi) ** 2.3 > theta0 ** 1.1)
         armijo = phi_t <= phi0 + cfg.armijo * alpha * dphi
-        f_type = switching & (theta0 <= st.theta_min)
+        f_type = switching & (theta0 <= theta_min)
         decrease = (theta_t <= (1.0 - 1e-5) * theta0) | (phi_t <= phi0 - 1e-8 * theta0)
         dominated = jnp.any((theta_t >= f_theta) & (phi_t >= f_phi))
-        ok = jnp.isfinite(phi_t) & (theta_t <= st.theta_max) & ~dominated & jnp.where(f_type, armijo, decrease)
-        return ok, f_type & armijo
+        ok = jnp.isfinite(phi_t) & (theta_t <= theta_max) & ~dominated & jnp.where(f_type, armijo, decrease)
+        return ok, f_type & armijo, theta_o, phi_o, s_o
 
     def ls_cond(c_):
-        alpha, k, accepted, _ = c_
-        return (~accepted) & (k < cfg.max_backtracks)
+        alpha, k, accepted = c_[:3]
+        return (~accepted) & (k < cfg.max_backtracks) & (alpha >= alpha_min)
 
     def ls_body(c_):
-        alpha, k, _, _ = c_
-        ok, armijo_step = acceptable(alpha)
-        return jnp.where(ok, alpha, 0.5 * alpha), k + 1, ok, armijo_step
+        alpha, k = c_[:2]
+        ok, armijo_step, theta_o, phi_o, s_o = acceptable(alpha)
+        return jnp.where(ok, alpha, 0.5 * alpha), k + 1, ok, armijo_step, theta_o, phi_o, s_o
 
-    alpha, _, accepted, armijo_step = jax.lax.while_loop(ls_cond, ls_body,
-                                                         (a_p, 0, jnp.asarray(False), jnp.asarray(False)))
+    inf = jnp.asarray(jnp.inf, jnp.float64)
+    alpha, _, accepted, armijo_step, theta_o, phi_o, s_o = jax.lax.while_loop(
+        ls_cond, ls_body, (a_p, 0, jnp.asarray(False), jnp.asarray(False), inf, inf, s))
     augment = accepted & ~armijo_step
-    slot = st.filter_next % FILTER
+    slot = jnp.where(resto, st.rfilter_next, st.filter_next) % FILTER
     f_theta = jnp.where(augment, f_theta.at[slot].set((1.0 - 1e-5) * theta0), f_theta)
     f_phi = jnp.where(augment, f_phi.at[slot].set(phi0 - 1e-8 * theta0), f_phi)
+    nxt = augment.astype(st.filter_next.dtype)
     x = st.x + alpha * dx
     s_new = jnp.where(m, s + alpha * ds, 1.0)
-    z_new = jnp.where(m, z + a_d * dz, 0.0)
+    n_new = jnp.where(el, n + alpha * dn, 0.0)
+    # restoration ends at an accepted point that the main filter accepts with θ ≤ κ θ(x_R)
+    back = resto & accepted & (theta_o <= cfg.resto_kappa * st.theta_ref) \
+        & ~jnp.any((theta_o >= st.filter_theta) & (phi_o >= st.filter_phi))
+    mu_next = jnp.where(back, st.mu_main, mu)
+
     # IPOPT's safeguard keeps each multiplier within a factor κ_Σ of its centred value μ/gap
     def safeguard(v, gap, mask):
-        return jnp.where(mask, jnp.clip(v, mu / (cfg.kappa_sigma * gap), cfg.kappa_sigma * mu / gap), 0.0)
+        return jnp.where(mask, jnp.clip(v, mu_next / (cfg.kappa_sigma * gap), cfg.kappa_sigma * mu_next / gap), 0.0)
 
     dl_n, du_n = _gaps(p, x)
-    z_new = safeguard(z_new, s_new, m)
+    z_new = safeguard(z + a_d * dz, s_new, m)
     zl_new, zu_new = safeguard(zl + a_d * dzl, dl_n, bl), safeguard(zu + a_d * dzu, du_n, bu)
-    step_ok = accepted & factored & jnp.all(jnp.isfinite(dx))
-    new = IpmState(x=x, s=s_new, z=z_new, zl=zl_new, zu=zu_new, mu=mu, filter_theta=f_theta, filter_phi=f_phi,
-                   filter_next=st.filter_next + augment.astype(st.filter_next.dtype), theta_max=st.theta_max,
-                   theta_min=st.theta_min, delta=delta, it=st.it + 1,
-                   status=st.status, acceptable=st.acceptable, error=err0, alpha_p=alpha, alpha_d=a_d)
-    # status at x (before the step): optimal / acceptable / non-finite; a failed step: stalled
-    acc = jnp.where(err0 <= cfg.acceptable_tol, st.acceptable + 1, 0)
-    status = jnp.where(~finite, -13, jnp.where(err0 <= cfg.tol, 0,
-                       jnp.where(acc >= cfg.acceptable_iter, 1, jnp.where(~step_ok, 3, RUNNING))))
+    w_new = jnp.where(el & ~back, safeguard(w + a_d * dw, jnp.where(el, n_new, 1.0), el), 0.0)
+    # back from restoration: the main problem's slacks s_o there, multipliers centred as at a start
+    s_new = jnp.where(back, s_o, s_new)
+    z_new = jnp.where(back, jnp.where(m, jnp.minimum(mu_next / s_new, cfg.mult_init_max), 0.0), z_new)
+    zl_new = jnp.where(back, jnp.where(bl, mu_next / dl_n, 0.0), zl_new)
+    zu_new = jnp.where(back, jnp.where(bu, mu_next / du_n, 0.0), zu_new)
+    step_ok = factored & jnp.all(jnp.isfinite(dx))
+    new = dataclasses.replace(
+        st, x=x, s=s_new, z=z_new, zl=zl_new, zu=zu_new, mu=mu_next,
+        filter_theta=jnp.where(resto, st.filter_theta, f_theta), filter_phi=jnp.where(resto, st.filter_phi, f_phi),
+        filter_next=st.filter_next + jnp.where(resto, 0, nxt),
+        rfilter_theta=jnp.where(resto, f_theta, st.rfilter_theta), rfilter_phi=jnp.where(resto, f_phi, st.rfilter_phi),
+        rfilter_next=st.rfilter_next + jnp.where(resto, nxt, 0),
+        delta=delta, it=st.it + 1, error=err0, alpha_p=alpha, alpha_d=a_d, resto=resto & ~back,
+        n=jnp.where(back, 0.0, n_new), w=w_new, resto_iter=st.resto_iter + resto.astype(st.resto_iter.dtype))
+    # status at x (before the step): optimal / acceptable / non-finite; a failed step: restoration
+    # (from the main phase), restoration failed (in it); restoration converged: locally infeasible
+    acc = jnp.where(resto, 0, jnp.where(err0 <= cfg.acceptable_tol, st.acceptable + 1, 0))
+    main_status = jnp.where(err0 <= cfg.tol, 0, jnp.where(acc >= cfg.acceptable_iter, 1,
+                                                        jnp.where(~step_ok, 3, RUNNING)))
+    resto_status = jnp.where(err0 <= cfg.tol, 2, jnp.where(~step_ok, 3, jnp.where(~accepted, -2, RUNNING)))
+    status = jnp.where(~finite, -13, jnp.where(resto, resto_status, main_status))
     stop = status != RUNNING
     kept = dataclasses.replace(st, status=status, error=err0, acceptable=acc)
     stepped = dataclasses.replace(new, acceptable=acc)
-    return jax.tree_util.tree_map(lambda a, b: jnp.where(stop, a, b), kept, stepped)
+    entered = _enter_restoration(p, dataclasses.replace(st, error=err0, acceptable=acc), gt, mu, theta0, phi0, cfg)
+    out = jax.tree_util.tree_map(lambda a, b: jnp.where(accepted | resto, a, b), stepped, entered)
+    return jax.tree_util.tree_map(lambda a, b: jnp.where(stop, a, b), kept, out)
 
 
 def _run(p, st: IpmState, limit, cfg: IpmConfig) -> IpmState:

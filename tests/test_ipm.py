@@ -73,6 +73,60 @@ def test_non_finite_values_are_a_status():
     assert int(sol.status) == -13
 
 
+def _discs_fn(x, c):
+    """min (x₀ − 5)² + x₁² outside two unit discs centred at c[0] and c[1] (c (2, 2) is the data)."""
+    f = (x[0] - 5.0) ** 2 + x[1] ** 2
+    return f, (jnp.sum((x - c[0]) ** 2) - 1.0, jnp.sum((x - c[1]) ** 2) - 1.0)
+
+
+def _discs(centres):
+    return program(2, [Group((0, 1), _discs_fn, ("a", "b"))], jnp.asarray(centres, jnp.float64), [-10.0, -10.0],
+                   [10.0, 10.0])
+
+
+WARM = ipm.IpmConfig(mu_init=1e-3, bound_push=1e-6, bound_frac=1e-6)
+
+
+def test_restoration_leaves_an_infeasible_start():
+    """Started inside both discs, the Newton step is too long to pass the filter at any step length
+    above IPOPT's α_min (without a restoration phase the method stalled here at iteration 0); the
+    restoration phase finds a feasible point and the method ends at IPOPT's optimum (5, 0)."""
+    p, x0 = _discs([[1.0, 0.0], [1.2, 0.1]]), jnp.array([1.1, 0.05])
+    st = jax.jit(lambda p, x: ipm.solve_state(p, ipm.make_start(p, x, WARM), WARM))(p, x0)
+    sol = ipm.solution(p, st)
+    assert int(sol.status) == 0 and int(st.resto_iter) > 0 and not bool(st.resto)
+    ip, _ = IpoptSolver().solve(p, onp.asarray(x0))
+    assert ip.status == 0 and onp.allclose(sol.x, ip.x, atol=1e-6) and onp.allclose(sol.x, [5.0, 0.0], atol=1e-6)
+
+
+def test_infeasible_rows_are_status_2():
+    """Inside the unit disc and outside the disc of radius 2: restoration converges to a point of
+    local infeasibility, status 2, as IPOPT's."""
+    def fn(x, data):
+        return jnp.sum(x ** 2), (1.0 - jnp.sum(x ** 2), jnp.sum(x ** 2) - 4.0)
+
+    p = program(2, [Group((0, 1), fn, ("in", "out"))], jnp.zeros(0), [-10.0, -10.0], [10.0, 10.0])
+    sol = ipm.solve_jit(p, jnp.array([0.5, 0.5]), WARM)
+    ip, _ = IpoptSolver().solve(p, onp.array([0.5, 0.5]))
+    assert int(sol.status) == 2 == ip.status and float(sol.max_violation) > 1.0
+
+
+def test_lanes_in_and_out_of_restoration_equal_single_solves():
+    """Lanes of one batch that need restoration and lanes that do not: each equals its own solve."""
+    cases = [([[1.0, 0.0], [1.2, 0.1]], [1.1, 0.05]), ([[1.0, 0.0], [1.2, 0.1]], [3.0, 1.0]),
+             ([[4.0, 0.0], [4.5, -0.2]], [4.2, 0.0]), ([[-1.0, 0.0], [-1.0, 1.0]], [0.5, 0.5])]
+    programs = [_discs(c) for c, _ in cases]
+    x0 = jnp.asarray([x for _, x in cases])
+    run = jax.jit(jax.vmap(lambda p, x: ipm.solve_state(p, ipm.make_start(p, x, WARM), WARM)))
+    states = run(nlp.stack(programs), x0)
+    assert int(states.resto_iter[0]) > 0 and int(states.resto_iter[1]) == 0
+    for i, p in enumerate(programs):
+        one = ipm.solve_state(p, ipm.make_start(p, x0[i], WARM), WARM)
+        assert int(states.status[i]) == int(one.status) == 0
+        assert int(states.resto_iter[i]) == int(one.resto_iter)
+        assert onp.allclose(states.x[i], one.x, atol=1e-9)
+
+
 def test_planner_on_the_ipm_agrees_with_ipopt_on_task1_movement_1():
     """TaskPlanner(solver="ipm"): the same strategies (IK start, screening, known optimum) over the
     JAX solver; the plan is solved and verified, with IPOPT's objectives."""
