@@ -3,9 +3,11 @@
 Each task is planned once with IPOPT (the planner's posed problems and starts); then the last posed
 version of each problem is solved by IPOPT (warm-start options) and by `ipm.solve` (μ_0 1e-3, bound
 push 1e-6) from the same point (P#a: the hand-pose IK start; P#b: the planner's x0 of its last sample
-set), with every row carried. Prints a markdown table: statuses, iterations, objectives, their
-relative difference, the largest |Δx|, the IPM's warm time (median of 3) and compile time, IPOPT's
-time.
+set), with every row carried; a P#b posed more than once (refinement) also at its first sample set
+from the planner's x0 ("first set": Task 2's P2b there starts with the arms overlapping, where the
+IPM needs its restoration phase). Prints a markdown table: statuses, iterations (restoration's in
+brackets), objectives, their relative difference, the largest |Δx|, the IPM's warm time (median of
+3) and compile time, IPOPT's time.
 
     python benchmarks/ipm_agreement.py [--tasks task2 task1]
 """
@@ -40,7 +42,16 @@ def main():
         pl = TaskPlanner(task)
         pl.plan()
         last = {b.name: b for b in pl.posed}
+        first = {}
+        for b in pl.posed:
+            first.setdefault(b.name, b)
+        jobs = []
         for name, b in last.items():
+            jobs.append((name, b))
+            if b.kind == "P#b" and first[name] is not b:
+                jobs.append((f"{name} (first set)", first[name]))
+        run = jax.jit(lambda p, x: ipm.solve_state(p, ipm.make_start(p, x, cfg), cfg))
+        for name, b in jobs:
             p = b.program
             x = b.x0
             if b.kind == "P#a":
@@ -48,20 +59,22 @@ def main():
                 x = x_ik if info["converged"] else b.x0
             ip, stats = IpoptSolver(options=WARM_START).solve(p, x)
             t0 = time.perf_counter()
-            jax.block_until_ready(ipm.solve_jit(p, jnp.asarray(x), cfg))
-            first = time.perf_counter() - t0
+            jax.block_until_ready(run(p, jnp.asarray(x)))
+            first_s = time.perf_counter() - t0
             times = []
             for _ in range(3):
                 t0 = time.perf_counter()
-                sol = jax.block_until_ready(ipm.solve_jit(p, jnp.asarray(x), cfg))
+                state = jax.block_until_ready(run(p, jnp.asarray(x)))
                 times.append(time.perf_counter() - t0)
+            sol = ipm.solution(p, state)
+            resto = f" ({int(state.resto_iter)})" if int(state.resto_iter) else ""
             warm = statistics.median(times)
             rel = abs(float(sol.f) - ip.f) / max(abs(ip.f), 1e-300)
             dx = float(jnp.max(jnp.abs(sol.x - ip.x)))
             rows = int(p.row_mask.sum())
             print(f"| {task} | {name} | {rows} | {ip.status} / {ip.iterations} | {ip.f:.10g} | {int(sol.status)} / "
-                  f"{int(sol.iterations)} | {float(sol.f):.10g} | {rel:.1e} | {dx:.1e} | {1e3 * warm:.0f} | "
-                  f"{first - warm:.1f} | {1e3 * stats.solve_time:.0f} |", flush=True)
+                  f"{int(sol.iterations)}{resto} | {float(sol.f):.10g} | {rel:.1e} | {dx:.1e} | {1e3 * warm:.0f} | "
+                  f"{first_s - warm:.1f} | {1e3 * stats.solve_time:.0f} |", flush=True)
 
 
 if __name__ == "__main__":

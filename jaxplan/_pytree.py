@@ -6,12 +6,19 @@ import jax
 
 
 def pytree_dataclass(cls):
-    """Make `cls` a frozen dataclass and a pytree; `static()` fields become pytree metadata."""
+    """Make `cls` a frozen dataclass and a pytree; `static()` fields become pytree metadata. A class
+    without static fields is also registered for jax.export's serialization (by module and name), so
+    that exported programs (`nlp.Evaluator`) take and return it."""
     cls = dataclasses.dataclass(frozen=True)(cls)
     fields = dataclasses.fields(cls)
     data = [f.name for f in fields if not f.metadata.get("static", False)]
     meta = [f.name for f in fields if f.metadata.get("static", False)]
-    return jax.tree_util.register_dataclass(cls, data_fields=data, meta_fields=meta)
+    cls = jax.tree_util.register_dataclass(cls, data_fields=data, meta_fields=meta)
+    if not meta:
+        jax.export.register_pytree_node_serialization(cls, serialized_name=f"{cls.__module__}.{cls.__qualname__}",
+                                                      serialize_auxdata=lambda aux: b"",
+                                                      deserialize_auxdata=lambda data: ())
+    return cls
 
 
 def static(**kwargs):

@@ -571,22 +571,46 @@ def solve(p, x0, cfg: IpmConfig = IpmConfig(), mu_init=None, z0=None) -> Solutio
 solve_jit = jax.jit(solve, static_argnames=("cfg",))
 
 
-@functools.partial(jax.jit, static_argnums=2)
-def init_batch(programs, starts, cfg: IpmConfig) -> IpmState:
-    """The initial states of stacked programs (of one layout) from stacked Starts."""
+def _init_batch(programs, starts, cfg: IpmConfig) -> IpmState:
     return jax.vmap(lambda p, s: init_state(relaxed(p, cfg.bound_relax_factor), s, cfg))(programs, starts)
 
 
-@functools.partial(jax.jit, static_argnums=3)
-def advance_batch(programs, states, limits, cfg: IpmConfig) -> IpmState:
-    """Stacked states iterated until each lane stops or reaches its iteration count `limits` (B,)."""
+def _advance_batch(programs, states, limits, cfg: IpmConfig) -> IpmState:
     return jax.vmap(lambda p, st, limit: _run(p, st, limit, cfg))(programs, states, limits)
 
 
-@jax.jit
+def _finish_batch(programs, states) -> Solution:
+    return jax.vmap(solution)(programs, _finished(states))
+
+
+_BATCH: dict = {}
+
+
+def _evaluators(cfg: IpmConfig):
+    """The compiled batch steps for cfg (nlp.Evaluator: exported, loaded by later processes)."""
+    if cfg not in _BATCH:
+        key = repr(cfg)
+        _BATCH[cfg] = (nlp.Evaluator("ipm-init", functools.partial(_init_batch, cfg=cfg), key),
+                       nlp.Evaluator("ipm-advance", functools.partial(_advance_batch, cfg=cfg), key))
+    return _BATCH[cfg]
+
+
+_FINISH = nlp.Evaluator("ipm-finish", _finish_batch)
+
+
+def init_batch(programs, starts, cfg: IpmConfig) -> IpmState:
+    """The initial states of stacked programs (of one layout) from stacked Starts."""
+    return _evaluators(cfg)[0](programs, starts)
+
+
+def advance_batch(programs, states, limits, cfg: IpmConfig) -> IpmState:
+    """Stacked states iterated until each lane stops or reaches its iteration count `limits` (B,)."""
+    return _evaluators(cfg)[1](programs, states, limits)
+
+
 def finish_batch(programs, states) -> Solution:
     """The Solutions of stacked final states (lanes still running: the iteration limit)."""
-    return jax.vmap(solution)(programs, _finished(states))
+    return _FINISH(programs, states)
 
 
 TRACED = ("mu_init", "bound_push", "bound_frac", "mult_push")

@@ -252,15 +252,17 @@ def _stable_structure(p: Program, args) -> str | None:
 
 
 class Evaluator:
-    """A compiled evaluator fn(program, *arrays), one program per layout and shapes, kept across
-    processes: in the persistent cache's directory (_config.CACHE) as a serialized jax.export, so
-    that a new process loads it instead of tracing and lowering fn again (the XLA compilation itself
-    comes from the persistent compilation cache). The key is _stable_structure, the platform,
-    jaxplan's sources and the jax versions; a program without a stable structure, no cache, or an unreadable entry is
-    traced as by jax.jit (an entry that fails to load is exported again, never an error)."""
+    """A compiled fn(program, *args), one program per layout and shapes, kept across processes: in
+    the persistent cache's directory (_config.CACHE) as a serialized jax.export, so that a new
+    process loads it instead of tracing and lowering fn again (the XLA compilation itself comes from
+    the persistent compilation cache). args are arrays or pytree dataclasses without static fields
+    (`_pytree`: serializable); `key` names what else fn depends on (e.g. a static configuration).
+    The entry's key is _stable_structure, `key`, the platform, jaxplan's sources and the jax
+    versions; a program without a stable structure, no cache, or an unreadable entry is traced as by
+    jax.jit (an entry that fails to load is exported again, never an error)."""
 
-    def __init__(self, name: str, fn):
-        self.name, self.fn, self.jit = name, fn, jax.jit(fn)
+    def __init__(self, name: str, fn, key: str = ""):
+        self.name, self.fn, self.key, self.jit = name, fn, key, jax.jit(fn)
         self._calls: dict = {}
 
     def _cache_size(self) -> int:
@@ -281,7 +283,7 @@ class Evaluator:
         if stable is None:
             return self.jit
         platform = jax.default_backend()  # an export runs on the platform it was made for
-        digest = hashlib.sha256(f"{self.name}|{platform}|{_SOURCES}|{stable}".encode()).hexdigest()[:32]
+        digest = hashlib.sha256(f"{self.name}|{self.key}|{platform}|{_SOURCES}|{stable}".encode()).hexdigest()[:32]
         path = Path(CACHE) / "exported" / f"{self.name}-{digest}.bin"
         try:
             exported = jax.export.deserialize(bytearray(path.read_bytes()))

@@ -149,3 +149,39 @@ def test_evaluators_are_kept_across_processes_and_equal_the_traced_ones(tmp_path
     assert len(list((tmp_path / "c").glob("jax-*/exported/*.bin"))) == 3
     off = _evaluate(tmp_path, "module", JAXPLAN_CACHE="off")
     assert off["traces"] == {"values": 1, "first": 1, "hessian": 1} and off["H"] == first["H"]
+
+
+IPM_BATCH = """
+import json
+import jax.numpy as jnp
+import jaxplan
+from jaxplan import ipm, nlp
+
+def discs_fn(x, c):
+    return (x[0] - 5.0) ** 2 + x[1] ** 2, (jnp.sum((x - c[0]) ** 2) - 1.0, jnp.sum((x - c[1]) ** 2) - 1.0)
+
+cfg = ipm.IpmConfig(mu_init=1e-3, bound_push=1e-6, bound_frac=1e-6)
+programs = [nlp.program(2, [nlp.Group((0, 1), discs_fn, ("a", "b"))], jnp.asarray(c), -10 * jnp.ones(2),
+                        10 * jnp.ones(2)) for c in ([[1.0, 0.0], [1.2, 0.1]], [[4.0, 0.0], [4.5, -0.2]])]
+starts = [ipm.make_start(p, jnp.asarray(x), cfg) for p, x in zip(programs, ([1.1, 0.05], [3.0, 1.0]))]
+sols = ipm.solve_lanes(programs, starts, cfg)
+print(json.dumps({"traces": dict(nlp.TRACES), "x": sols.x.tolist(), "status": sols.status.tolist()}))
+"""
+
+
+def test_the_batched_ipm_is_kept_across_processes(tmp_path):
+    """ipm.solve_lanes's compiled steps (init, advance, finish) are exported once and loaded by a new
+    process, which then traces nothing and solves the lanes to the same points."""
+    import json
+
+    def run():
+        out = subprocess.run([sys.executable, "-c", IPM_BATCH], env=_env(JAXPLAN_CACHE=str(tmp_path / "c")),
+                             capture_output=True, text=True, timeout=300, check=True)
+        return json.loads(out.stdout.strip().splitlines()[-1])
+
+    first = run()
+    names = {e.name.rsplit("-", 1)[0] for e in (tmp_path / "c").glob("jax-*/exported/*.bin")}
+    assert {"ipm-init", "ipm-advance", "ipm-finish"} <= names
+    assert first["traces"] and first["status"] == [0, 0]
+    second = run()
+    assert second["traces"] == {} and second["x"] == first["x"] and second["status"] == [0, 0]
