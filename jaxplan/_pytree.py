@@ -8,7 +8,7 @@ import jax
 def pytree_dataclass(cls):
     """Make `cls` a frozen dataclass and a pytree; `static()` fields become pytree metadata. A class
     without static fields is also registered for jax.export's serialization (by module and name), so
-    that exported programs (`nlp.Evaluator`) take and return it."""
+    that exported programs (`exported.Exported`) take and return it."""
     cls = dataclasses.dataclass(frozen=True)(cls)
     fields = dataclasses.fields(cls)
     data = [f.name for f in fields if not f.metadata.get("static", False)]

@@ -46,6 +46,7 @@ import jax
 import jax.numpy as jnp
 
 from . import nlp
+from .exported import Exported
 from ._pytree import pytree_dataclass
 from .solution import Solution
 
@@ -587,15 +588,15 @@ _BATCH: dict = {}
 
 
 def _evaluators(cfg: IpmConfig):
-    """The compiled batch steps for cfg (nlp.Evaluator: exported, loaded by later processes)."""
+    """The compiled batch steps for cfg (exported.Exported: loaded by later processes)."""
     if cfg not in _BATCH:
         key = repr(cfg)
-        _BATCH[cfg] = (nlp.Evaluator("ipm-init", functools.partial(_init_batch, cfg=cfg), key),
-                       nlp.Evaluator("ipm-advance", functools.partial(_advance_batch, cfg=cfg), key))
+        _BATCH[cfg] = (Exported("ipm-init", functools.partial(_init_batch, cfg=cfg), key),
+                       Exported("ipm-advance", functools.partial(_advance_batch, cfg=cfg), key))
     return _BATCH[cfg]
 
 
-_FINISH = nlp.Evaluator("ipm-finish", _finish_batch)
+_FINISH = Exported("ipm-finish", _finish_batch)
 
 
 def init_batch(programs, starts, cfg: IpmConfig) -> IpmState:

@@ -17,12 +17,7 @@ here knows about robots or solvers.
 
 import collections
 import dataclasses
-import hashlib
-import os
-import re
-import sys
 import time
-from pathlib import Path
 from typing import Any, Callable
 
 import jax
@@ -30,6 +25,7 @@ import jax.numpy as jnp
 import numpy as onp
 
 from ._pytree import pytree_dataclass, static
+from .exported import Exported, shape_key  # noqa: F401  (shape_key: nlp.shape_key)
 
 
 def canonical(data):
@@ -126,13 +122,6 @@ class Program:
 _LAYOUTS: dict = {}
 
 
-def shape_key(tree):
-    """What fixes the compiled shape of a pytree (hashable): its structure, static fields, leaf shapes and dtypes."""
-    leaves, treedef = jax.tree_util.tree_flatten(tree)
-    return treedef, tuple((onp.shape(x), (x.dtype if hasattr(x, "dtype") else onp.asarray(x).dtype).str)
-                          for x in leaves)
-
-
 def make_layout(n: int, groups, data) -> Layout:
     """The layout of `groups` for data of this structure (row counts by abstract evaluation; cached)."""
     groups = tuple(groups)
@@ -225,90 +214,9 @@ def lagrangian_hessian(p: Program, x, lam, sigma):
     return H
 
 
-def _source_digest() -> str:
-    """sha256 of jaxplan's sources and the jax/jaxlib versions: what an exported program depends on."""
-    import jaxlib
-
-    h = hashlib.sha256(f"{jax.__version__} {jaxlib.__version__}".encode())
-    for path in sorted(Path(__file__).parent.glob("*.py")):
-        h.update(path.name.encode() + path.read_bytes())
-    return h.hexdigest()
-
-
-def _stable_structure(p: Program, args) -> str | None:
-    """A description of what fixes p's compiled evaluator that is the same in every process (the
-    pytree structure with its static fields, group functions by module and name, leaf and argument
-    shapes), or None when it has none: a group function that is not a module-level function, or an
-    object known only by its address."""
-    fns = [g.fn for g in p.layout.groups]
-    if any("<" in getattr(f, "__qualname__", "<") or getattr(sys.modules.get(f.__module__), f.__qualname__, None)
-           is not f for f in fns):
-        return None
-    text = re.sub(r"<function (\w+) at 0x[0-9a-f]+>", r"\1", str(jax.tree_util.tree_structure(p)))
-    if " at 0x" in text:
-        return None
-    return "|".join([text, *(f"{f.__module__}.{f.__qualname__}" for f in fns), repr(shape_key(p)[1]),
-                     repr(shape_key(args)[1])])
-
-
-class Evaluator:
-    """A compiled fn(program, *args), one program per layout and shapes, kept across processes: in
-    the persistent cache's directory (_config.CACHE) as a serialized jax.export, so that a new
-    process loads it instead of tracing and lowering fn again (the XLA compilation itself comes from
-    the persistent compilation cache). args are arrays or pytree dataclasses without static fields
-    (`_pytree`: serializable); `key` names what else fn depends on (e.g. a static configuration).
-    The entry's key is _stable_structure, `key`, the platform, jaxplan's sources and the jax
-    versions; a program without a stable structure, no cache, or an unreadable entry is traced as by
-    jax.jit (an entry that fails to load is exported again, never an error)."""
-
-    def __init__(self, name: str, fn, key: str = ""):
-        self.name, self.fn, self.key, self.jit = name, fn, key, jax.jit(fn)
-        self._calls: dict = {}
-
-    def _cache_size(self) -> int:
-        """Programs made ready in this process (traced or loaded)."""
-        return len(self._calls)
-
-    def __call__(self, p: Program, *args):
-        key = (p.layout, shape_key(p.data), shape_key(args))
-        call = self._calls.get(key)
-        if call is None:
-            call = self._calls[key] = self._make(p, args)
-        return call(p, *args)
-
-    def _make(self, p: Program, args):
-        from ._config import CACHE
-
-        stable = _stable_structure(p, args) if CACHE is not None else None
-        if stable is None:
-            return self.jit
-        platform = jax.default_backend()  # an export runs on the platform it was made for
-        digest = hashlib.sha256(f"{self.name}|{self.key}|{platform}|{_SOURCES}|{stable}".encode()).hexdigest()[:32]
-        path = Path(CACHE) / "exported" / f"{self.name}-{digest}.bin"
-        try:
-            exported = jax.export.deserialize(bytearray(path.read_bytes()))
-        except Exception:  # absent or unreadable: export it (again)
-            treedef = jax.tree_util.tree_structure(p)
-            flat = jax.jit(lambda leaves, *a: self.fn(jax.tree_util.tree_unflatten(treedef, leaves), *a))
-            try:
-                exported = jax.export.export(flat)(jax.tree_util.tree_leaves(p), *args)
-            except Exception:  # not serializable (e.g. a host callback in a group): traced as by jax.jit
-                return self.jit
-            try:
-                path.parent.mkdir(parents=True, exist_ok=True)
-                tmp = path.with_suffix(f".{os.getpid()}.tmp")
-                tmp.write_bytes(exported.serialize())
-                os.replace(tmp, path)  # atomic: a concurrent reader sees the whole entry or none
-            except OSError:
-                pass
-        run = jax.jit(exported.call)
-        return lambda q, *a: run(jax.tree_util.tree_leaves(q), *a)
-
-
-_SOURCES = _source_digest()
-values_jit = Evaluator("values", objective_and_rows)
-first_order_jit = Evaluator("first", first_order)
-hessian_jit = Evaluator("hessian", lagrangian_hessian)
+values_jit = Exported("values", objective_and_rows)
+first_order_jit = Exported("first", first_order)
+hessian_jit = Exported("hessian", lagrangian_hessian)
 EVALUATORS = {"values": values_jit, "first": first_order_jit, "hessian": hessian_jit}
 
 

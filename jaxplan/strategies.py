@@ -21,6 +21,7 @@ import jax.numpy as jnp
 import numpy as onp
 
 from . import ik, nlp
+from .exported import Exported
 from .problems import reach_program
 from .robot import arm_slice
 from .solution import NOT_SOLVED, Solution, SolveStats, max_violation
@@ -151,8 +152,8 @@ def _ik_args(program, x0):
             lo, hi)
 
 
-_IK_FIRST = jax.jit(jax.vmap(lambda a: ik.hand_pose_ik(*a)))
-_IK_MULTI = jax.jit(jax.vmap(lambda a, seed: ik.multi_start_ik(*a, seed=seed), (0, None)))
+_IK_FIRST = Exported("ik-first", jax.vmap(lambda a: ik.hand_pose_ik(*a)))
+_IK_MULTI = Exported("ik-multi", jax.vmap(lambda a, seed: ik.multi_start_ik(*a, seed=seed), (0, None)))
 
 
 def ik_start_many(programs, x0s, seed: int = 0) -> list:

@@ -14,12 +14,12 @@ import dataclasses
 import math
 import time
 
-import jax
 import jax.numpy as jnp
 import numpy as onp
 
 from . import ipm, ipopt
 from ._config import compile_seconds
+from .exported import Exported
 from . import kinematics as K
 from . import problems as P
 from . import strategies as S
@@ -360,11 +360,13 @@ def stage_roles(finals) -> tuple:
     return lead, pre, final
 
 
-@jax.jit
-def _hand_pose_errors(q, d: P.FinalData):
-    """kinematics.hand_pose_error of both hands at the posture q (22,) for P#a's goals, compiled."""
+def _hand_pose_errors_fn(q, d: P.FinalData):
+    """kinematics.hand_pose_error of both hands at the posture q (22,) for P#a's goals."""
     pts = K.both_arm_points(d.robot, P.split_posture(q)[0])
     return K.hand_pose_error(pts, d.goal_pos, d.goal_x, d.goal_z, d.d_ho)
+
+
+_hand_pose_errors = Exported("hand-pose-errors", _hand_pose_errors_fn)
 
 
 def drive(steps, solve):

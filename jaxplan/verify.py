@@ -15,6 +15,7 @@ import numpy as onp
 from . import geometry as G
 from . import problems as P
 from .solution import STATUS_OK
+from .exported import Exported
 from .trajectory import evaluate
 
 
@@ -24,14 +25,16 @@ def fine_taus(N_t: int, factor: int = 10):
     return onp.linspace(0.0, 1.0, factor * int(N_t) + 1)
 
 
-@jax.jit
-def _model_rows(robot, Q, ad, eps_obs, eps_tar, psi, eps_own):
+def _model_rows_fn(robot, Q, ad, eps_obs, eps_tar, psi, eps_own):
     def at(q, eo, et, ps, ew):
         (obs, tar, body, aa), S = P.posture_rows(robot, q, ad, eo, et, ps, True)
         own = P.own_target_rows(S, ad, ew).ravel()
         return {"obstacles": obs, "other_target": tar, "body": body, "arm_arm": aa, "own_target": own}, S
 
     return jax.vmap(at)(Q, eps_obs, eps_tar, psi, eps_own)
+
+
+_model_rows = Exported("verify-model-rows", _model_rows_fn)
 
 
 def stage_postures(bd, bounce, taus):
@@ -89,10 +92,12 @@ DISTANCE_METHODS = ("trimesh", "jax")
 problems' code) or `geometry.sphere_box_clearance` in JAX (exact, batched, one compiled call)."""
 
 
-@jax.jit
-def _box_clearances(spheres, boxes):
+def _box_clearances_fn(spheres, boxes):
     """(B, k) sphere_box_clearance of spheres (k, 4) and stacked boxes (B,), mm."""
     return jax.vmap(lambda b: jax.vmap(lambda s: G.sphere_box_clearance(s, b))(spheres))(boxes)
+
+
+_box_clearances = Exported("verify-box-clearances", _box_clearances_fn)
 
 
 def box_clearances(spheres, boxes) -> onp.ndarray:

@@ -1,0 +1,138 @@
+"""Compiled functions kept across processes: a jax.export of each argument structure in the cache.
+
+`Exported(name, fn)` is called like `jax.jit(fn)`. The first call with a new argument structure and
+shapes serializes `jax.export` of fn into the persistent cache's directory (`_config.CACHE`,
+`exported/NAME-DIGEST.bin`, written atomically); a later process loads that entry instead of tracing
+and lowering fn again (XLA's compilation of it comes from the persistent compilation cache). The
+digest covers the name, a `key` (what else fn depends on, e.g. a static configuration), the
+platform, the argument structure (pytree definition with its static fields; functions in static
+fields by module and name), the leaf shapes and dtypes, jaxplan's sources and the jax versions.
+Arguments are pytrees of arrays (every leaf is passed as an array); outputs are arrays, tuples,
+lists, dicts or pytree dataclasses without static fields (registered for serialization by
+`_pytree`). Without a cache, with a function in the arguments' static fields that has no
+module-level name, or when fn cannot be exported (a host callback), fn is traced by jax.jit as
+usual; an entry that cannot be read is exported again: never an error.
+"""
+
+import dataclasses
+import hashlib
+import os
+import re
+import sys
+from pathlib import Path
+
+import jax
+import numpy as onp
+
+
+def _source_digest() -> str:
+    """sha256 of jaxplan's sources and the jax/jaxlib versions: what an exported program depends on."""
+    import jaxlib
+
+    h = hashlib.sha256(f"{jax.__version__} {jaxlib.__version__}".encode())
+    for path in sorted(Path(__file__).parent.glob("*.py")):
+        h.update(path.name.encode() + path.read_bytes())
+    return h.hexdigest()
+
+
+SOURCES = _source_digest()
+
+
+def shape_key(tree):
+    """What fixes the compiled shape of a pytree (hashable): its structure, static fields, leaf shapes and dtypes."""
+    leaves, treedef = jax.tree_util.tree_flatten(tree)
+    return treedef, tuple((onp.shape(x), (x.dtype if hasattr(x, "dtype") else onp.asarray(x).dtype).str)
+                          for x in leaves)
+
+
+def _functions(obj):
+    """The functions inside a static field's value (tuples, lists, dicts and dataclasses descended)."""
+    if dataclasses.is_dataclass(obj) and not isinstance(obj, type):
+        for f in dataclasses.fields(obj):
+            yield from _functions(getattr(obj, f.name))
+    elif isinstance(obj, (tuple, list)):
+        for v in obj:
+            yield from _functions(v)
+    elif isinstance(obj, dict):
+        for v in obj.values():
+            yield from _functions(v)
+    elif callable(obj) and not isinstance(obj, type):
+        yield obj
+
+
+def _static_functions(treedef):
+    data = treedef.node_data()
+    if data is not None:
+        yield from _functions(data[1])
+    for child in treedef.children():
+        yield from _static_functions(child)
+
+
+def stable_structure(args) -> str | None:
+    """A description of what fixes fn's compiled program for these arguments that is the same in
+    every process (the pytree structure with its static fields, functions in them by module and
+    name, leaf shapes and dtypes), or None when there is none: a function that is not a module-level
+    one, or an object known only by its address."""
+    treedef, shapes = shape_key(args)
+    fns = list(_static_functions(treedef))
+    if any("<" in getattr(f, "__qualname__", "<") or getattr(sys.modules.get(getattr(f, "__module__", None)),
+                                                             f.__qualname__, None) is not f for f in fns):
+        return None
+    text = re.sub(r"<function (\w+) at 0x[0-9a-f]+>", r"\1", str(treedef))
+    if " at 0x" in text:
+        return None
+    return "|".join([text, *(f"{f.__module__}.{f.__qualname__}" for f in fns), repr(shapes)])
+
+
+def _arrays(args):
+    """args with every leaf an array (Python scalars typed as numpy makes them), as an export takes them."""
+    return jax.tree_util.tree_map(lambda a: a if hasattr(a, "dtype") else onp.asarray(a), args)
+
+
+class Exported:
+    """fn compiled per argument structure and shapes, kept across processes (module docstring)."""
+
+    def __init__(self, name: str, fn, key: str = ""):
+        self.name, self.fn, self.key, self.jit = name, fn, key, jax.jit(fn)
+        self._calls: dict = {}
+
+    def _cache_size(self) -> int:
+        """Programs made ready in this process (traced or loaded)."""
+        return len(self._calls)
+
+    def __call__(self, *args):
+        args = _arrays(args)
+        key = shape_key(args)
+        call = self._calls.get(key)
+        if call is None:
+            call = self._calls[key] = self._make(args)
+        return call(*args)
+
+    def _make(self, args):
+        from ._config import CACHE
+
+        stable = stable_structure(args) if CACHE is not None else None
+        if stable is None:
+            return self.jit
+        platform = jax.default_backend()  # an export runs on the platform it was made for
+        digest = hashlib.sha256(f"{self.name}|{self.key}|{platform}|{SOURCES}|{stable}".encode()).hexdigest()[:32]
+        path = Path(CACHE) / "exported" / f"{self.name}-{digest}.bin"
+        try:
+            exported = jax.export.deserialize(bytearray(path.read_bytes()))
+        except Exception:  # absent or unreadable: export it (again)
+            treedef = jax.tree_util.tree_structure(args)
+            flat = jax.jit(lambda leaves: self.fn(*jax.tree_util.tree_unflatten(treedef, leaves)))
+            try:
+                exported = jax.export.export(flat)(jax.tree_util.tree_leaves(args))
+                blob = exported.serialize()
+            except Exception:  # not serializable (e.g. a host callback): traced as by jax.jit
+                return self.jit
+            try:
+                path.parent.mkdir(parents=True, exist_ok=True)
+                tmp = path.with_suffix(f".{os.getpid()}.tmp")
+                tmp.write_bytes(blob)
+                os.replace(tmp, path)  # atomic: a concurrent reader sees the whole entry or none
+            except OSError:
+                pass
+        run = jax.jit(exported.call)
+        return lambda *a: run(jax.tree_util.tree_leaves(a))
