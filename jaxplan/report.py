@@ -15,6 +15,8 @@ import jax.numpy as jnp
 import numpy as onp
 
 from . import kinematics as K
+from .exported import Exported
+from .nlp import lanes_bucket
 from .plan_metrics import stage_table
 from .paper import PAPER
 
@@ -102,6 +104,16 @@ def _to_json(obj):
     return obj
 
 
+def _frame_spheres_fn(robot, Q, arms):
+    """The robot's spheres (B, 2, k, 4) at postures Q (B, 22) with a stage's arms data."""
+    from .problems import posture_geometry
+
+    return jax.vmap(lambda q: posture_geometry(robot, q, arms)[0])(Q)
+
+
+_frame_spheres = Exported("report-frame-spheres", _frame_spheres_fn)
+
+
 def save_plan(plan, robot, scene, out_dir, dt: float = 0.01) -> dict:
     """Write results.json, trajectory.npz, the plots and motion.glb into out_dir; returns the paths."""
     import matplotlib
@@ -110,7 +122,6 @@ def save_plan(plan, robot, scene, out_dir, dt: float = 0.01) -> dict:
     import matplotlib.pyplot as plt
 
     from .meshes import export_glb, scene_to_trimesh
-    from .problems import posture_geometry
 
     out = Path(out_dir)
     out.mkdir(parents=True, exist_ok=True)
@@ -156,13 +167,16 @@ def save_plan(plan, robot, scene, out_dir, dt: float = 0.01) -> dict:
     fig.savefig(paths["hand_speed"], dpi=100)
     plt.close(fig)
 
-    # robot spheres at key frames (every 0.25 s) of the motion, with the scene at its start
+    # robot spheres at key frames (every 0.25 s) of the motion, with the scene at its start: each
+    # stage's frames in one compiled call (padded to a power of two)
     keys = onp.arange(0, len(t), max(1, int(round(0.25 / dt))))
-    frames = []
-    for k in keys:
-        st = next(s for s in reversed(plan.stages) if s.t0 <= t[k] + 1e-12)
-        S, _, _, _ = posture_geometry(robot, jnp.asarray(th[k]), st.check.arms)
-        frames += [onp.asarray(S)[0], onp.asarray(S)[1]]
-    tm = scene_to_trimesh(scene, frames)
+    stage_of = [max(i for i, s in enumerate(plan.stages) if s.t0 <= t[k] + 1e-12) for k in keys]
+    spheres = {}
+    for i in sorted(set(stage_of)):
+        ks = [k for k, s in zip(keys, stage_of) if s == i]
+        Q = th[ks + [ks[-1]] * (lanes_bucket(len(ks)) - len(ks))]
+        for k, S in zip(ks, onp.asarray(_frame_spheres(robot, jnp.asarray(Q), plan.stages[i].check.arms))):
+            spheres[k] = S
+    tm = scene_to_trimesh(scene, [spheres[k][side] for k in keys for side in (0, 1)])
     paths["motion"] = export_glb(tm, out / "motion.glb")
     return paths

@@ -67,7 +67,20 @@ def test_task_is_solved_and_verified(task, tmp_path, robot, capsys):
     assert abs(z["t"][-1] - plan.duration) < 1e-9
     assert onp.allclose(z["theta"][0], robot.q_home) and onp.allclose(z["theta"][-1], robot.q_home)
     assert paths["hand_speed"].stat().st_size > 1000 and paths["joint_angles"].stat().st_size > 1000
-    assert len(trimesh.load(paths["motion"]).geometry) > 100
+    # motion.glb: the robot's spheres at key frames every 0.25 s (groups 2f, 2f + 1: right, left arm
+    # of frame f), each where posture_geometry puts it at that time with its stage's arms data
+    from jaxplan.problems import posture_geometry
+
+    glb = trimesh.load(paths["motion"]).geometry
+    frames = onp.arange(0, len(z["t"]), 25)
+    for f in (0, len(frames) // 2, len(frames) - 1):
+        k = frames[f]
+        st = next(s for s in reversed(plan.stages) if s.t0 <= z["t"][k] + 1e-12)
+        S = onp.asarray(posture_geometry(robot, z["theta"][k], st.check.arms)[0])
+        for side in (0, 1):
+            centres = onp.array([glb[f"sphere_{2 * f + side}_{i}"].vertices.mean(axis=0) for i in range(S.shape[1])])
+            assert onp.abs(centres - S[side, :, :3]).max() <= 1e-3, (f, side)  # GLB vertices are float32
+        assert f"sphere_{2 * f}_{S.shape[1]}" not in glb
     # the metric table of the saved plan, one segment per movement
     assert main(["metrics", str(tmp_path), "--json"]) == 0
     m = json.loads(capsys.readouterr().out)
