@@ -87,10 +87,23 @@ class IpmConfig:
     resto_kappa: float = 0.9
     """Restoration returns when θ ≤ resto_kappa·θ(x_R) at a point the main filter accepts (IPOPT's
     required_infeasibility_reduction)."""
+    bound_mult_init_method: str = "constant"
+    """How a primal start's multipliers begin (IPOPT's option of this name): "constant", every row
+    multiplier (the slacks' bound multipliers) and bound multiplier at bound_mult_init_val (IPOPT's
+    default); "mu-based", centred (μ/s, μ/(x − lower), μ/(upper − x)) with the row multipliers at most
+    mult_init_max. Measured (benchmarks/ipm_agreement.py, 2026-12-16): the eleven P#a from their IK
+    starts took 178 iterations in all with "constant", 221 with "mu-based" (the same optima); the nine
+    P#b from x0 427 against 402."""
+    bound_mult_init_val: float = 1.0
     mult_init_max: float = 1.0
-    """Row multipliers start centred, z = μ/s, but at most this (IPOPT starts the slacks' bound
-    multipliers at 1): rows violated at the start (s pushed to its floor) do not start with large
-    multipliers, whose curvature would dominate the first steps."""
+    """With "mu-based": row multipliers start at min(μ/s, this), so that rows violated at the start
+    (s pushed to its floor) do not start with large multipliers, whose curvature would dominate the
+    first steps (uncapped, Task 2's P1a2 stalled after 11 iterations)."""
+
+    def __post_init__(self):
+        if self.bound_mult_init_method not in ("constant", "mu-based"):
+            raise ValueError(f"IpmConfig.bound_mult_init_method = {self.bound_mult_init_method!r}: expected "
+                             "'constant' or 'mu-based'")
 
 
 @pytree_dataclass
@@ -318,8 +331,9 @@ def make_start(p, x0, cfg: IpmConfig, mu_init=None, z0=None) -> Start:
 
 def init_state(p, start: Start, cfg: IpmConfig) -> IpmState:
     """The start: x0 pushed into the bounds' interior (IPOPT's bound_push / bound_frac), slacks
-    s = max(c∘g(x), push), multipliers centred (z = min(μ/s, mult_init_max), z_l = μ/(x − lower),
-    z_u = μ/(upper − x)) or, for a primal–dual start, max(z0/c, mult_push·μ/s)."""
+    s = max(c∘g(x), push), multipliers by cfg.bound_mult_init_method (constant: all
+    bound_mult_init_val; mu-based: z = min(μ/s, mult_init_max), z_l = μ/(x − lower), z_u =
+    μ/(upper − x)) or, for a primal–dual start, z = max(z0/c, mult_push·μ/s) and z_l, z_u centred."""
     mu = start.mu
     lo, up = p.lower, p.upper
     bl, bu = _bound_masks(p)
@@ -333,9 +347,12 @@ def init_state(p, start: Start, cfg: IpmConfig) -> IpmState:
     m = p.row_mask
     s = jnp.where(m, jnp.maximum(gt, start.bound_push * jnp.maximum(1.0, jnp.abs(gt))), 1.0)
     dl, du = _gaps(p, x)
+    constant = cfg.bound_mult_init_method == "constant"
+    v = cfg.bound_mult_init_val
     z = jnp.where(m, jnp.where(start.dual, jnp.maximum(start.z / p.row_scale, start.mult_push * mu / s),
-                               jnp.minimum(mu / s, cfg.mult_init_max)), 0.0)
-    zl, zu = jnp.where(bl, mu / dl, 0.0), jnp.where(bu, mu / du, 0.0)
+                               v if constant else jnp.minimum(mu / s, cfg.mult_init_max)), 0.0)
+    zl = jnp.where(bl, jnp.where(start.dual | ~constant, mu / dl, v), 0.0)
+    zu = jnp.where(bu, jnp.where(start.dual | ~constant, mu / du, v), 0.0)
     zero = jnp.asarray(0.0, jnp.float64)
     theta0 = jnp.sum(jnp.where(m, jnp.abs(gt - s), 0.0))
     empty = jnp.full(FILTER, jnp.inf)

@@ -21,6 +21,18 @@ def _hs071():
     return program(4, [Group((0, 1, 2, 3), fn, ("product", "sphere"))], jnp.zeros(0), onp.ones(4), 5 * onp.ones(4))
 
 
+def test_both_multiplier_starts_reach_the_hs071_optimum_and_a_bad_one_is_refused():
+    for method in ("constant", "mu-based"):
+        sol = ipm.solve_jit(_hs071(), jnp.array([1.0, 5.0, 5.0, 1.0]), ipm.IpmConfig(bound_mult_init_method=method))
+        assert int(sol.status) == 0 and abs(float(sol.f) - 17.0140173) < 1e-6, method
+    try:
+        ipm.IpmConfig(bound_mult_init_method="centred")
+    except ValueError as e:
+        assert "bound_mult_init_method" in str(e) and "'constant' or 'mu-based'" in str(e)
+    else:
+        raise AssertionError("an unknown bound_mult_init_method was accepted")
+
+
 def test_hs071_optimum_as_ipopt():
     sol = ipm.solve_jit(_hs071(), jnp.array([1.0, 5.0, 5.0, 1.0]))
     ip, _ = IpoptSolver().solve(_hs071(), onp.array([1.0, 5.0, 5.0, 1.0]))
