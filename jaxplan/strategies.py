@@ -393,8 +393,8 @@ def solve_final_many(policy: SolvePolicy, solver, posed: list) -> list:
         v["it"] = int(v["first"].iterations) + int(r_sol.iterations) + int(sol.iterations)
         v["sol"], v["extra"] = sol, 0.0
     # An IK point that missed its goals is still nearer them than x0: the solver from there (IPOPT
-    # rarely needs this; the JAX IPM, which has no restoration phase, stalls from some x0 whose hand
-    # rows are far from holding, e.g. a perturbed Task 2 P1a2, and solves from the IK point)
+    # rarely needs this; the JAX IPM (before its restoration phase: found stalling) from some x0 whose
+    # hand rows are far from holding, e.g. a perturbed Task 2 P1a2, solves from the IK point)
     near = [i for i in idx if not lanes[i]["sol"].success and start[i].get("method") == "ik"
             and not start[i]["converged"]]
     if near:
