@@ -185,3 +185,23 @@ def test_the_batched_ipm_is_kept_across_processes(tmp_path):
     assert first["traces"] and first["status"] == [0, 0]
     second = run()
     assert second["traces"] == {} and second["x"] == first["x"] and second["status"] == [0, 0]
+
+
+BUDGET = """
+import jaxplan
+from jaxplan._config import compiled_programs
+from jaxplan.tasks import plan_task
+
+plan = plan_task("task1", movements=1)
+print(compiled_programs(), plan.verification["passed"])
+"""
+
+
+def test_a_plan_stays_within_its_compilation_budget():
+    """A new process planning and verifying Task 1's first movement makes 104 programs ready
+    (compiled or loaded from the cache: the same count with the cache filled, empty or off, measured);
+    the budget of 110 fails when the host path grows eager kernels again (each is a program)."""
+    out = subprocess.run([sys.executable, "-c", BUDGET], env=dict(os.environ), capture_output=True, text=True,
+                         timeout=600, check=True)
+    count, passed = out.stdout.split()[-2:]
+    assert passed == "True" and int(count) <= 110, count
