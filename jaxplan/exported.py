@@ -84,11 +84,6 @@ def stable_structure(args) -> str | None:
     return "|".join([text, *(f"{f.__module__}.{f.__qualname__}" for f in fns), repr(shapes)])
 
 
-def _arrays(args):
-    """args with every leaf an array (Python scalars typed as numpy makes them), as an export takes them."""
-    return jax.tree_util.tree_map(lambda a: a if hasattr(a, "dtype") else onp.asarray(a), args)
-
-
 class Exported:
     """fn compiled per argument structure and shapes, kept across processes (module docstring)."""
 
@@ -101,19 +96,25 @@ class Exported:
         return len(self._calls)
 
     def __call__(self, *args):
-        args = _arrays(args)
-        key = shape_key(args)
+        # every leaf an array (Python scalars typed as numpy types them), as an export takes them
+        leaves, treedef = jax.tree_util.tree_flatten(args)
+        leaves = [a if hasattr(a, "dtype") else onp.asarray(a) for a in leaves]
+        key = (treedef, tuple((onp.shape(a), a.dtype.str) for a in leaves))
         call = self._calls.get(key)
         if call is None:
-            call = self._calls[key] = self._make(args)
-        return call(*args)
+            call = self._calls[key] = self._make(jax.tree_util.tree_unflatten(treedef, leaves))
+        return call(treedef, leaves)
+
+    def _traced(self, treedef, leaves):
+        return self.jit(*jax.tree_util.tree_unflatten(treedef, leaves))
 
     def _make(self, args):
+        """call(treedef, leaves) for this argument structure: a loaded or new export, else jax.jit."""
         from ._config import CACHE
 
         stable = stable_structure(args) if CACHE is not None else None
         if stable is None:
-            return self.jit
+            return self._traced
         platform = jax.default_backend()  # an export runs on the platform it was made for
         digest = hashlib.sha256(f"{self.name}|{self.key}|{platform}|{SOURCES}|{stable}".encode()).hexdigest()[:32]
         path = Path(CACHE) / "exported" / f"{self.name}-{digest}.bin"
@@ -126,7 +127,7 @@ class Exported:
                 exported = jax.export.export(flat)(jax.tree_util.tree_leaves(args))
                 blob = exported.serialize()
             except Exception:  # not serializable (e.g. a host callback): traced as by jax.jit
-                return self.jit
+                return self._traced
             try:
                 path.parent.mkdir(parents=True, exist_ok=True)
                 tmp = path.with_suffix(f".{os.getpid()}.tmp")
@@ -135,4 +136,4 @@ class Exported:
             except OSError:
                 pass
         run = jax.jit(exported.call)
-        return lambda *a: run(jax.tree_util.tree_leaves(a))
+        return lambda treedef, leaves: run(leaves)

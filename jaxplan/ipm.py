@@ -31,7 +31,7 @@ phase (IPOPT's, with one elastic variable per row since the rows are one-sided):
 ζ = √μ, D_R = diag(min(1, 1/|x_R|)), μ_R = max(μ, ‖c∘g − s‖_∞) to begin with; the same iteration
 (n is eliminated with s: D = 1/(s/z + n/w), w the multipliers of n ≥ 0), its own filter. It
 returns to the main problem at the first accepted point with θ ≤ κ_resto θ(x_R) that the main
-filter (augmented with x_R) accepts, with slacks max(c∘g, ε) and multipliers centred as at a start.
+filter (augmented with x_R) accepts, with slacks max(c∘g, ε) and centred multipliers.
 Every lane ends with a status of `solution.STATUS`: 0 optimal, 1 acceptable, −1 iteration limit,
 2 infeasible (restoration converged to a point of local infeasibility), −2 restoration failed (no
 acceptable step in it), 3 stalled (no Newton step: the factorization or step not finite), −13
@@ -213,7 +213,7 @@ def _merit(p, x, s, n, resto, mu, mu_main, x_ref, rho):
     d_ref = _resto_scaling(x_ref)
     resto_f = rho * jnp.sum(jnp.where(el, n, 0.0)) + 0.5 * jnp.sqrt(mu) * jnp.sum((d_ref * (x - x_ref)) ** 2)
     phi = jnp.where(resto, resto_f - mu * log_n, f) - mu * barrier
-    s_o = jnp.where(m, jnp.where(resto, jnp.maximum(gt, RESTO_SLACK * jnp.maximum(1.0, jnp.abs(gt))), s), 1.0)
+    s_o = jnp.where(resto, _pushed_slacks(p, gt, RESTO_SLACK), jnp.where(m, s, 1.0))
     barrier_o = barrier + jnp.where(resto, jnp.sum(jnp.where(m, jnp.log(s_o) - jnp.log(jnp.where(m, s, 1.0)), 0.0)),
                                     0.0)
     phi_o = f - mu_main * barrier_o
@@ -223,6 +223,20 @@ def _merit(p, x, s, n, resto, mu, mu_main, x_ref, rho):
     inf = jnp.inf
     return (jnp.where(good, theta, inf), jnp.where(good, phi, inf), jnp.where(good, theta_o, inf),
             jnp.where(good, phi_o, inf), s_o)
+
+
+def _pushed_slacks(p, gt, push):
+    """Slacks max(c∘g, push·max(1, |c∘g|)) on the masked rows, 1 on the others: a start's, and those
+    that restoration hands back to the main problem."""
+    return jnp.where(p.row_mask, jnp.maximum(gt, push * jnp.maximum(1.0, jnp.abs(gt))), 1.0)
+
+
+def _centred_multipliers(p, s, dl, du, mu, cfg: IpmConfig):
+    """The "mu-based" multipliers at slacks s and bound gaps dl, du: z = min(μ/s, mult_init_max),
+    z_l = μ/dl, z_u = μ/du (0 on masked rows and absent bounds)."""
+    bl, bu = _bound_masks(p)
+    return (jnp.where(p.row_mask, jnp.minimum(mu / s, cfg.mult_init_max), 0.0), jnp.where(bl, mu / dl, 0.0),
+            jnp.where(bu, mu / du, 0.0))
 
 
 def _resto_scaling(x_ref):
@@ -345,14 +359,15 @@ def init_state(p, start: Start, cfg: IpmConfig) -> IpmState:
     _, g = nlp.objective_and_rows(p, x)
     gt = _scaled_rows(p, g)
     m = p.row_mask
-    s = jnp.where(m, jnp.maximum(gt, start.bound_push * jnp.maximum(1.0, jnp.abs(gt))), 1.0)
+    s = _pushed_slacks(p, gt, start.bound_push)
     dl, du = _gaps(p, x)
     constant = cfg.bound_mult_init_method == "constant"
     v = cfg.bound_mult_init_val
+    z_c, zl_c, zu_c = _centred_multipliers(p, s, dl, du, mu, cfg)
     z = jnp.where(m, jnp.where(start.dual, jnp.maximum(start.z / p.row_scale, start.mult_push * mu / s),
-                               v if constant else jnp.minimum(mu / s, cfg.mult_init_max)), 0.0)
-    zl = jnp.where(bl, jnp.where(start.dual | ~constant, mu / dl, v), 0.0)
-    zu = jnp.where(bu, jnp.where(start.dual | ~constant, mu / du, v), 0.0)
+                               v if constant else z_c), 0.0)
+    zl = jnp.where(start.dual | ~constant, zl_c, jnp.where(bl, v, 0.0))
+    zu = jnp.where(start.dual | ~constant, zu_c, jnp.where(bu, v, 0.0))
     zero = jnp.asarray(0.0, jnp.float64)
     theta0 = jnp.sum(jnp.where(m, jnp.abs(gt - s), 0.0))
     empty = jnp.full(FILTER, jnp.inf)
@@ -516,11 +531,10 @@ def _iteration(p, st: IpmState, cfg: IpmConfig) -> IpmState:
     z_new = safeguard(z + a_d * dz, s_new, m)
     zl_new, zu_new = safeguard(zl + a_d * dzl, dl_n, bl), safeguard(zu + a_d * dzu, du_n, bu)
     w_new = jnp.where(el & ~back, safeguard(w + a_d * dw, jnp.where(el, n_new, 1.0), el), 0.0)
-    # back from restoration: the main problem's slacks s_o there, multipliers centred as at a start
+    # back from restoration: the main problem's slacks s_o there, multipliers centred (mu-based)
     s_new = jnp.where(back, s_o, s_new)
-    z_new = jnp.where(back, jnp.where(m, jnp.minimum(mu_next / s_new, cfg.mult_init_max), 0.0), z_new)
-    zl_new = jnp.where(back, jnp.where(bl, mu_next / dl_n, 0.0), zl_new)
-    zu_new = jnp.where(back, jnp.where(bu, mu_next / du_n, 0.0), zu_new)
+    z_c, zl_c, zu_c = _centred_multipliers(p, s_new, dl_n, du_n, mu_next, cfg)
+    z_new, zl_new, zu_new = (jnp.where(back, a, b) for a, b in ((z_c, z_new), (zl_c, zl_new), (zu_c, zu_new)))
     step_ok = factored & jnp.all(jnp.isfinite(dx))
     new = dataclasses.replace(
         st, x=x, s=s_new, z=z_new, zl=zl_new, zu=zu_new, mu=mu_next,
