@@ -1,77 +1,113 @@
-"""The JAX IPM on a batch of perturbed Task 2 P1a1 problems, one vmapped call, against IPOPT per lane.
+"""The JAX IPM on a batch of perturbed Task 2 P1a1 problems, against IPOPT per lane, from the same starts.
 
-Lane k is the perturbation benchmark's case k (benchmarks/perturb.py: both columns and their grasp
-targets moved ±30 mm, turned ±10°); its P1a1 is posed by a dry plan and started from its hand-pose
-IK solution (the planner's start) with every row carried. All lanes share one layout, are stacked
-(`nlp.stack`) and solved by one `jax.vmap(ipm.solve)` call; IPOPT (warm-start options) solves each
-lane from the same start. Prints per lane the statuses, iterations and objectives, then the counts:
-same optimum (< 1e-6 relative), another minimum, one or both failing; the batch's compile and warm
-times.
+Lane k is the throughput benchmark's case k (benchmarks/throughput.py: each hand's column and its
+grasp target moved together by a translation uniform in ±30 mm per world axis, the issue's
+perturbation). Its P1a1 is posed by a dry plan and started as the planner starts it: from its
+hand-pose IK solution with the warm-start options where the IK converged, else from x0 with the
+default options; every row carried. The IPM solves all lanes together (`IpmSolver.solve_many`:
+stacked, one layout, lanes leave the batch as they stop); IPOPT solves each lane alone. Where a
+solver fails, the lane's hand goals are checked for reachability (perturb.least_hand_residuals: the
+least scaled IK residual of 240 starts within the joint limits; r² > 2: no posture meets the hand
+rows, clearances ignored). Prints the failing lanes (or every lane with --verbose), the agreement
+counts (same optimum: f within 1e-6 relative; another minimum; one or both failing), over all lanes
+and over those with reachable goals, the IPM's batch time without compilation and IPOPT's median
+time per lane.
 
-    python benchmarks/ipm_batch.py [--lanes 16]
+    python benchmarks/ipm_batch.py [--lanes 256] [--verbose]
 """
 
 import argparse
+import collections
 import sys
 import time
 from pathlib import Path
 
-import jax
-import jax.numpy as jnp
 import numpy as onp
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 sys.path.insert(0, str(Path(__file__).resolve().parent))
 
-from perturb import case_scene  # noqa: E402
+from perturb import least_hand_residuals  # noqa: E402
+from throughput import perturbed_cases  # noqa: E402
 
-from jaxplan import ipm, nlp, strategies  # noqa: E402
-from jaxplan.ipopt import WARM_START, IpoptSolver  # noqa: E402
+from jaxplan import strategies  # noqa: E402
+from jaxplan._config import compile_seconds  # noqa: E402
+from jaxplan.ipm import IpmSolver  # noqa: E402
+from jaxplan.ipopt import IpoptSolver  # noqa: E402
 from jaxplan.report import machine  # noqa: E402
 from jaxplan.scene import load_scene  # noqa: E402
+from jaxplan.sweeps import Target, split_case  # noqa: E402
 from jaxplan.tasks import TaskPlanner  # noqa: E402
+
+CLASSES = ("same optimum", "other minimum", "IPM fails, IPOPT solves", "IPOPT fails, IPM solves", "both fail")
+
+
+def posed_lanes(count: int):
+    """[(program, x0), ...] of the cases' P1a1, and their IK starts [(x, info), ...]."""
+    target = Target(load_scene("task2"), movements=1)
+    posed = []
+    for case in perturbed_cases(target.scene, count):
+        pl = TaskPlanner(split_case(target, case)[0], dry=True, movements=1)
+        pl.plan()
+        posed.append((pl.posed[0].program, pl.posed[0].x0))
+    return posed, strategies.ik_start_many([p for p, _ in posed], [x for _, x in posed])
+
+
+def classify(ipm_ok: bool, ipopt_ok: bool, f_ipm: float, f_ipopt: float) -> str:
+    if ipm_ok and ipopt_ok:
+        return CLASSES[0] if abs(f_ipm - f_ipopt) <= 1e-6 * abs(f_ipopt) else CLASSES[1]
+    return {(False, True): CLASSES[2], (True, False): CLASSES[3]}.get((ipm_ok, ipopt_ok), CLASSES[4])
 
 
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--lanes", type=int, default=16)
+    ap.add_argument("--verbose", action="store_true", help="print every lane, not only the failing ones")
     args = ap.parse_args()
-    base = load_scene("task2")
-    programs, starts = [], []
-    for case in range(args.lanes):
-        scene, _ = case_scene(base, 1, case)
-        pl = TaskPlanner(scene, dry=True, movements=1)
-        pl.plan()
-        posed = pl.posed[0]
-        x, info = strategies.ik_start(posed.program, posed.x0)
-        programs.append(posed.program)
-        starts.append(x if info["converged"] else posed.x0)
-    cfg = ipm.IpmConfig(mu_init=1e-3, bound_push=1e-6, bound_frac=1e-6)
-    solve = jax.jit(jax.vmap(lambda p, x: ipm.solve(p, x, cfg)))
-    batch, X = nlp.stack(programs), jnp.asarray(onp.stack(starts))
     t0 = time.perf_counter()
-    sols = jax.block_until_ready(solve(batch, X))
-    t1 = time.perf_counter()
-    sols = jax.block_until_ready(solve(batch, X))
-    warm = time.perf_counter() - t1
-    print(f"machine: {machine()}; {len(programs)} lanes, one layout")
-    print(f"{'lane':>4} {'IPM st':>6} {'it':>4} {'IPM f':>14} {'IPOPT st':>8} {'it':>5} {'IPOPT f':>14}")
-    counts = {"same optimum": 0, "other minimum": 0, "IPM fails, IPOPT solves": 0, "IPOPT fails, IPM solves": 0,
-              "both fail": 0}
-    for i, (p, x) in enumerate(zip(programs, starts)):
-        ip, _ = IpoptSolver(options=WARM_START).solve(p, x)
-        st, f = int(sols.status[i]), float(sols.f[i])
-        a, b = st in (0, 1), ip.status in (0, 1)
-        if a and b:
-            key = "same optimum" if abs(f - ip.f) <= 1e-6 * abs(ip.f) else "other minimum"
-        else:
-            key = {(False, True): "IPM fails, IPOPT solves", (True, False): "IPOPT fails, IPM solves"}.get((a, b),
-                                                                                                        "both fail")
-        counts[key] += 1
-        it = int(sols.iterations[i])
-        print(f"{i:>4} {st:>6} {it:>4} {f:>14.10g} {ip.status:>8} {ip.iterations:>5} {ip.f:>14.10g}")
-    print("; ".join(f"{k} {v}" for k, v in counts.items()))
-    print(f"batch: compile {t1 - t0 - warm:.1f} s, warm {warm:.3f} s ({1e3 * warm / len(programs):.0f} ms per lane)")
+    posed, iks = posed_lanes(args.lanes)
+    t_pose = time.perf_counter() - t0
+    ipm_solver, ipopt_solver = IpmSolver(), IpoptSolver()
+    jobs = [(p, x if info["converged"] else x0, None, ipm_solver.warm_options if info["converged"] else None)
+            for (p, x0), (x, info) in zip(posed, iks)]
+    t0, c0 = time.perf_counter(), compile_seconds()
+    ipm = ipm_solver.solve_many(jobs)
+    t_ipm, c_ipm = time.perf_counter() - t0, compile_seconds() - c0
+    ipopt, t_ipopt = [], []
+    for p, x, _, warm in jobs:
+        t0 = time.perf_counter()
+        ipopt.append(ipopt_solver.solve(p, x, warm=ipopt_solver.warm_options if warm else None)[0])
+        t_ipopt.append(time.perf_counter() - t0)
+    print(f"machine: {machine()}; {len(jobs)} lanes of Task 2 P1a1, columns and targets ±30 mm, one layout "
+          f"(posing and IK starts {t_pose:.0f} s)")
+    print(f"{'lane':>4} {'IK':>3} {'IPM st':>6} {'it':>4} {'IPM f':>14} {'IPOPT st':>8} {'it':>5} {'IPOPT f':>14}"
+          f"  {'least r² (right, left)':>22}  class")
+    counts = {"all": collections.Counter(), "reachable": collections.Counter()}
+    unreachable = 0
+    for i, ((a, _), b, (_, info)) in enumerate(zip(ipm, ipopt, iks)):
+        a_ok, b_ok = int(a.status) in (0, 1), int(b.status) in (0, 1)
+        key = classify(a_ok, b_ok, float(a.f), float(b.f))
+        r2 = least_hand_residuals(*posed[i]) if not (a_ok and b_ok) else onp.zeros(2)
+        reachable = bool(onp.all(r2 <= 2.0))
+        unreachable += not reachable
+        counts["all"][key] += 1
+        if reachable:
+            counts["reachable"][key] += 1
+        if args.verbose or not (a_ok and b_ok):
+            r2s = f"{r2[0]:.3g}, {r2[1]:.3g}" if not (a_ok and b_ok) else "-"
+            print(f"{i:>4} {'y' if info['converged'] else 'n':>3} {int(a.status):>6} {int(a.iterations):>4} "
+                  f"{float(a.f):>14.10g} {int(b.status):>8} {int(b.iterations):>5} {float(b.f):>14.10g}  {r2s:>22}  "
+                  f"{key}{'' if reachable else ' (unreachable)'}")
+    for name, c in counts.items():
+        n = sum(c.values())
+        ipm_ok = c[CLASSES[0]] + c[CLASSES[1]] + c[CLASSES[3]]
+        ipopt_ok = c[CLASSES[0]] + c[CLASSES[1]] + c[CLASSES[2]]
+        print(f"{name} lanes ({n}): IPM converges {ipm_ok} ({100 * ipm_ok / max(n, 1):.1f} %), IPOPT {ipopt_ok} "
+              f"({100 * ipopt_ok / max(n, 1):.1f} %); " + "; ".join(f"{k} {c[k]}" for k in CLASSES))
+    print(f"goals unreachable within the joint limits (least r² > 2): {unreachable} lanes")
+    print(f"IPM batch: {t_ipm - c_ipm:.2f} s without compilation ({1e3 * (t_ipm - c_ipm) / len(jobs):.1f} ms per "
+          f"lane; compile {c_ipm:.1f} s); IPOPT per lane: median {1e3 * onp.median(t_ipopt):.0f} ms, "
+          f"total {sum(t_ipopt):.1f} s")
 
 
 if __name__ == "__main__":

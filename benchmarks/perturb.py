@@ -79,29 +79,35 @@ def classify(plan) -> str:
 IK_SEED_SETS = 30  # the reachability check: 30 multi-start IK runs, 8 starts each
 
 
-def unreachable(planner, name) -> str:
-    """For a failed P#a: "" if its hand goals look reachable within the joint limits, else which
-    arm's is not. The IK runs with the residuals scaled by the rows' own tolerances, e/√β and the
-    axis errors /√δ, so that any posture satisfying both hand rows has r² ≤ 2; when the least r²
-    found by IK_SEED_SETS multi-start runs (240 starts within the joint limits) exceeds 2, no
-    posture was found that satisfies them (clearances ignored)."""
+def least_hand_residuals(program, x0, seed_sets: int = IK_SEED_SETS):
+    """(2,) the least scaled IK residual r² per arm (right, left) of a P#a's hand rows over
+    `seed_sets` multi-start IK runs within the joint limits: residuals e/√β and axis errors /√δ, so
+    that any posture satisfying both hand rows has r² ≤ 2 (clearances ignored)."""
     import jax.numpy as jnp
 
     from jaxplan import ik
     from jaxplan.robot import arm_slice
 
-    b = [x for x in planner.posed if x.name == name][-1]
-    d = b.program.data
+    d = program.data
     qref = onp.stack([onp.asarray(d.q_ref)[arm_slice(s)] for s in (0, 1)])
     scales = dict(pos_scale=jnp.sqrt(d.beta)[:, None], ori_scale=jnp.sqrt(d.delta)[:, None])
     best = onp.full(2, onp.inf)
-    for seed in range(1, IK_SEED_SETS + 1):
-        _, r = ik.multi_start_ik_jit(d.robot, jnp.asarray(onp.reshape(b.x0, (2, 7))), jnp.asarray(qref),
+    for seed in range(1, seed_sets + 1):
+        _, r = ik.multi_start_ik_jit(d.robot, jnp.asarray(onp.reshape(x0, (2, 7))), jnp.asarray(qref),
                                      d.goal_pos, d.goal_x, d.goal_z, d.d_ho,
-                                     jnp.reshape(b.program.lower, (2, 7)), jnp.reshape(b.program.upper, (2, 7)),
+                                     jnp.reshape(program.lower, (2, 7)), jnp.reshape(program.upper, (2, 7)),
                                      seed=seed, steps=200, **scales)
         best = onp.minimum(best, onp.asarray(r))
-    arms = [f"{side} arm, least r² {r**2:.3g}" for side, r in zip(("right", "left"), best) if r**2 > 2.0]
+    return best ** 2
+
+
+def unreachable(planner, name) -> str:
+    """For a failed P#a: "" if its hand goals look reachable within the joint limits, else which
+    arm's is not: when the least r² of `least_hand_residuals` (IK_SEED_SETS multi-start runs, 240
+    starts) exceeds 2, no posture was found that satisfies them (clearances ignored)."""
+    b = [x for x in planner.posed if x.name == name][-1]
+    best = least_hand_residuals(b.program, b.x0)
+    arms = [f"{side} arm, least r² {r:.3g}" for side, r in zip(("right", "left"), best) if r > 2.0]
     return f"{name} unreachable within the joint limits ({'; '.join(arms)})" if arms else ""
 
 

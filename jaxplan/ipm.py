@@ -3,18 +3,24 @@
 
     min f(x)  s.t.  c_i g_i(x) ≥ 0 (rows of the mask, c = row_scale),  lower ≤ x ≤ upper.
 
-Slacks s (c∘g − s = 0, s > 0), multipliers z ≥ 0 of the rows and z_l, z_u ≥ 0 of the finite bounds;
-L = f − zᵀ(c∘g) − z_lᵀ(x − lower) − z_uᵀ(upper − x). Each iteration solves the primal–dual Newton
-system of the barrier problem condensed to n × n,
+Slacks s (c∘g − s = 0, s > 0) with bound multipliers z ≥ 0, row multipliers y (as IPOPT's y_d and
+v_L: y = z at a solution), z_l, z_u ≥ 0 of the finite bounds; L = f − yᵀ(c∘g) − z_lᵀ(x − lower) −
+z_uᵀ(upper − x). Each iteration solves the primal–dual Newton system of the barrier problem
+condensed to n × n,
 
-    K dx = −r_d − J̃ᵀ(r_c/s + D r_p) − r_l/(x − lower) + r_u/(upper − x),
+    K dx = −r_d − J̃ᵀ((r_c + s r_y)/s + D r_p) − r_l/(x − lower) + r_u/(upper − x),
     K = ∇²L + Σ_x + J̃ᵀ D J̃,   D = z/s,   Σ_x = z_l/(x − lower) + z_u/(upper − x),
 
-(J̃ = diag(c) J; r_d = ∇f − J̃ᵀz − z_l + z_u, r_p = c∘g − s, r_c = s∘z − μ, r_l, r_u likewise), by
-Cholesky with inertia correction (K + δI until the factor is finite with a positive diagonal, δ by
-IPOPT's schedule); steps keep s, x − lower, upper − x, z, z_l, z_u positive by the fraction to the
-boundary τ = max(τ_min, 1 − μ), primal and dual step lengths apart; the primal step backtracks (a
-bounded inner loop) until IPOPT's filter accepts it: with θ = ‖c∘g − s‖₁ and the barrier objective
+(J̃ = diag(c) J; r_d = ∇f − J̃ᵀy − z_l + z_u, r_y = y − z, r_p = c∘g − s, r_c = s∘z − μ, r_l, r_u
+likewise), by Cholesky with inertia correction (K + δI until the factor is finite with a positive
+diagonal, δ by IPOPT's schedule); steps keep s, x − lower, upper − x, z, z_l, z_u positive by the
+fraction to the boundary τ = max(τ_min, 1 − μ), primal and dual step lengths apart (y with the
+dual's); a primal start's y is IPOPT's least-squares estimate (0 if its largest exceeds
+constr_mult_init_max), its z, z_l, z_u are 1 ("constant") or centred ("mu-based"). The full step,
+when the filter rejects it without θ falling, gets up to max_soc of IPOPT's second-order
+corrections (the same factor, the rows' residual replaced by c_soc ← α c_soc + r_p(trial)); else
+the primal step backtracks (a bounded inner loop) until IPOPT's filter accepts it: with
+θ = ‖c∘g − s‖₁ and the barrier objective
 φ_μ = f − μ Σ ln s − μ Σ ln(x − lower) − μ Σ ln(upper − x), Armijo on φ_μ when the switching
 condition holds and θ ≤ θ_min, else a sufficient decrease of θ or φ_μ; θ ≤ θ_max; not dominated
 by the filter (a fixed-size buffer, cleared when μ changes, augmented after non-Armijo steps); μ
@@ -72,6 +78,10 @@ class IpmConfig:
     bound_push: float = 1e-2
     bound_frac: float = 1e-2
     max_backtracks: int = 40
+    max_soc: int = 4
+    """Second-order corrections per iteration at most (IPOPT's max_soc)."""
+    kappa_soc: float = 0.99
+    """Corrections stop when θ falls by less than this factor (IPOPT's kappa_soc)."""
     armijo: float = 1e-4
     kappa_sigma: float = 1e10
     """Multiplier safeguard: z ∈ [μ/(κ_Σ s), κ_Σ μ/s] after each step (IPOPT)."""
@@ -95,6 +105,9 @@ class IpmConfig:
     starts took 178 iterations in all with "constant", 221 with "mu-based" (the same optima); the nine
     P#b from x0 427 against 402."""
     bound_mult_init_val: float = 1.0
+    constr_mult_init_max: float = 1000.0
+    """A primal start's row multipliers y are IPOPT's least-squares estimate, or 0 where its largest
+    exceeds this (IPOPT's option of this name)."""
     mult_init_max: float = 1.0
     """With "mu-based": row multipliers start at min(μ/s, this), so that rows violated at the start
     (s pushed to its floor) do not start with large multipliers, whose curvature would dominate the
@@ -111,6 +124,11 @@ class IpmState:
     x: jnp.ndarray
     s: jnp.ndarray
     z: jnp.ndarray
+    """(m,) the slacks' bound multipliers (s z = μ), stepped with the dual step length."""
+    y: jnp.ndarray
+    """(m,) the rows' multipliers (of c∘g − s = 0: the Hessian's and the stationarity's), stepped
+    with the primal step length (IPOPT's alpha_for_y "primal"), so that a lane creeping with tiny
+    primal steps does not grow the Hessian's curvature terms with z; y = z at a solution."""
     zl: jnp.ndarray
     zu: jnp.ndarray
     mu: jnp.ndarray
@@ -152,6 +170,20 @@ class IpmState:
     """Iterations spent in restoration."""
 
 
+@pytree_dataclass
+class _Direction:
+    """A step of every variable: x, s, n and the multipliers y, z, w, z_l, z_u."""
+
+    dx: jnp.ndarray
+    ds: jnp.ndarray
+    dn: jnp.ndarray
+    dy: jnp.ndarray
+    dz: jnp.ndarray
+    dw: jnp.ndarray
+    dzl: jnp.ndarray
+    dzu: jnp.ndarray
+
+
 def _bound_masks(p):
     lo, up = p.lower, p.upper
     return jnp.isfinite(lo), jnp.isfinite(up)
@@ -190,7 +222,7 @@ def relaxed(p, factor):
 
 def _merit(p, x, s, n, resto, mu, mu_main, x_ref, rho):
     """(θ, φ) of the problem the lane solves (the main one or, with `resto`, restoration's), and
-    (θ_o, φ_o, s_o) of the main problem at the same point with the main phase's μ:
+    (θ_o, φ_o, s_o) of the main problem at the same point, and c∘g (relaxed) there with the main phase's μ:
     θ = ‖c∘g + n − s‖₁ over the masked rows (n = 0 outside restoration), φ = f − μ (Σ ln s +
     Σ ln(x − lower) + Σ ln(upper − x)) with, in restoration, f replaced by ρ Σ n + (ζ/2)‖D_R(x − x_R)‖²
     and − μ Σ ln n added (ζ = √μ). s_o is the slack the main problem would take here: s itself outside
@@ -222,7 +254,7 @@ def _merit(p, x, s, n, resto, mu, mu_main, x_ref, rho):
     good = ok & jnp.isfinite(phi) & jnp.isfinite(theta) & jnp.isfinite(phi_o)
     inf = jnp.inf
     return (jnp.where(good, theta, inf), jnp.where(good, phi, inf), jnp.where(good, theta_o, inf),
-            jnp.where(good, phi_o, inf), s_o)
+            jnp.where(good, phi_o, inf), s_o, gt)
 
 
 def _pushed_slacks(p, gt, push):
@@ -245,25 +277,25 @@ def _resto_scaling(x_ref):
 
 
 def _residuals(p, grad, gt, Jt, st: IpmState, mu, rho):
-    """(r_d, r_p, r_c, r_l, r_u, r_n, r_w) of the barrier problem with parameter mu at the state
-    (masked): `grad` is the gradient of the lane's objective (restoration's in restoration), r_n =
-    ρ − z − w and r_w = n∘w − μ the elastic variables' dual and complementarity residuals (0
-    outside restoration)."""
+    """(r_d, r_p, r_c, r_l, r_u, r_n, r_w, r_y) of the barrier problem with parameter mu at the
+    state (masked): `grad` is the gradient of the lane's objective (restoration's in restoration),
+    r_n = ρ − y − w and r_w = n∘w − μ the elastic variables' dual and complementarity residuals (0
+    outside restoration), r_y = y − z the slacks' stationarity."""
     m = p.row_mask
     el = m & st.resto
     bl, bu = _bound_masks(p)
     dl, du = _gaps(p, st.x)
-    z, s = jnp.where(m, st.z, 0.0), jnp.where(m, st.s, 1.0)
+    z, s, y = jnp.where(m, st.z, 0.0), jnp.where(m, st.s, 1.0), jnp.where(m, st.y, 0.0)
     zl, zu = jnp.where(bl, st.zl, 0.0), jnp.where(bu, st.zu, 0.0)
-    r_d = grad - Jt.T @ z - zl + zu
+    r_d = grad - Jt.T @ y - zl + zu
     return (r_d, jnp.where(m, gt + jnp.where(el, st.n, 0.0) - s, 0.0), jnp.where(m, s * z - mu, 0.0),
             jnp.where(bl, dl * zl - mu, 0.0), jnp.where(bu, du * zu - mu, 0.0),
-            jnp.where(el, rho - z - st.w, 0.0), jnp.where(el, st.n * st.w - mu, 0.0))
+            jnp.where(el, rho - y - st.w, 0.0), jnp.where(el, st.n * st.w - mu, 0.0), y - z)
 
 
 def _error(p, st: IpmState, residuals):
     """IPOPT's scaled KKT error from `_residuals` (of the restoration problem in restoration)."""
-    r_d, r_p, r_cs, r_l, r_u, r_n, r_w = residuals
+    r_d, r_p, r_cs, r_l, r_u, r_n, r_w, r_y = residuals
     m = p.row_mask
     el = m & st.resto
     bl, bu = _bound_masks(p)
@@ -275,7 +307,8 @@ def _error(p, st: IpmState, residuals):
     s_d = jnp.maximum(S_MAX, total / jnp.maximum(count, 1)) / S_MAX
     bound_total = jnp.sum(jnp.abs(zl)) + jnp.sum(jnp.abs(zu)) + jnp.sum(jnp.abs(w))
     s_c = jnp.maximum(S_MAX, bound_total / jnp.maximum(jnp.sum(bl) + jnp.sum(bu) + jnp.sum(el), 1)) / S_MAX
-    dual = jnp.maximum(jnp.max(jnp.abs(r_d)), jnp.max(jnp.abs(r_n), initial=0.0))
+    dual = jnp.maximum(jnp.max(jnp.abs(r_d)), jnp.maximum(jnp.max(jnp.abs(r_n), initial=0.0),
+                                                         jnp.max(jnp.abs(r_y), initial=0.0)))
     return jnp.maximum(jnp.maximum(dual / s_d, jnp.max(jnp.abs(r_p), initial=0.0)),
                        jnp.max(jnp.abs(r_c), initial=0.0) / s_c)
 
@@ -356,7 +389,7 @@ def init_state(p, start: Start, cfg: IpmConfig) -> IpmState:
     pl = jnp.minimum(start.bound_push * jnp.maximum(1.0, jnp.abs(jnp.where(bl, lo, 0.0))), start.bound_frac * width)
     pu = jnp.minimum(start.bound_push * jnp.maximum(1.0, jnp.abs(jnp.where(bu, up, 0.0))), start.bound_frac * width)
     x = jnp.clip(start.x, jnp.where(bl, lo0 + pl, -jnp.inf), jnp.where(bu, up0 - pu, jnp.inf))
-    _, g = nlp.objective_and_rows(p, x)
+    _, grad, g, J = nlp.first_order(p, x)
     gt = _scaled_rows(p, g)
     m = p.row_mask
     s = _pushed_slacks(p, gt, start.bound_push)
@@ -366,12 +399,14 @@ def init_state(p, start: Start, cfg: IpmConfig) -> IpmState:
     z_c, zl_c, zu_c = _centred_multipliers(p, s, dl, du, mu, cfg)
     z = jnp.where(m, jnp.where(start.dual, jnp.maximum(start.z / p.row_scale, start.mult_push * mu / s),
                                v if constant else z_c), 0.0)
-    zl = jnp.where(start.dual | ~constant, zl_c, jnp.where(bl, v, 0.0))
-    zu = jnp.where(start.dual | ~constant, zu_c, jnp.where(bu, v, 0.0))
+    zl = jnp.where(start.dual | (not constant), zl_c, jnp.where(bl, v, 0.0))
+    zu = jnp.where(start.dual | (not constant), zu_c, jnp.where(bu, v, 0.0))
     zero = jnp.asarray(0.0, jnp.float64)
     theta0 = jnp.sum(jnp.where(m, jnp.abs(gt - s), 0.0))
     empty = jnp.full(FILTER, jnp.inf)
-    return IpmState(x=x, s=s, z=z, zl=zl, zu=zu, mu=mu, filter_theta=empty, filter_phi=empty,
+    Jt = jnp.where(m[:, None], p.row_scale[:, None] * J, 0.0)
+    y = jnp.where(start.dual, z, _least_squares_multipliers(grad - zl + zu, Jt, z, cfg.constr_mult_init_max))
+    return IpmState(x=x, s=s, z=z, y=y, zl=zl, zu=zu, mu=mu, filter_theta=empty, filter_phi=empty,
                     filter_next=jnp.asarray(0), theta_max=1e4 * jnp.maximum(1.0, theta0),
                     theta_min=1e-4 * jnp.maximum(1.0, theta0), delta=zero,
                     it=jnp.asarray(0), status=jnp.asarray(RUNNING), acceptable=jnp.asarray(0),
@@ -379,6 +414,16 @@ def init_state(p, start: Start, cfg: IpmConfig) -> IpmState:
                     resto=jnp.asarray(False), n=jnp.zeros_like(s), w=jnp.zeros_like(s), mu_main=mu, x_ref=x,
                     theta_ref=zero, rfilter_theta=empty, rfilter_phi=empty, rfilter_next=jnp.asarray(0),
                     resto_iter=jnp.asarray(0))
+
+
+def _least_squares_multipliers(q, Jt, z, cap):
+    """IPOPT's least-squares row multipliers: y minimizing ‖q − J̃ᵀy‖² + ‖y − z‖² (the dual
+    infeasibility in x and s; q = ∇f − z_l + z_u), y = z + J̃(J̃ᵀJ̃ + I)⁻¹(q − J̃ᵀz) (an n × n
+    solve); 0 where max |y| exceeds `cap` (IPOPT's constr_mult_init_max)."""
+    n = Jt.shape[1]
+    t = Jt @ jnp.linalg.solve(Jt.T @ Jt + jnp.eye(n, dtype=Jt.dtype), q - Jt.T @ z)
+    y = z + t
+    return jnp.where(jnp.max(jnp.abs(y), initial=0.0) <= cap, y, 0.0)
 
 
 def _enter_restoration(p, st: IpmState, gt, mu, theta0, phi0, cfg: IpmConfig) -> IpmState:
@@ -394,11 +439,12 @@ def _enter_restoration(p, st: IpmState, gt, mu, theta0, phi0, cfg: IpmConfig) ->
     n = jnp.where(m, jnp.maximum(s - gt, 0.0) + mu_r / rho, 0.0)
     s_r = jnp.where(m, gt + n, 1.0)
     dl, du = _gaps(p, st.x)
+    z_r = jnp.where(m, jnp.minimum(mu_r / s_r, 0.5 * rho), 0.0)
     slot = st.filter_next % FILTER
     empty = jnp.full(FILTER, jnp.inf)
     return dataclasses.replace(
         st, resto=jnp.asarray(True), mu=mu_r, mu_main=mu, x_ref=st.x, theta_ref=theta0, n=n, s=s_r,
-        z=jnp.where(m, jnp.minimum(mu_r / s_r, 0.5 * rho), 0.0), w=jnp.where(m, mu_r / jnp.where(m, n, 1.0), 0.0),
+        z=z_r, y=z_r, w=jnp.where(m, mu_r / jnp.where(m, n, 1.0), 0.0),
         zl=jnp.where(bl, mu_r / dl, 0.0), zu=jnp.where(bu, mu_r / du, 0.0),
         filter_theta=st.filter_theta.at[slot].set((1.0 - 1e-5) * theta0),
         filter_phi=st.filter_phi.at[slot].set(phi0 - 1e-8 * theta0), filter_next=st.filter_next + 1,
@@ -442,34 +488,43 @@ def _iteration(p, st: IpmState, cfg: IpmConfig) -> IpmState:
     mu = jnp.where(err_mu <= cfg.kappa_eps * st.mu,
                    jnp.maximum(cfg.tol / 10.0, jnp.minimum(cfg.kappa_mu * st.mu, st.mu ** cfg.theta_mu)), st.mu)
     # the Newton system, condensed (the elastic variables eliminated with the slacks)
-    z = jnp.where(m, st.z, 0.0)
+    z, y = jnp.where(m, st.z, 0.0), jnp.where(m, st.y, 0.0)
     s = jnp.where(m, st.s, 1.0)
     n = jnp.where(el, st.n, 0.0)
     w = jnp.where(el, st.w, 1.0)
     dl, du = _gaps(p, st.x)
     zl, zu = jnp.where(bl, st.zl, 0.0), jnp.where(bu, st.zu, 0.0)
     grad = grad_obj(mu)
-    r_d, r_p, r_c, r_l, r_u, r_n, r_w = _residuals(p, grad, gt, Jt, st, mu, rho)
+    r_d, r_p, r_c, r_l, r_u, r_n, r_w, r_y = _residuals(p, grad, gt, Jt, st, mu, rho)
     denom = s + jnp.where(el, z * n / w, 0.0)  # s/z + n/w = denom/z
     D = jnp.where(m, z / denom, 0.0)
-    Dr = jnp.where(m, D * r_p + r_c / denom - jnp.where(el, z * (r_w + n * r_n) / (w * denom), 0.0), 0.0)
     sigma_x = jnp.where(bl, zl / dl, 0.0) + jnp.where(bu, zu / du, 0.0)
-    H = nlp.lagrangian_hessian(p, st.x, -c * z, jnp.where(resto, 0.0, 1.0))
+    H = nlp.lagrangian_hessian(p, st.x, -c * y, jnp.where(resto, 0.0, 1.0))
     K = H + (Jt * D[:, None]).T @ Jt + jnp.diag(sigma_x + jnp.where(resto, jnp.sqrt(mu) * d_ref2, 0.0))
-    rhs = -r_d - Jt.T @ Dr - jnp.where(bl, r_l / dl, 0.0) + jnp.where(bu, r_u / du, 0.0)
     L, delta, factored = _cholesky(0.5 * (K + K.T), st.delta, cfg)
-    dx = _chol_solve(L, rhs)
-    dz = jnp.where(m, -(D * (Jt @ dx) + Dr), 0.0)
-    dw = jnp.where(el, r_n - dz, 0.0)
-    dn = jnp.where(el, -(r_w + n * dw) / w, 0.0)
-    ds = jnp.where(m, Jt @ dx + r_p + dn, 0.0)
-    dzl = jnp.where(bl, -(r_l + zl * dx) / dl, 0.0)
-    dzu = jnp.where(bu, -(r_u - zu * dx) / du, 0.0)
     tau = jnp.maximum(cfg.tau_min, 1.0 - mu)
-    a_p = jnp.minimum(jnp.minimum(jnp.minimum(_max_step(s, ds, tau, m), _max_step(dl, dx, tau, bl)),
-                                  _max_step(du, -dx, tau, bu)), _max_step(n, dn, tau, el))
-    a_d = jnp.minimum(jnp.minimum(jnp.minimum(_max_step(z, dz, tau, m), _max_step(zl, dzl, tau, bl)),
-                                  _max_step(zu, dzu, tau, bu)), _max_step(w, dw, tau, el))
+
+    def newton(rp):
+        """(direction, primal and dual step lengths) of the factored system with the rows' residual
+        rp: r_p for the Newton step, a second-order correction's c_soc for that."""
+        Dr = jnp.where(m, D * rp + (r_c + s * r_y) / denom - jnp.where(el, z * (r_w + n * r_n) / (w * denom), 0.0),
+                       0.0)
+        rhs = -r_d - Jt.T @ Dr - jnp.where(bl, r_l / dl, 0.0) + jnp.where(bu, r_u / du, 0.0)
+        dx = _chol_solve(L, rhs)
+        dy = jnp.where(m, -(D * (Jt @ dx) + Dr), 0.0)
+        dw = jnp.where(el, r_n - dy, 0.0)
+        dn = jnp.where(el, -(r_w + n * dw) / w, 0.0)
+        d = _Direction(dx=dx, ds=jnp.where(m, Jt @ dx + rp + dn, 0.0), dn=dn, dy=dy, dz=jnp.where(m, dy + r_y, 0.0),
+                       dw=dw, dzl=jnp.where(bl, -(r_l + zl * dx) / dl, 0.0),
+                       dzu=jnp.where(bu, -(r_u - zu * dx) / du, 0.0))
+        a_p_ = jnp.minimum(jnp.minimum(jnp.minimum(_max_step(s, d.ds, tau, m), _max_step(dl, dx, tau, bl)),
+                                       _max_step(du, -dx, tau, bu)), _max_step(n, dn, tau, el))
+        a_d_ = jnp.minimum(jnp.minimum(jnp.minimum(_max_step(z, d.dz, tau, m), _max_step(zl, d.dzl, tau, bl)),
+                                       _max_step(zu, d.dzu, tau, bu)), _max_step(w, dw, tau, el))
+        return d, a_p_, a_d_
+
+    d0, a_p, a_d0 = newton(r_p)
+    dx, ds, dn = d0.dx, d0.ds, d0.dn
     # filter line search (IPOPT's: switching condition, Armijo or sufficient decrease, filter), on the
     # lane's problem and its own filter (restoration has one of its own)
     reset = mu != st.mu
@@ -488,15 +543,42 @@ def _iteration(p, st: IpmState, cfg: IpmConfig) -> IpmState:
         + jnp.sum(jnp.where(el, rho * dn - mu * dn / jnp.where(el, n, 1.0), 0.0))
     alpha_min = _alpha_min(theta0, dphi, theta_min)
 
-    def acceptable(alpha):
-        theta_t, phi_t, theta_o, phi_o, s_o = merit(st.x + alpha * dx, s + alpha * ds, n + alpha * dn)
-        switching = (dphi < 0) & (alpha * (-dphi) ** 2.3 > theta0 ** 1.1)
-        armijo = phi_t <= phi0 + cfg.armijo * alpha * dphi
+    def acceptable(alpha, d, alpha_test):
+        """The filter's verdict on x + α d (α_test: the step length of the switching and Armijo
+        conditions, the Newton step's also for a correction): (ok, Armijo step, θ, θ_o, φ_o, s_o,
+        the trial's rows' residual c∘g + n − s)."""
+        theta_t, phi_t, theta_o, phi_o, s_o, gt_t = merit(st.x + alpha * d.dx, s + alpha * d.ds, n + alpha * d.dn)
+        switching = (dphi < 0) & (alpha_test * (-dphi) ** 2.3 > theta0 ** 1.1)
+        armijo = phi_t <= phi0 + cfg.armijo * alpha_test * dphi
         f_type = switching & (theta0 <= theta_min)
         decrease = (theta_t <= (1.0 - 1e-5) * theta0) | (phi_t <= phi0 - 1e-8 * theta0)
         dominated = jnp.any((theta_t >= f_theta) & (phi_t >= f_phi))
         ok = jnp.isfinite(phi_t) & (theta_t <= theta_max) & ~dominated & jnp.where(f_type, armijo, decrease)
-        return ok, f_type & armijo, theta_o, phi_o, s_o
+        rp_t = jnp.where(m, gt_t + alpha * d.dn + n - (s + alpha * d.ds), 0.0)
+        return ok, f_type & armijo, theta_t, theta_o, phi_o, s_o, rp_t
+
+    # the full step first; rejected with θ not decreased, up to max_soc second-order corrections
+    # (IPOPT's: c_soc ← α_soc c_soc + (c∘g + n − s)(trial), the same factorization), until one is
+    # accepted or θ falls by less than κ_soc; then backtracking along the Newton step
+    ok1, arm1, theta1, tho1, pho1, so1, rp1 = acceptable(a_p, d0, a_p)
+
+    def soc_cond(c_):
+        k, done = c_[:2]
+        return (~done) & (k < cfg.max_soc)
+
+    def soc_body(c_):
+        k, _, theta_prev, c_soc, a_soc, rp_t, _, _, _ = c_[:9]
+        c_new = a_soc * c_soc + rp_t
+        d2, a2, ad2 = newton(c_new)
+        ok2, arm2, theta2, tho2, pho2, so2, rp2 = acceptable(a2, d2, a_p)
+        done = ok2 | (theta2 > cfg.kappa_soc * theta_prev)
+        return k + 1, done, theta2, c_new, a2, rp2, ok2, d2, ad2, arm2, tho2, pho2, so2
+
+    inf = jnp.asarray(jnp.inf, jnp.float64)
+    try_soc = ~ok1 & (theta1 >= theta0)
+    soc = jax.lax.while_loop(soc_cond, soc_body, (jnp.asarray(0), ~try_soc, theta1, r_p, a_p, rp1, jnp.asarray(False),
+                                                  d0, a_d0, jnp.asarray(False), inf, inf, s))
+    soc_ok = soc[6]
 
     def ls_cond(c_):
         alpha, k, accepted = c_[:3]
@@ -504,12 +586,20 @@ def _iteration(p, st: IpmState, cfg: IpmConfig) -> IpmState:
 
     def ls_body(c_):
         alpha, k = c_[:2]
-        ok, armijo_step, theta_o, phi_o, s_o = acceptable(alpha)
+        ok, armijo_step, _, theta_o, phi_o, s_o, _ = acceptable(alpha, d0, alpha)
         return jnp.where(ok, alpha, 0.5 * alpha), k + 1, ok, armijo_step, theta_o, phi_o, s_o
 
-    inf = jnp.asarray(jnp.inf, jnp.float64)
     alpha, _, accepted, armijo_step, theta_o, phi_o, s_o = jax.lax.while_loop(
-        ls_cond, ls_body, (a_p, 0, jnp.asarray(False), jnp.asarray(False), inf, inf, s))
+        ls_cond, ls_body, (jnp.where(ok1 | soc_ok, a_p, 0.5 * a_p), jnp.asarray(1), ok1 | soc_ok, arm1, tho1, pho1,
+                           so1))
+    # a corrected step: its direction, its step lengths
+    d = jax.tree_util.tree_map(lambda a, b: jnp.where(soc_ok & ~ok1, a, b), soc[7], d0)
+    use_soc = soc_ok & ~ok1
+    alpha = jnp.where(use_soc, soc[4], alpha)
+    a_d = jnp.where(use_soc, soc[8], a_d0)
+    armijo_step, theta_o, phi_o, s_o = (jnp.where(use_soc, a, b) for a, b in zip(soc[9:13],
+                                                                                (armijo_step, theta_o, phi_o, s_o)))
+    dx, ds, dn, dy, dz, dw, dzl, dzu = d.dx, d.ds, d.dn, d.dy, d.dz, d.dw, d.dzl, d.dzu
     augment = accepted & ~armijo_step
     slot = jnp.where(resto, st.rfilter_next, st.filter_next) % FILTER
     f_theta = jnp.where(augment, f_theta.at[slot].set((1.0 - 1e-5) * theta0), f_theta)
@@ -535,9 +625,10 @@ def _iteration(p, st: IpmState, cfg: IpmConfig) -> IpmState:
     s_new = jnp.where(back, s_o, s_new)
     z_c, zl_c, zu_c = _centred_multipliers(p, s_new, dl_n, du_n, mu_next, cfg)
     z_new, zl_new, zu_new = (jnp.where(back, a, b) for a, b in ((z_c, z_new), (zl_c, zl_new), (zu_c, zu_new)))
+    y_new = jnp.where(back, z_c, jnp.where(m, y + a_d * dy, 0.0))
     step_ok = factored & jnp.all(jnp.isfinite(dx))
     new = dataclasses.replace(
-        st, x=x, s=s_new, z=z_new, zl=zl_new, zu=zu_new, mu=mu_next,
+        st, x=x, s=s_new, z=z_new, y=y_new, zl=zl_new, zu=zu_new, mu=mu_next,
         filter_theta=jnp.where(resto, st.filter_theta, f_theta), filter_phi=jnp.where(resto, st.filter_phi, f_phi),
         filter_next=st.filter_next + jnp.where(resto, 0, nxt),
         rfilter_theta=jnp.where(resto, f_theta, st.rfilter_theta), rfilter_phi=jnp.where(resto, f_phi, st.rfilter_phi),
@@ -584,7 +675,7 @@ def solution(p, st: IpmState) -> Solution:
     x = jnp.clip(st.x, p.lower, p.upper)
     f, g = nlp.objective_and_rows(p, x)
     viol = jnp.max(jnp.where(p.row_mask, -g, 0.0), initial=0.0)
-    return Solution(x=x, f=f, g=g, mult_g=jnp.where(p.row_mask, p.row_scale * st.z, 0.0), mult_lower=st.zl,
+    return Solution(x=x, f=f, g=g, mult_g=jnp.where(p.row_mask, p.row_scale * st.y, 0.0), mult_lower=st.zl,
                     mult_upper=st.zu, status=st.status, iterations=st.it, max_violation=jnp.maximum(viol, 0.0))
 
 
