@@ -812,9 +812,10 @@ class IpmSolver:
 
     def lanes_for(self, m: int) -> int:
         """Lanes solved at once for a layout of m rows: max_lanes, and lanes·m ≤ max_batch_rows (a
-        power of two, at least 1). The vmapped Hessian keeps n tangents of every row's
-        intermediates per lane: 256 lanes of Task 2's P1b (6912 rows) ran out of this machine's
-        23 GB while XLA compiled them (measured); 64 lanes of it (2¹⁹ rows in all) compile and run."""
+        power of two, at least 1). A vmapped Hessian keeps n tangents of every row's intermediates
+        per lane: a 256-case batch of Task 2's movement 1 ran out of this machine's 23 GB while XLA
+        compiled (its P1b layouts have 4104–6912 rows; 256 lanes of the 196-row P1a1 compile and
+        run); 64-case batches (P1b: 2¹⁹ rows in all) compiled and ran (measured)."""
         fit = max(1, self.max_batch_rows // max(int(m), 1))
         return min(self.max_lanes, 1 << (fit.bit_length() - 1))
 
