@@ -785,7 +785,7 @@ class IpmSolver:
     """The interior-point method behind the solver interface of `strategies` (as ipopt.IpoptSolver):
     `solve(program, x0, start=None, warm=None) -> (Solution, SolveStats)` and the batched
     `solve_many([(program, x0, start, warm), ...])`, which stacks the jobs of each layout and solves
-    them together (`solve_lanes`: at most `lanes_for(m)` at once, `segment` iterations per compiled
+    them together (`solve_lanes`: at most `max_lanes` at once, `segment` iterations per compiled
     call). `warm` and `options` may set the IpmConfig fields that IPOPT's options of the same name mean (mu_init,
     bound_push, bound_frac, tol, acceptable_tol, acceptable_iter, max_iter); others are ignored. A
     primal–dual start (a Solution) starts from its x and row multipliers with
@@ -799,25 +799,11 @@ class IpmSolver:
     0.7 took 39, 54, 31 iterations in all with μ_0 = push = 1e-6 and 1e-3; 33, 29, 20 with these; with
     μ_0 = 1e-9 25–27 but t_b = 0.7 stalled (measured)."""
 
-    def __init__(self, config: IpmConfig = IpmConfig(), options=None, max_lanes: int = 256, segment: int = 40,
-                 max_batch_rows: int = 2 ** 19):
-        for name, v in (("max_lanes", max_lanes), ("segment", segment), ("max_batch_rows", max_batch_rows)):
-            if isinstance(v, bool) or not isinstance(v, int) or v < 1:
-                raise ValueError(f"IpmSolver: {name} = {v!r}: expected an integer >= 1")
+    def __init__(self, config: IpmConfig = IpmConfig(), options=None, max_lanes: int = 256, segment: int = 40):
         self.config = config
         self.options = dict(options or {})
-        self.max_lanes = max_lanes
-        self.segment = segment
-        self.max_batch_rows = max_batch_rows
-
-    def lanes_for(self, m: int) -> int:
-        """Lanes solved at once for a layout of m rows: max_lanes, and lanes·m ≤ max_batch_rows (a
-        power of two, at least 1). A vmapped Hessian keeps n tangents of every row's intermediates
-        per lane: a 256-case batch of Task 2's movement 1 ran out of this machine's 23 GB while XLA
-        compiled (its P1b layouts have 4104–6912 rows; 256 lanes of the 196-row P1a1 compile and
-        run); 64-case batches (P1b: 2¹⁹ rows in all) compiled and ran (measured)."""
-        fit = max(1, self.max_batch_rows // max(int(m), 1))
-        return min(self.max_lanes, 1 << (fit.bit_length() - 1))
+        self.max_lanes = int(max_lanes)
+        self.segment = int(segment)
 
     def run_config(self, extra=None) -> IpmConfig:
         names = {f.name for f in dataclasses.fields(IpmConfig)}
@@ -839,7 +825,7 @@ class IpmSolver:
 
     def solve_many(self, jobs):
         """[(program, x0, start, warm), ...] -> [(Solution, SolveStats), ...] in order: jobs of one
-        layout and static options are solved together, `lanes_for(m)` at a time (`solve_lanes`); each
+        layout and static options are solved together, `max_lanes` at a time (`solve_lanes`); each
         lane's solve_time is its share of the wall time without compilation (JAX's compile events),
         which goes to the first lane."""
         import numpy as onp
@@ -853,10 +839,9 @@ class IpmSolver:
         for i, ((p, _, _, _), (cfg, _, _)) in enumerate(zip(jobs, prepared)):
             groups.setdefault((p.layout, cfg), []).append(i)
         out = [None] * len(jobs)
-        for (layout, cfg), idx in groups.items():
-            at_once = self.lanes_for(layout.m)
-            for a in range(0, len(idx), at_once):
-                chunk = idx[a:a + at_once]
+        for (_, cfg), idx in groups.items():
+            for a in range(0, len(idx), self.max_lanes):
+                chunk = idx[a:a + self.max_lanes]
                 t0, c0 = time.perf_counter(), compile_seconds()
                 sols = solve_lanes([jobs[i][0] for i in chunk], [prepared[i][1] for i in chunk], cfg, self.segment)
                 compile_time = compile_seconds() - c0

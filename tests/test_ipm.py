@@ -103,26 +103,6 @@ def test_lanes_of_a_batch_equal_single_solves_and_fail_alone():
     assert int(sols.status[4]) not in (0, 1) and float(sols.max_violation[4]) > 1.0  # a status, no exception
 
 
-def test_solve_many_caps_the_rows_of_a_batch_and_gives_the_same_solutions():
-    """IpmSolver.lanes_for: lanes·m within max_batch_rows (a power of two, ≥ 1, ≤ max_lanes); jobs
-    split into such batches give the solutions of one batch; bad sizes are refused naming the field."""
-    wide = ipm.IpmSolver(max_lanes=256, max_batch_rows=2 ** 19)
-    assert wide.lanes_for(6912) == 64 and wide.lanes_for(196) == 256 and wide.lanes_for(10 ** 7) == 1
-    jobs = [(_shifted(v), onp.zeros(1), None, None) for v in (-1.0, 0.5, 2.0, 3.0, 7.0)]
-    one = ipm.IpmSolver(max_batch_rows=2).solve_many(jobs)  # m = 1: 2 lanes at a time
-    assert ipm.IpmSolver(max_batch_rows=2).lanes_for(1) == 2
-    together = ipm.IpmSolver().solve_many(jobs)
-    for (a, _), (b, _) in zip(one, together):
-        assert a.status == b.status and onp.allclose(a.x, b.x, atol=1e-9)
-    for bad in (0, 2.5, True):
-        try:
-            ipm.IpmSolver(max_batch_rows=bad)
-        except ValueError as e:
-            assert "max_batch_rows" in str(e)
-        else:
-            raise AssertionError(f"max_batch_rows = {bad!r} was accepted")
-
-
 def test_non_finite_values_are_a_status():
     def fn(x, data):
         return jnp.sum(jnp.log(x - 2.0)), (x + 10.0,)  # log of a negative number at x0 = 1
