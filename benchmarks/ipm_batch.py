@@ -13,7 +13,7 @@ counts (same optimum: f within 1e-6 relative; another minimum; one or both faili
 and over those with reachable goals, the IPM's batch time without compilation and IPOPT's median
 time per lane.
 
-    python benchmarks/ipm_batch.py [--lanes 16] [--verbose]    # the README's table: --lanes 256 (~17 min here)
+    python benchmarks/ipm_batch.py [--lanes 16] [--verbose]    # the README's table: --lanes 256 (12 min here)
 """
 
 import argparse
