@@ -101,9 +101,11 @@ class IpmConfig:
     """How a primal start's multipliers begin (IPOPT's option of this name): "constant", every row
     multiplier (the slacks' bound multipliers) and bound multiplier at bound_mult_init_val (IPOPT's
     default); "mu-based", centred (μ/s, μ/(x − lower), μ/(upper − x)) with the row multipliers at most
-    mult_init_max. Measured (benchmarks/ipm_agreement.py, 2026-12-16): the eleven P#a from their IK
-    starts took 178 iterations in all with "constant", 221 with "mu-based" (the same optima); the nine
-    P#b from x0 427 against 402."""
+    mult_init_max. Measured (benchmarks/ipm_agreement.py, 2026-12-16, before the row multipliers y
+    and the second-order corrections, and while a bug left "constant"'s bound multipliers centred):
+    the eleven P#a from their IK starts took 178 iterations in all with "constant", 221 with
+    "mu-based" (the same optima); the nine P#b from x0 427 against 402. With y and the corrections,
+    "constant": 222 and 398 ("mu-based" not measured again)."""
     bound_mult_init_val: float = 1.0
     constr_mult_init_max: float = 1000.0
     """A primal start's row multipliers y are IPOPT's least-squares estimate, or 0 where its largest
@@ -127,8 +129,8 @@ class IpmState:
     """(m,) the slacks' bound multipliers (s z = μ), stepped with the dual step length."""
     y: jnp.ndarray
     """(m,) the rows' multipliers (of c∘g − s = 0: the Hessian's and the stationarity's), stepped
-    with the primal step length (IPOPT's alpha_for_y "primal"), so that a lane creeping with tiny
-    primal steps does not grow the Hessian's curvature terms with z; y = z at a solution."""
+    with the dual step length (IPOPT's alpha_for_y "bound-mult"; "primal", its default, let y lag
+    z for hundreds of iterations on perturbed Task 2 lanes, measured); y = z at a solution."""
     zl: jnp.ndarray
     zu: jnp.ndarray
     mu: jnp.ndarray
@@ -222,7 +224,7 @@ def relaxed(p, factor):
 
 def _merit(p, x, s, n, resto, mu, mu_main, x_ref, rho):
     """(θ, φ) of the problem the lane solves (the main one or, with `resto`, restoration's), and
-    (θ_o, φ_o, s_o) of the main problem at the same point, and c∘g (relaxed) there with the main phase's μ:
+    (θ_o, φ_o, s_o) of the main problem at the same point with the main phase's μ, and c∘g + r there:
     θ = ‖c∘g + n − s‖₁ over the masked rows (n = 0 outside restoration), φ = f − μ (Σ ln s +
     Σ ln(x − lower) + Σ ln(upper − x)) with, in restoration, f replaced by ρ Σ n + (ζ/2)‖D_R(x − x_R)‖²
     and − μ Σ ln n added (ζ = √μ). s_o is the slack the main problem would take here: s itself outside
@@ -471,7 +473,7 @@ def _iteration(p, st: IpmState, cfg: IpmConfig) -> IpmState:
     bl, bu = _bound_masks(p)
     f, grad_f, g, J = nlp.first_order(p, st.x)
     c = p.row_scale
-    gt, Jt = c * g + p.relax, c[:, None] * J
+    gt, Jt = _scaled_rows(p, g), c[:, None] * J
     finite = jnp.isfinite(f) & jnp.all(jnp.isfinite(grad_f)) & jnp.all(jnp.where(m, jnp.isfinite(gt), True)) \
         & jnp.all(jnp.where(m[:, None], jnp.isfinite(Jt), True))
     gt = jnp.where(m, gt, 0.0)
@@ -576,9 +578,9 @@ def _iteration(p, st: IpmState, cfg: IpmConfig) -> IpmState:
 
     inf = jnp.asarray(jnp.inf, jnp.float64)
     try_soc = ~ok1 & (theta1 >= theta0)
-    soc = jax.lax.while_loop(soc_cond, soc_body, (jnp.asarray(0), ~try_soc, theta1, r_p, a_p, rp1, jnp.asarray(False),
-                                                  d0, a_d0, jnp.asarray(False), inf, inf, s))
-    soc_ok = soc[6]
+    (_, _, _, _, a_soc, _, soc_ok, d_soc, a_d_soc, arm_soc, tho_soc, pho_soc, so_soc) = jax.lax.while_loop(
+        soc_cond, soc_body, (jnp.asarray(0), ~try_soc, theta1, r_p, a_p, rp1, jnp.asarray(False), d0, a_d0,
+                             jnp.asarray(False), inf, inf, s))
 
     def ls_cond(c_):
         alpha, k, accepted = c_[:3]
@@ -592,13 +594,12 @@ def _iteration(p, st: IpmState, cfg: IpmConfig) -> IpmState:
     alpha, _, accepted, armijo_step, theta_o, phi_o, s_o = jax.lax.while_loop(
         ls_cond, ls_body, (jnp.where(ok1 | soc_ok, a_p, 0.5 * a_p), jnp.asarray(1), ok1 | soc_ok, arm1, tho1, pho1,
                            so1))
-    # a corrected step: its direction, its step lengths
-    d = jax.tree_util.tree_map(lambda a, b: jnp.where(soc_ok & ~ok1, a, b), soc[7], d0)
-    use_soc = soc_ok & ~ok1
-    alpha = jnp.where(use_soc, soc[4], alpha)
-    a_d = jnp.where(use_soc, soc[8], a_d0)
-    armijo_step, theta_o, phi_o, s_o = (jnp.where(use_soc, a, b) for a, b in zip(soc[9:13],
-                                                                                (armijo_step, theta_o, phi_o, s_o)))
+    # a corrected step (only tried where the full step was rejected): its direction, its step lengths
+    d = jax.tree_util.tree_map(lambda a, b: jnp.where(soc_ok, a, b), d_soc, d0)
+    alpha, a_d = jnp.where(soc_ok, a_soc, alpha), jnp.where(soc_ok, a_d_soc, a_d0)
+    armijo_step, theta_o, phi_o, s_o = (jnp.where(soc_ok, a, b) for a, b in ((arm_soc, armijo_step),
+                                                                             (tho_soc, theta_o), (pho_soc, phi_o),
+                                                                             (so_soc, s_o)))
     dx, ds, dn, dy, dz, dw, dzl, dzu = d.dx, d.ds, d.dn, d.dy, d.dz, d.dw, d.dzl, d.dzu
     augment = accepted & ~armijo_step
     slot = jnp.where(resto, st.rfilter_next, st.filter_next) % FILTER
