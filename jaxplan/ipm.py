@@ -46,6 +46,7 @@ non-finite values; never an exception. Masked rows carry s = 1, z = 0 and never 
 
 import dataclasses
 import functools
+import numbers
 import time
 
 import jax
@@ -751,13 +752,22 @@ def _take(tree, idx):
     return jax.tree_util.tree_map(lambda a: a[idx], tree)
 
 
+def segment_limit(it: int, segment: int, first: int = 2) -> int:
+    """The iteration count the running lanes (all at `it`) advance to in their next compiled call:
+    the count doubles (`first` at the start) and grows by at most `segment`. Under vmap a lane that
+    stopped inside a call computes until the call ends, so short calls first waste little where most
+    lanes stop after a few iterations (P#b from the least-distance start: 2–3)."""
+    return it + min(segment, max(first, it))
+
+
 def solve_lanes(programs, starts, cfg: IpmConfig, segment: int = 40) -> Solution:
     """Solve programs of one layout from their Starts, stacked (numpy, host), with lane compaction:
-    the running lanes (padded to `nlp.lanes_bucket`) advance `segment` iterations per compiled call,
-    then the lanes that stopped leave the batch (the batch shrinks when the running lanes fit a
-    bucket a quarter of its size or less), so a lane that takes many iterations (or runs to
-    max_iter) does not keep the finished ones computing under vmap. Returns the stacked Solutions
-    (numpy); every lane's result is the one of `solve_from` (up to the batched arithmetic's roundoff)."""
+    the running lanes (padded to `nlp.lanes_bucket`) advance per compiled call to `segment_limit`
+    (2, 4, 8, … iterations, then `segment` more per call), then the lanes that stopped leave the
+    batch (the batch shrinks when the running lanes fit a bucket a quarter of its size or less), so
+    a lane that takes many iterations (or runs to max_iter) does not keep the finished ones
+    computing under vmap. Returns the stacked Solutions (numpy); every lane's result is the one of
+    `solve_from` (up to the batched arithmetic's roundoff)."""
     import numpy as onp
 
     L = len(programs)
@@ -768,11 +778,10 @@ def solve_lanes(programs, starts, cfg: IpmConfig, segment: int = 40) -> Solution
     states = jax.tree_util.tree_map(lambda a: onp.array(a[:L]), states)
     running, bucket = lanes, nlp.lanes_bucket(L)
     while len(running):
-        if nlp.lanes_bucket(len(running)) * 4 <= bucket:  # compact by 4× steps: fewer batch shapes to compile
-            bucket = nlp.lanes_bucket(len(running))
+        bucket = nlp.compacted_bucket(len(running), bucket)
         sel = onp.concatenate([running, onp.full(bucket - len(running), running[-1])])
         S = _take(states, sel)
-        limits = onp.minimum(S.it + segment, cfg.max_iter)
+        limits = onp.full_like(S.it, min(segment_limit(int(S.it.max()), segment), cfg.max_iter))
         S = jax.tree_util.tree_map(onp.asarray, advance_batch(_take(P, sel), S, limits, cfg))
         k = len(running)
         for a, b in zip(jax.tree_util.tree_leaves(states), jax.tree_util.tree_leaves(S)):
@@ -803,6 +812,9 @@ class IpmSolver:
     def __init__(self, config: IpmConfig = IpmConfig(), options=None, max_lanes: int = 256, segment: int = 40):
         self.config = config
         self.options = dict(options or {})
+        for name, v in (("max_lanes", max_lanes), ("segment", segment)):
+            if isinstance(v, bool) or not isinstance(v, numbers.Integral) or v < 1:
+                raise ValueError(f"IpmSolver {name} = {v!r}: expected an integer >= 1")
         self.max_lanes = int(max_lanes)
         self.segment = int(segment)
 

@@ -75,19 +75,33 @@ def sequential_ldp(linearize, x, w, xbar, lo, hi, row_scale=None, max_steps: int
     """Least-distance QP steps from x until a step moves x by less than tol·(1 + max|x|) or
     `max_steps` were taken. `linearize(x)` -> (g (m,), J (m, n) dense). A step that moves farther
     than the one before it (the linearization is no longer contracting) is not taken."""
-    x = onp.asarray(x, float)
-    best, moved, k = None, onp.inf, 0
+    return sequential_ldp_many(lambda lanes, xs: [linearize(xs[0])], [x], [w], [xbar], [lo], [hi], [row_scale],
+                               max_steps, tol)[0]
+
+
+def sequential_ldp_many(linearize, xs, ws, xbars, los, his, row_scales=None, max_steps: int = 10,
+                        tol: float = 1e-9) -> list:
+    """`sequential_ldp` of several programs, the lanes that still step linearized together:
+    `linearize(lanes, points)` -> [(g, J), ...] of those lane indices at those points (a batched
+    evaluation). The other arguments are per lane; returns [LdpStart, ...] in order."""
+    L = len(xs)
+    row_scales = [None] * L if row_scales is None else row_scales
+    x = [onp.asarray(v, float) for v in xs]
+    best, moved, steps = [None] * L, [onp.inf] * L, [0] * L
+    active = list(range(L))
     for k in range(1, max_steps + 1):
-        g, J = linearize(x)
-        s = ldp_step(g, J, x, w, xbar, lo, hi, row_scale)
-        if s is None:
-            k -= 1
+        if not active:
             break
-        move = float(onp.max(onp.abs(s.x - x)))
-        if best is not None and move > moved:
-            k -= 1
-            break
-        x, best, moved = onp.clip(s.x, lo, hi), s, move
-        if move <= tol * (1.0 + float(onp.max(onp.abs(x)))):
-            break
-    return LdpStart(x=x, step=best, steps=k)
+        going = []
+        for i, (g, J) in zip(active, linearize(active, [x[i] for i in active])):
+            s = ldp_step(g, J, x[i], ws[i], xbars[i], los[i], his[i], row_scales[i])
+            if s is None:
+                continue
+            move = float(onp.max(onp.abs(s.x - x[i])))
+            if best[i] is not None and move > moved[i]:
+                continue
+            x[i], best[i], moved[i], steps[i] = onp.clip(s.x, los[i], his[i]), s, move, k
+            if move > tol * (1.0 + float(onp.max(onp.abs(x[i])))):
+                going.append(i)
+        active = going
+    return [LdpStart(x=x[i], step=best[i], steps=steps[i]) for i in range(L)]

@@ -216,6 +216,8 @@ def lagrangian_hessian(p: Program, x, lam, sigma):
 
 values_jit = Exported("values", objective_and_rows)
 first_order_jit = Exported("first", first_order)
+first_order_lanes = Exported("first-lanes", jax.vmap(lambda lane: first_order(*lane)))
+"""`first_order` of stacked (program, x) lanes (`map_lanes`)."""
 hessian_jit = Exported("hessian", lagrangian_hessian)
 EVALUATORS = {"values": values_jit, "first": first_order_jit, "hessian": hessian_jit}
 
@@ -323,9 +325,15 @@ def analyze(p: Program, probes: int = 3, seed: int = 0) -> Structure:
     return _STRUCTURES[key]
 
 
+_WARM: set = set()
+
+
 def warm_up(p: Program, x) -> float:
     """Compile p's evaluators (and analyze its layout) if not yet done: seconds spent, 0 when all
-    was compiled already."""
+    was compiled already (then nothing is evaluated: a Task 2 P1b's three evaluations cost 29 ms)."""
+    key = (p.layout, shape_key(p))
+    if key in _WARM:
+        return 0.0
     before, t0 = compilations(), time.perf_counter()
     new_layout = (p.layout, shape_key(p.data)) not in _STRUCTURES
     analyze(p)
@@ -333,6 +341,7 @@ def warm_up(p: Program, x) -> float:
     first(p, x)[3].block_until_ready()
     hessian(p, x, onp.zeros(p.layout.m)).block_until_ready()
     g.block_until_ready()
+    _WARM.add(key)
     return time.perf_counter() - t0 if new_layout or compilations() > before else 0.0
 
 
@@ -342,10 +351,18 @@ def lanes_bucket(k: int) -> int:
     return 1 << max(0, int(k) - 1).bit_length()
 
 
-def map_lanes(fn, lanes, *extra):
-    """fn(stacked lanes, *extra) on the lanes (pytrees of one shape_key) padded to lanes_bucket:
-    (outputs per lane, seconds, compile seconds)."""
-    pad = lanes + [lanes[-1]] * (lanes_bucket(len(lanes)) - len(lanes))
+def compacted_bucket(k: int, bucket: int) -> int:
+    """The batch size for k lanes left of a batch of `bucket`: it shrinks by steps of 4× or more
+    (to lanes_bucket(k) once that is a quarter of `bucket` or less), so that a shrinking batch
+    compiles few shapes."""
+    b = lanes_bucket(k)
+    return b if b * 4 <= bucket else bucket
+
+
+def map_lanes(fn, lanes, *extra, bucket: int = 0):
+    """fn(stacked lanes, *extra) on the lanes (pytrees of one shape_key) padded to lanes_bucket (or
+    to `bucket` if larger): (outputs per lane, seconds, compile seconds)."""
+    pad = lanes + [lanes[-1]] * (max(lanes_bucket(len(lanes)), bucket) - len(lanes))
     stacked = jax.tree_util.tree_map(lambda *v: jnp.stack([jnp.asarray(x) for x in v]), *pad)
     out, t, tc = timed(fn, stacked, *extra)
     out = jax.tree_util.tree_map(onp.asarray, out)

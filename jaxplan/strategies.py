@@ -122,27 +122,48 @@ def known_optimum(program, x) -> tuple | None:
                            rows_passed=0, solves=0)
 
 
-def least_distance_start(program, x, row_scale):
-    """Least-distance QP steps from x on the masked rows (`least_distance.sequential_ldp`, rows
-    scaled by `row_scale` (m,)): (LdpStart, a Solution-shaped primal–dual start or None)."""
-    from .least_distance import sequential_ldp
+def least_distance_start_many(programs, xs, row_scales) -> list:
+    """Least-distance QP steps from each x on its program's masked rows (`least_distance.
+    sequential_ldp_many`, rows scaled by the row_scales (m,)): at each step the lanes still stepping
+    are linearized together, one vmapped (f, ∇f, g, J) per layout (`nlp.first_order_lanes`, the
+    batch shrinking as `nlp.compacted_bucket` says), the QPs solved per lane on the host.
+    [(LdpStart, a Solution-shaped primal–dual start or None), ...]."""
+    from .least_distance import sequential_ldp_many
 
-    rows = onp.nonzero(onp.asarray(program.row_mask, bool))[0]
+    rows = [onp.nonzero(onp.asarray(p.row_mask, bool))[0] for p in programs]
+    buckets = {}
 
-    def linearize(z):
-        _, _, g, J = nlp.first(program, z)
-        return onp.asarray(g)[rows], onp.asarray(J)[rows]
+    def linearize(lanes, points):
+        out, groups = [None] * len(lanes), {}
+        for k, i in enumerate(lanes):
+            groups.setdefault(nlp.shape_key(programs[i]), []).append(k)
+        for key, ks in groups.items():
+            buckets[key] = nlp.compacted_bucket(len(ks), buckets.get(key, nlp.lanes_bucket(len(ks))))
+            lanes_in = [(programs[lanes[k]], jnp.asarray(points[k], dtype=jnp.float64)) for k in ks]
+            res = nlp.map_lanes(nlp.first_order_lanes, lanes_in, bucket=buckets[key])[0]
+            for k, (_, _, g, J) in zip(ks, res):
+                r = rows[lanes[k]]
+                out[k] = (onp.asarray(g)[r], onp.asarray(J)[r])
+        return out
 
-    d = program.distance
-    lo, hi = onp.asarray(program.lower, float), onp.asarray(program.upper, float)
-    st = sequential_ldp(linearize, x, onp.asarray(d.w, float), onp.asarray(d.x_bar, float), lo, hi,
-                        onp.asarray(row_scale)[rows])
-    if st.step is None:
-        return st, None
-    mult = onp.zeros(program.layout.m)
-    mult[rows] = st.step.mult_g
-    return st, Solution(x=st.x, f=0.0, g=onp.zeros(0), mult_g=mult, mult_lower=st.step.mult_lo,
-                        mult_upper=st.step.mult_hi, status=NOT_SOLVED, iterations=0, max_violation=0.0)
+    def bounds(p):
+        return onp.asarray(p.lower, float), onp.asarray(p.upper, float)
+
+    starts = sequential_ldp_many(linearize, xs, [onp.asarray(p.distance.w, float) for p in programs],
+                                 [onp.asarray(p.distance.x_bar, float) for p in programs],
+                                 [bounds(p)[0] for p in programs], [bounds(p)[1] for p in programs],
+                                 [onp.asarray(c)[r] for c, r in zip(row_scales, rows)])
+    out = []
+    for p, r, st in zip(programs, rows, starts):
+        if st.step is None:
+            out.append((st, None))
+            continue
+        mult = onp.zeros(p.layout.m)
+        mult[r] = st.step.mult_g
+        out.append((st, Solution(x=st.x, f=0.0, g=onp.zeros(0), mult_g=mult, mult_lower=st.step.mult_lo,
+                                 mult_upper=st.step.mult_hi, status=NOT_SOLVED, iterations=0,
+                                 max_violation=0.0)))
+    return out
 
 
 def _ik_args(program, x0):
@@ -214,10 +235,11 @@ def _solve_once_many(solver, programs, x0s, warms, least_distance, scales):
     consistent), else from x0 with its `warm` options."""
     starts, extra = [None] * len(programs), [(0.0, 0)] * len(programs)
     if least_distance:
-        for i, (p, x, c) in enumerate(zip(programs, x0s, scales)):
-            t0 = time.perf_counter()
-            ldp, starts[i] = least_distance_start(p, x, c)
-            extra[i] = (time.perf_counter() - t0, ldp.steps)
+        t0 = time.perf_counter()
+        ldps = least_distance_start_many(programs, x0s, scales)
+        share = (time.perf_counter() - t0) / len(programs)
+        starts = [start for _, start in ldps]
+        extra = [(share, ldp.steps) for ldp, _ in ldps]
     outs = solve_jobs(solver, list(zip(programs, x0s, starts, warms)))
     if not least_distance:
         return outs

@@ -103,6 +103,32 @@ def test_lanes_of_a_batch_equal_single_solves_and_fail_alone():
     assert int(sols.status[4]) not in (0, 1) and float(sols.max_violation[4]) > 1.0  # a status, no exception
 
 
+def test_compacted_lanes_with_short_segments_equal_single_solves():
+    """solve_lanes advances the running lanes 2, 4, 8, … iterations per call (segment_limit) and
+    drops the stopped ones: each lane's result is its single solve's, whatever the segments."""
+    assert [ipm.segment_limit(it, 40) for it in (0, 2, 4, 8, 32, 64, 104)] == [2, 4, 8, 16, 64, 104, 144]
+    assert ipm.segment_limit(0, 1) == 1
+    lowers = [-1.0, 0.5, 2.0, 3.0, 7.0]
+    programs = [_shifted(v) for v in lowers]
+    cfg = ipm.IpmConfig(max_iter=60)
+    starts = [ipm.make_start(p, jnp.zeros(1), cfg) for p in programs]
+    for segment in (1, 3, 40):
+        sols = ipm.solve_lanes(programs, starts, cfg, segment)
+        for i, p in enumerate(programs):
+            one = ipm.solve_jit(p, jnp.zeros(1), cfg)
+            assert int(sols.status[i]) == int(one.status) and int(sols.iterations[i]) == int(one.iterations)
+            assert onp.allclose(sols.x[i], one.x, atol=1e-9)
+
+
+def test_bad_ipm_solver_options_are_refused():
+    import pytest
+
+    for kwargs, msg in (({"max_lanes": 0}, "max_lanes = 0"), ({"segment": 2.5}, "segment = 2.5"),
+                        ({"max_lanes": True}, "max_lanes = True")):
+        with pytest.raises(ValueError, match=msg + ": expected an integer >= 1"):
+            ipm.IpmSolver(**kwargs)
+
+
 def test_non_finite_values_are_a_status():
     def fn(x, data):
         return jnp.sum(jnp.log(x - 2.0)), (x + 10.0,)  # log of a negative number at x0 = 1

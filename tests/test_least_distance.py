@@ -5,7 +5,7 @@ import jax.numpy as jnp
 import numpy as onp
 import pytest
 
-from jaxplan import ipopt, strategies
+from jaxplan import ipopt, nlp, strategies
 from jaxplan.least_distance import ldp_step, sequential_ldp
 from jaxplan.nlp import Group, program
 
@@ -74,6 +74,40 @@ def test_sequential_ldp_converges_on_a_curved_row_and_ipopt_starts_there():
     assert fast.iterations <= 2 < plain.iterations
     assert stats.options["warm_start_init_point"] == "yes"
     assert abs(fast.mult_g[0] - start.step.mult_g[0]) < 1e-6  # one multiplier convention (λ ≥ 0)
+
+
+def test_least_distance_steps_of_lanes_together_equal_each_alone():
+    """strategies.least_distance_start_many linearizes the stepping lanes in one vmapped call;
+    lanes of other step counts, an inconsistent lane (the circle's centre) and lanes of two
+    layouts (other row counts) each end where the one-lane steps end."""
+    xbars = [onp.array([0.5, 0.2]), onp.array([0.1, -0.3]), onp.zeros(2), onp.array([0.9, 0.0]),
+             onp.array([-0.2, 0.6])]
+    programs = [_outside_circle(xb) for xb in xbars[:4]] + [_two_circles(xbars[4])]
+    x0s = [xb + 1e-3 for xb in xbars]
+    both = strategies.least_distance_start_many(programs, x0s, [onp.ones(p.layout.m) for p in programs])
+    assert len({st.steps for st, _ in both}) >= 3 and both[2][1] is None and both[2][0].steps == 0
+    for p, x0, (st, sol) in zip(programs, x0s, both):
+        lo, hi = onp.asarray(p.lower), onp.asarray(p.upper)
+
+        def linearize(z, p=p):
+            _, _, g, J = nlp.first(p, z)
+            return onp.asarray(g), onp.asarray(J)
+
+        alone = sequential_ldp(linearize, x0, onp.ones(2), onp.asarray(p.distance.x_bar), lo, hi)
+        assert st.steps == alone.steps
+        onp.testing.assert_allclose(st.x, alone.x, atol=1e-12)
+        if alone.step is not None:
+            onp.testing.assert_allclose(sol.mult_g, alone.step.mult_g, atol=1e-12)
+
+
+def _two_circles(xbar):
+    """min Σ (x − x̄)² s.t. outside the unit circle and outside a circle of radius 0.5 at (1, 1)."""
+    def fn(x, xb):
+        c = jnp.array([1.0, 1.0])
+        return jnp.sum((x - xb) ** 2), (jnp.stack([jnp.dot(x, x) - 1.0, jnp.dot(x - c, x - c) - 0.25]),)
+
+    return program(2, [Group((0, 1), fn, ("c",))], jnp.asarray(xbar), -3.0 * onp.ones(2), 3.0 * onp.ones(2),
+                   distance=(onp.ones(2), xbar))
 
 
 def test_an_infeasible_linearization_falls_back_to_the_plain_start():
