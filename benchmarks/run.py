@@ -6,8 +6,11 @@ the P#b known-optimum check and least-distance steps, IPOPT), and the median wal
 compile excluded) is reported beside the paper's CPU column. "start": how the solve began (ik = IK
 from the previous posture, ik×8 = multi-start IK, known = θ_b = θ_0 feasible, so IPOPT was not run,
 ldp×k = IPOPT from k least-distance QP steps, previous = IPOPT from x0).
+`--solver ipopt ipm` plans and times with each solver in turn in one run (IPOPT, the default, or
+the pure-JAX IPM behind the same strategies); for the IPM "eval ms" is its whole solve.
 Usage: python benchmarks/run.py [--repeats 5] [--preset default|hump] [--tasks task1 task2]
        [--start ik|previous] [--no-known-optimum] [--no-least-distance] [--collision box|inscribed|enclosing]
+       [--solver ipopt ipm]
 """
 
 import argparse
@@ -46,16 +49,17 @@ def main(argv=None):
     ap.add_argument("--no-least-distance", action="store_true",
                     help="start P#b's IPOPT from θ_0, not from least-distance QP steps")
     ap.add_argument("--collision", default="box", choices=["box", "inscribed", "enclosing"])
+    ap.add_argument("--solver", nargs="+", default=["ipopt"], choices=["ipopt", "ipm"])
     args = ap.parse_args(argv)
     print(f"machine: {machine()}")
     print(f"IPOPT preset {args.preset!r}: {ipopt.PRESETS[args.preset]}; P#b row screening {args.screen}; "
           f"collision {args.collision!r}")
-    print(f"{'task':<6} {'problem':<7} {'N':>3} {'M':>5} {'rows':>5} {'status':>6} {'iter':>5} "
+    print(f"{'solver':<6} {'task':<6} {'problem':<7} {'N':>3} {'M':>5} {'rows':>5} {'status':>6} {'iter':>5} "
           f"{'median ms':>10} {'min ms':>8} {'eval ms':>8} {'compile s':>9} {'paper s':>8} {'objective':>10}  start")
-    for task in args.tasks:
+    for solver, task in ((s, t) for s in args.solver for t in args.tasks):
         t0 = time.perf_counter()
         pl = TaskPlanner(task, preset=args.preset, collision=args.collision, screen=args.screen or None,
-                         start=args.start,
+                         start=args.start, solver=solver,
                          known_optimum=not args.no_known_optimum, least_distance=not args.no_least_distance)
         plan = pl.plan()
         wall = time.perf_counter() - t0
@@ -67,12 +71,12 @@ def main(argv=None):
                 s = solve(pl.policy, pl.solver, b)
                 times.append(s.stats.solve_time * 1e3)
                 evals.append(s.stats.eval_time * 1e3)
-            print(f"{task:<6} {r.name:<7} {r.N:>3} {r.M:>5} {s.stats.rows_passed:>5} {s.solution.status:>6} "
+            print(f"{solver:<6} {task:<6} {r.name:<7} {r.N:>3} {r.M:>5} {s.stats.rows_passed:>5} {s.solution.status:>6} "
                   f"{s.solution.iterations:>5} {statistics.median(times):>10.1f} {min(times):>8.1f} "
                   f"{statistics.median(evals):>8.1f} {r.compile_time:>9.2f} {PAPER[task][r.name][4]:>8.2f} "
                   f"{s.solution.f:>10.4g}  "
                   f"{_start(s.start)}")
-        print(f"{task}: whole plan (compiles, solves, refinement; no verification) {wall:.1f} s")
+        print(f"{solver} {task}: whole plan (compiles, solves, refinement; no verification) {wall:.1f} s")
 
 
 if __name__ == "__main__":

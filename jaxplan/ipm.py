@@ -795,9 +795,10 @@ class IpmSolver:
     """The interior-point method behind the solver interface of `strategies` (as ipopt.IpoptSolver):
     `solve(program, x0, start=None, warm=None) -> (Solution, SolveStats)` and the batched
     `solve_many([(program, x0, start, warm), ...])`, which stacks the jobs of each layout and solves
-    them together (`solve_lanes`: at most `max_lanes` at once, `segment` iterations per compiled
-    call). `warm` and `options` may set the IpmConfig fields that IPOPT's options of the same name mean (mu_init,
-    bound_push, bound_frac, tol, acceptable_tol, acceptable_iter, max_iter); others are ignored. A
+    them together (`solve_lanes`: at most `max_lanes` at once, at most `segment` more iterations
+    per compiled call). `warm` and `options` may set the IpmConfig fields that IPOPT's options of
+    the same name mean (mu_init, bound_push, bound_frac, tol, acceptable_tol, acceptable_iter,
+    max_iter); others are ignored. A
     primal–dual start (a Solution) starts from its x and row multipliers with
     `primal_dual_options`."""
 

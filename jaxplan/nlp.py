@@ -219,11 +219,12 @@ first_order_jit = Exported("first", first_order)
 first_order_lanes = Exported("first-lanes", jax.vmap(lambda lane: first_order(*lane)))
 """`first_order` of stacked (program, x) lanes (`map_lanes`)."""
 hessian_jit = Exported("hessian", lagrangian_hessian)
-EVALUATORS = {"values": values_jit, "first": first_order_jit, "hessian": hessian_jit}
+EVALUATORS = {"values": values_jit, "first": first_order_jit, "hessian": hessian_jit,
+              "first-lanes": first_order_lanes}
 
 
 def compilations() -> int:
-    """Programs of the three evaluators made ready in this process (all layouts together)."""
+    """Programs of the evaluators made ready in this process (all layouts and lane counts together)."""
     return sum(f._cache_size() for f in EVALUATORS.values())
 
 

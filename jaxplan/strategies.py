@@ -127,11 +127,11 @@ def least_distance_start_many(programs, xs, row_scales) -> list:
     sequential_ldp_many`, rows scaled by the row_scales (m,)): at each step the lanes still stepping
     are linearized together, one vmapped (f, ∇f, g, J) per layout (`nlp.first_order_lanes`, the
     batch shrinking as `nlp.compacted_bucket` says), the QPs solved per lane on the host.
-    [(LdpStart, a Solution-shaped primal–dual start or None), ...]."""
+    ([(LdpStart, a Solution-shaped primal–dual start or None), ...], compile seconds)."""
     from .least_distance import sequential_ldp_many
 
     rows = [onp.nonzero(onp.asarray(p.row_mask, bool))[0] for p in programs]
-    buckets = {}
+    buckets, compile_s = {}, [0.0]
 
     def linearize(lanes, points):
         out, groups = [None] * len(lanes), {}
@@ -139,8 +139,12 @@ def least_distance_start_many(programs, xs, row_scales) -> list:
             groups.setdefault(nlp.shape_key(programs[i]), []).append(k)
         for key, ks in groups.items():
             buckets[key] = nlp.compacted_bucket(len(ks), buckets.get(key, nlp.lanes_bucket(len(ks))))
-            lanes_in = [(programs[lanes[k]], jnp.asarray(points[k], dtype=jnp.float64)) for k in ks]
-            res = nlp.map_lanes(nlp.first_order_lanes, lanes_in, bucket=buckets[key])[0]
+            if buckets[key] == 1:  # one lane: the evaluator that warm_up compiled (no batch of 1 to compile)
+                res = [nlp.first(programs[lanes[k]], points[k]) for k in ks]
+            else:
+                lanes_in = [(programs[lanes[k]], jnp.asarray(points[k], dtype=jnp.float64)) for k in ks]
+                res, _, tc = nlp.map_lanes(nlp.first_order_lanes, lanes_in, bucket=buckets[key])
+                compile_s[0] += tc
             for k, (_, _, g, J) in zip(ks, res):
                 r = rows[lanes[k]]
                 out[k] = (onp.asarray(g)[r], onp.asarray(J)[r])
@@ -163,7 +167,7 @@ def least_distance_start_many(programs, xs, row_scales) -> list:
         out.append((st, Solution(x=st.x, f=0.0, g=onp.zeros(0), mult_g=mult, mult_lower=st.step.mult_lo,
                                  mult_upper=st.step.mult_hi, status=NOT_SOLVED, iterations=0,
                                  max_violation=0.0)))
-    return out
+    return out, compile_s[0]
 
 
 def _ik_args(program, x0):
@@ -233,18 +237,19 @@ def solve_jobs(solver, jobs) -> list:
 def _solve_once_many(solver, programs, x0s, warms, least_distance, scales):
     """One solve of each program on its rows: from least-distance steps when asked (and
     consistent), else from x0 with its `warm` options."""
-    starts, extra = [None] * len(programs), [(0.0, 0)] * len(programs)
-    if least_distance:
+    starts, extra = [None] * len(programs), [(0.0, 0, 0.0)] * len(programs)
+    if least_distance:  # each lane's share of the steps' time; their compilation to the first lane
         t0 = time.perf_counter()
-        ldps = least_distance_start_many(programs, x0s, scales)
-        share = (time.perf_counter() - t0) / len(programs)
+        ldps, tc = least_distance_start_many(programs, x0s, scales)
+        share = max(0.0, time.perf_counter() - t0 - tc) / len(programs)
         starts = [start for _, start in ldps]
-        extra = [(share, ldp.steps) for ldp, _ in ldps]
+        extra = [(share, ldp.steps, tc if i == 0 else 0.0) for i, (ldp, _) in enumerate(ldps)]
     outs = solve_jobs(solver, list(zip(programs, x0s, starts, warms)))
     if not least_distance:
         return outs
     return [(sol, dataclasses.replace(stats, solve_time=stats.solve_time + t, eval_time=stats.eval_time + t,
-                                      ldp_steps=k)) for (sol, stats), (t, k) in zip(outs, extra)]
+                                      compile_time=stats.compile_time + tc, ldp_steps=k))
+            for (sol, stats), (t, k, tc) in zip(outs, extra)]
 
 
 def screened_many(solver, programs, x0s, thresholds, scales, warms, least_distance=False) -> list:

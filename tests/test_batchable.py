@@ -82,3 +82,16 @@ def test_sixteen_bounce_programs_stack_and_vmap_equals_single_results():
             assert onp.allclose(onp.asarray(u), onp.asarray(v), rtol=1e-12, atol=1e-9)
     with pytest.raises(ValueError, match="one layout"):
         nlp.stack([programs[0], posed(load_scene("task2"), "task2")["P1a1"].program])
+
+
+def _warm_up_fn(x, data):
+    return jnp.sum((x - data) ** 2), (x[:1] * x[1:2] - 1.0,)
+
+
+def test_warm_up_compiles_once_per_shape_and_then_evaluates_nothing(monkeypatch):
+    p = nlp.program(2, [nlp.Group((0, 1), _warm_up_fn, ("c",))], jnp.asarray([0.5, 0.5]), -onp.ones(2), onp.ones(2))
+    first = nlp.warm_up(p, onp.zeros(2))
+    assert first > 0.0  # a new layout: analyzed and its evaluators compiled
+    q = dataclasses.replace(p, data=jnp.asarray([0.1, 0.9]))  # other numbers, the same shapes
+    monkeypatch.setattr(nlp, "values", lambda *a: pytest.fail("warm_up evaluated a warm program"))
+    assert nlp.warm_up(q, onp.ones(2)) == 0.0

@@ -46,11 +46,18 @@ def test_ldp_step_reports_inconsistent_rows():
                     onp.array([-5.0]), onp.array([5.0])) is None
 
 
-def _outside_circle(xbar):
-    """min Σ (x − x̄)² s.t. ‖x‖² − 1 >= 0, x̄ inside the circle: solution x̄/‖x̄‖."""
-    def fn(x, xb):
-        return jnp.sum((x - xb) ** 2), (jnp.atleast_1d(jnp.dot(x, x) - 1.0),)
+def _circle_fn(x, xb):
+    return jnp.sum((x - xb) ** 2), (jnp.atleast_1d(jnp.dot(x, x) - 1.0),)
 
+
+def _two_circles_fn(x, xb):
+    c = jnp.array([0.0, 1.2])
+    return jnp.sum((x - xb) ** 2), (jnp.stack([jnp.dot(x, x) - 1.0, jnp.dot(x - c, x - c) - 0.25]),)
+
+
+def _outside_circle(xbar, fn=_circle_fn):
+    """min Σ (x − x̄)² s.t. ‖x‖² − 1 >= 0, x̄ inside the circle: solution x̄/‖x̄‖ (one layout for every
+    x̄). fn=_two_circles_fn: also outside a circle of radius 0.5 at (0, 1.2) (another layout)."""
     return program(2, [Group((0, 1), fn, ("c",))], jnp.asarray(xbar), -3.0 * onp.ones(2), 3.0 * onp.ones(2),
                    distance=(onp.ones(2), xbar))
 
@@ -82,32 +89,29 @@ def test_least_distance_steps_of_lanes_together_equal_each_alone():
     layouts (other row counts) each end where the one-lane steps end."""
     xbars = [onp.array([0.5, 0.2]), onp.array([0.1, -0.3]), onp.zeros(2), onp.array([0.9, 0.0]),
              onp.array([-0.2, 0.6])]
-    programs = [_outside_circle(xb) for xb in xbars[:4]] + [_two_circles(xbars[4])]
+    programs = [_outside_circle(xb) for xb in xbars[:4]] + [_outside_circle(xbars[4], _two_circles_fn)] * 2
+    programs[5] = strategies.with_mask(programs[5], onp.array([True, False]))  # the second circle left out
+    xbars.append(xbars[4])
     x0s = [xb + 1e-3 for xb in xbars]
-    both = strategies.least_distance_start_many(programs, x0s, [onp.ones(p.layout.m) for p in programs])
+    scales = [onp.ones(p.layout.m) for p in programs[:4]] + [onp.array([3.0, 0.5])] * 2
+    calls = nlp.first_order_lanes._cache_size()
+    both, _ = strategies.least_distance_start_many(programs, x0s, scales)
+    assert nlp.first_order_lanes._cache_size() > calls  # linearized by the batched evaluator
     assert len({st.steps for st, _ in both}) >= 3 and both[2][1] is None and both[2][0].steps == 0
-    for p, x0, (st, sol) in zip(programs, x0s, both):
+    assert both[5][1].mult_g[1] == 0.0 and both[4][1].mult_g[1] > 0.0  # the masked row has none
+    for p, x0, c, (st, sol) in zip(programs, x0s, scales, both):
         lo, hi = onp.asarray(p.lower), onp.asarray(p.upper)
+        rows = onp.nonzero(onp.asarray(p.row_mask))[0]
 
-        def linearize(z, p=p):
+        def linearize(z, p=p, rows=rows):
             _, _, g, J = nlp.first(p, z)
-            return onp.asarray(g), onp.asarray(J)
+            return onp.asarray(g)[rows], onp.asarray(J)[rows]
 
-        alone = sequential_ldp(linearize, x0, onp.ones(2), onp.asarray(p.distance.x_bar), lo, hi)
+        alone = sequential_ldp(linearize, x0, onp.ones(2), onp.asarray(p.distance.x_bar), lo, hi, c[rows])
         assert st.steps == alone.steps
         onp.testing.assert_allclose(st.x, alone.x, atol=1e-12)
         if alone.step is not None:
-            onp.testing.assert_allclose(sol.mult_g, alone.step.mult_g, atol=1e-12)
-
-
-def _two_circles(xbar):
-    """min Σ (x − x̄)² s.t. outside the unit circle and outside a circle of radius 0.5 at (1, 1)."""
-    def fn(x, xb):
-        c = jnp.array([1.0, 1.0])
-        return jnp.sum((x - xb) ** 2), (jnp.stack([jnp.dot(x, x) - 1.0, jnp.dot(x - c, x - c) - 0.25]),)
-
-    return program(2, [Group((0, 1), fn, ("c",))], jnp.asarray(xbar), -3.0 * onp.ones(2), 3.0 * onp.ones(2),
-                   distance=(onp.ones(2), xbar))
+            onp.testing.assert_allclose(sol.mult_g[rows], alone.step.mult_g, atol=1e-12)
 
 
 def test_an_infeasible_linearization_falls_back_to_the_plain_start():
