@@ -71,8 +71,9 @@ def main(argv=None):
                 s = solve(pl.policy, pl.solver, b)
                 times.append(s.stats.solve_time * 1e3)
                 evals.append(s.stats.eval_time * 1e3)
-            print(f"{solver:<6} {task:<6} {r.name:<7} {r.N:>3} {r.M:>5} {s.stats.rows_passed:>5} {s.solution.status:>6} "
-                  f"{s.solution.iterations:>5} {statistics.median(times):>10.1f} {min(times):>8.1f} "
+            print(f"{solver:<6} {task:<6} {r.name:<7} {r.N:>3} {r.M:>5} {s.stats.rows_passed:>5} "
+                  f"{s.solution.status:>6} {s.solution.iterations:>5} {statistics.median(times):>10.1f} "
+                  f"{min(times):>8.1f} "
                   f"{statistics.median(evals):>8.1f} {r.compile_time:>9.2f} {PAPER[task][r.name][4]:>8.2f} "
                   f"{s.solution.f:>10.4g}  "
                   f"{_start(s.start)}")
