@@ -805,10 +805,11 @@ class IpmSolver:
     exact_hessian = True
     warm_options = {"mu_init": 1e-3, "bound_push": 1e-6, "bound_frac": 1e-6}
     retry_options = ({"mu_init": 1e-1}, {"mu_init": 1e-1, "bound_push": 1e-2, "bound_frac": 1e-2})
-    primal_dual_options = {"mu_init": 1e-8, "bound_push": 1e-8, "bound_frac": 1e-8, "mult_push": 1e-6}
-    """A start from a primal–dual estimate (the least-distance steps). Task 2's P1b at t_b 0.3, 0.5,
-    0.7 took 39, 54, 31 iterations in all with μ_0 = push = 1e-6 and 1e-3; 33, 29, 20 with these; with
-    μ_0 = 1e-9 25–27 but t_b = 0.7 stalled (measured)."""
+    primal_dual_options = {"mu_init": 1e-9, "bound_push": 1e-9, "bound_frac": 1e-9, "mult_push": 1e-6}
+    """A start from a primal–dual estimate (the least-distance steps): μ_0 and the pushes below tol/10,
+    so that a start at a KKT point can pass the first test. Task 2's P1b at t_b 0.3, 0.5, 0.7 took
+    30, 29, 20 iterations in all with 1e-8 and 24, 24, 19 with 1e-9, the same optima; 14 perturbed
+    P1b from their least-distance starts 1–9 (10 of them 1) where 1e-8 took 2–10 (2026-12-17)."""
 
     def __init__(self, config: IpmConfig = IpmConfig(), options=None, max_lanes: int = 256, segment: int = 40):
         self.config = config
