@@ -770,6 +770,8 @@ def solve_lanes(programs, starts, cfg: IpmConfig, segment: int = 40) -> Solution
     `solve_from` (up to the batched arithmetic's roundoff)."""
     import numpy as onp
 
+    if isinstance(segment, bool) or not isinstance(segment, numbers.Integral) or segment < 1:
+        raise ValueError(f"solve_lanes segment = {segment!r}: expected an integer >= 1")
     L = len(programs)
     P = _host_stack(programs)
     lanes = onp.arange(L)

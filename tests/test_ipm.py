@@ -127,6 +127,8 @@ def test_bad_ipm_solver_options_are_refused():
                         ({"max_lanes": True}, "max_lanes = True")):
         with pytest.raises(ValueError, match=msg + ": expected an integer >= 1"):
             ipm.IpmSolver(**kwargs)
+    with pytest.raises(ValueError, match="segment = 0: expected an integer >= 1"):  # before any work
+        ipm.solve_lanes([_shifted(1.0)], [None], ipm.IpmConfig(), 0)
 
 
 def test_non_finite_values_are_a_status():
