@@ -752,6 +752,13 @@ def _take(tree, idx):
     return jax.tree_util.tree_map(lambda a: a[idx], tree)
 
 
+def _check_count(what: str, v) -> int:
+    """v as an int, or a ValueError naming `what` when v is not an integer >= 1."""
+    if isinstance(v, bool) or not isinstance(v, numbers.Integral) or v < 1:
+        raise ValueError(f"{what} = {v!r}: expected an integer >= 1")
+    return int(v)
+
+
 def segment_limit(it: int, segment: int, first: int = 2) -> int:
     """The iteration count the running lanes (all at `it`) advance to in their next compiled call:
     the count doubles (`first` at the start) and grows by at most `segment`. Under vmap a lane that
@@ -770,8 +777,7 @@ def solve_lanes(programs, starts, cfg: IpmConfig, segment: int = 40) -> Solution
     `solve_from` (up to the batched arithmetic's roundoff)."""
     import numpy as onp
 
-    if isinstance(segment, bool) or not isinstance(segment, numbers.Integral) or segment < 1:
-        raise ValueError(f"solve_lanes segment = {segment!r}: expected an integer >= 1")
+    _check_count("solve_lanes segment", segment)
     L = len(programs)
     P = _host_stack(programs)
     lanes = onp.arange(L)
@@ -816,11 +822,8 @@ class IpmSolver:
     def __init__(self, config: IpmConfig = IpmConfig(), options=None, max_lanes: int = 256, segment: int = 40):
         self.config = config
         self.options = dict(options or {})
-        for name, v in (("max_lanes", max_lanes), ("segment", segment)):
-            if isinstance(v, bool) or not isinstance(v, numbers.Integral) or v < 1:
-                raise ValueError(f"IpmSolver {name} = {v!r}: expected an integer >= 1")
-        self.max_lanes = int(max_lanes)
-        self.segment = int(segment)
+        self.max_lanes = _check_count("IpmSolver max_lanes", max_lanes)
+        self.segment = _check_count("IpmSolver segment", segment)
 
     def run_config(self, extra=None) -> IpmConfig:
         names = {f.name for f in dataclasses.fields(IpmConfig)}

@@ -150,12 +150,10 @@ def least_distance_start_many(programs, xs, row_scales) -> list:
                 out[k] = (onp.asarray(g)[r], onp.asarray(J)[r])
         return out
 
-    def bounds(p):
-        return onp.asarray(p.lower, float), onp.asarray(p.upper, float)
-
+    los = [onp.asarray(p.lower, float) for p in programs]
+    his = [onp.asarray(p.upper, float) for p in programs]
     starts = sequential_ldp_many(linearize, xs, [onp.asarray(p.distance.w, float) for p in programs],
-                                 [onp.asarray(p.distance.x_bar, float) for p in programs],
-                                 [bounds(p)[0] for p in programs], [bounds(p)[1] for p in programs],
+                                 [onp.asarray(p.distance.x_bar, float) for p in programs], los, his,
                                  [onp.asarray(c)[r] for c, r in zip(row_scales, rows)])
     out = []
     for p, r, st in zip(programs, rows, starts):
