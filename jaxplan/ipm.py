@@ -771,10 +771,10 @@ def solve_lanes(programs, starts, cfg: IpmConfig, segment: int = 40) -> Solution
     """Solve programs of one layout from their Starts, stacked (numpy, host), with lane compaction:
     the running lanes (padded to `nlp.lanes_bucket`) advance per compiled call to `segment_limit`
     (2, 4, 8, … iterations, then `segment` more per call), then the lanes that stopped leave the
-    batch (the batch shrinks when the running lanes fit a bucket a quarter of its size or less), so
-    a lane that takes many iterations (or runs to max_iter) does not keep the finished ones
-    computing under vmap. Returns the stacked Solutions (numpy); every lane's result is the one of
-    `solve_from` (up to the batched arithmetic's roundoff)."""
+    batch (which shrinks to the bucket of the lanes still running), so a lane that takes many
+    iterations (or runs to max_iter) does not keep the finished ones computing under vmap. Returns
+    the stacked Solutions (numpy); every lane's result is the one of `solve_from` (up to
+    the batched arithmetic's roundoff)."""
     import numpy as onp
 
     _check_count("solve_lanes segment", segment)
@@ -784,9 +784,9 @@ def solve_lanes(programs, starts, cfg: IpmConfig, segment: int = 40) -> Solution
     pad = onp.concatenate([lanes, onp.full(nlp.lanes_bucket(L) - L, L - 1)])
     states = init_batch(_take(P, pad), _take(_host_stack(starts), pad), cfg)
     states = jax.tree_util.tree_map(lambda a: onp.array(a[:L]), states)
-    running, bucket = lanes, nlp.lanes_bucket(L)
+    running = lanes
     while len(running):
-        bucket = nlp.compacted_bucket(len(running), bucket)
+        bucket = nlp.lanes_bucket(len(running))
         sel = onp.concatenate([running, onp.full(bucket - len(running), running[-1])])
         S = _take(states, sel)
         limits = onp.full_like(S.it, min(segment_limit(int(S.it.max()), segment), cfg.max_iter))

@@ -352,18 +352,10 @@ def lanes_bucket(k: int) -> int:
     return 1 << max(0, int(k) - 1).bit_length()
 
 
-def compacted_bucket(k: int, bucket: int) -> int:
-    """The batch size for k lanes left of a batch of `bucket`: it shrinks by steps of 4× or more
-    (to lanes_bucket(k) once that is a quarter of `bucket` or less), so that a shrinking batch
-    compiles few shapes."""
-    b = lanes_bucket(k)
-    return b if b * 4 <= bucket else bucket
-
-
-def map_lanes(fn, lanes, *extra, bucket: int = 0):
-    """fn(stacked lanes, *extra) on the lanes (pytrees of one shape_key) padded to lanes_bucket (or
-    to `bucket` if larger): (outputs per lane, seconds, compile seconds)."""
-    pad = lanes + [lanes[-1]] * (max(lanes_bucket(len(lanes)), bucket) - len(lanes))
+def map_lanes(fn, lanes, *extra):
+    """fn(stacked lanes, *extra) on the lanes (pytrees of one shape_key) padded to lanes_bucket:
+    (outputs per lane, seconds, compile seconds)."""
+    pad = lanes + [lanes[-1]] * (lanes_bucket(len(lanes)) - len(lanes))
     stacked = jax.tree_util.tree_map(lambda *v: jnp.stack([jnp.asarray(x) for x in v]), *pad)
     out, t, tc = timed(fn, stacked, *extra)
     out = jax.tree_util.tree_map(onp.asarray, out)

@@ -125,25 +125,24 @@ def known_optimum(program, x) -> tuple | None:
 def least_distance_start_many(programs, xs, row_scales) -> list:
     """Least-distance QP steps from each x on its program's masked rows (`least_distance.
     sequential_ldp_many`, rows scaled by the row_scales (m,)): at each step the lanes still stepping
-    are linearized together, one vmapped (f, ∇f, g, J) per layout (`nlp.first_order_lanes`, the
-    batch shrinking as `nlp.compacted_bucket` says), the QPs solved per lane on the host.
+    are linearized together, one vmapped (f, ∇f, g, J) per layout (`nlp.first_order_lanes`, padded
+    to `nlp.lanes_bucket` of the lanes still stepping), the QPs solved per lane on the host.
     ([(LdpStart, a Solution-shaped primal–dual start or None), ...], compile seconds)."""
     from .least_distance import sequential_ldp_many
 
     rows = [onp.nonzero(onp.asarray(p.row_mask, bool))[0] for p in programs]
-    buckets, compile_s = {}, [0.0]
+    compile_s = [0.0]
 
     def linearize(lanes, points):
         out, groups = [None] * len(lanes), {}
         for k, i in enumerate(lanes):
             groups.setdefault(nlp.shape_key(programs[i]), []).append(k)
-        for key, ks in groups.items():
-            buckets[key] = nlp.compacted_bucket(len(ks), buckets.get(key, nlp.lanes_bucket(len(ks))))
-            if buckets[key] == 1:  # one lane: the evaluator that warm_up compiled (no batch of 1 to compile)
+        for ks in groups.values():
+            if len(ks) == 1:  # one lane: the evaluator that warm_up compiled (no batch of 1 to compile)
                 res = [nlp.first(programs[lanes[k]], points[k]) for k in ks]
             else:
                 lanes_in = [(programs[lanes[k]], jnp.asarray(points[k], dtype=jnp.float64)) for k in ks]
-                res, _, tc = nlp.map_lanes(nlp.first_order_lanes, lanes_in, bucket=buckets[key])
+                res, _, tc = nlp.map_lanes(nlp.first_order_lanes, lanes_in)
                 compile_s[0] += tc
             for k, (_, _, g, J) in zip(ks, res):
                 r = rows[lanes[k]]
