@@ -4,9 +4,12 @@ Pure JAX, float64, jit-able; written for one posture, batch with `jax.vmap` (or 
 Units: mm, rad. Frames: reference §1.2–§1.4; finger chain and grasp closure §1.7; spheres §2.1, §2.6.
 """
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as onp
+from jax.custom_derivatives import SymbolicZero
 
 from ._pytree import pytree_dataclass
 from .robot import ARM_DOF, BarrettHand, Robot, SphereRadii, arm_slice, hand_slice
@@ -81,15 +84,149 @@ class ArmPoints:
     """Hand axes as columns (x_H, y_H, z_H), (3, 3); z_H is the approach direction."""
 
 
-def _points(point_frames, dh, T_world_base, q_arm) -> ArmPoints:
-    frames = _frames(dh, T_world_base, q_arm)
-    s, e, w, h = point_frames
-    return ArmPoints(frames[s][:3, 3], frames[e][:3, 3], frames[w][:3, 3], frames[h][:3, 3], frames[h][:3, :3])
+def _finger_chain(hand: BarrettHand, T_world_hand, q_s, r, j, q_k):
+    """World poses (4, 4, 4) of one finger's frames: base (spread joint), knuckle (flexion joint),
+    distal joint, tip (see `finger_points`)."""
+    base = homogeneous(rot_z(r * q_s - 0.5 * jnp.pi * j), jnp.stack([r * hand.Aw, 0.0, 0.0]))
+    T1 = mm(T_world_hand, base)
+    T2 = mm(T1, dh_link(0.5 * jnp.pi, hand.A1, 0.0, q_k + hand.phi2))
+    T3 = mm(T2, dh_link(0.0, hand.A2, 0.0, hand.distal_ratio * q_k + hand.phi3))
+    T4 = mm(T3, dh_link(-0.5 * jnp.pi, hand.A3, hand.D3, 0.0))
+    return jnp.stack([T1, T2, T3, T4])
+
+
+def _finger_frames(hand: BarrettHand, T_world_hand, q_hand):
+    """Frames (3, 4, 4, 4) of the three fingers (`_finger_chain`); q_hand = (spread, F1, F2, F3)."""
+    chain = lambda r, j, q_k: _finger_chain(hand, T_world_hand, q_hand[0], r, j, q_k)  # noqa: E731
+    return jax.vmap(chain)(hand.r_k, hand.j_k, q_hand[1:])
+
+
+def finger_points(hand: BarrettHand, T_world_hand, q_hand):
+    """Barrett finger chains (reference §1.7) in world coordinates, (3, 4, 3) mm.
+
+    Axis 0: finger k = 1, 2, 3 (F3 = thumb); axis 1: base F_k0, knuckle F_k1, distal joint F_k2, tip.
+    q_hand = (spread, F1, F2, F3) rad; the distal joint is coupled at `distal_ratio` of the flexion.
+    """
+    return _finger_frames(hand, T_world_hand, q_hand)[:, :, :3, 3]
+
+
+# --------------------------------------------------------------------------- chain elements
+# One arm-hand's kinematics as "elements" (rows of E (39, 3)): the arm's joint axes z_j and their
+# points o_j (frames 1..7), the shoulder, elbow, wrist and hand points, the hand axes, and per finger
+# its base point, flexion axis and knuckle, distal axis and point, and tip. Every joint is revolute
+# (16: 7 arm joints; per finger the spread (rate r_k of q_s), the flexion and the coupled distal
+# joint (rate distal_ratio of q_k)), so a joint j turning at w_j moves an element e it carries by
+# w_j z_j × (e − o_j) (a point) or w_j z_j × e (an axis): the tangent of every element is
+# ω_e × e − ν_e with ω_e = Σ_{j∈A(e)} w_j z_j, ν_e = Σ_{j∈A(e)} w_j z_j × o_j (ν only for points).
+# `chain_elements` has this as its custom JVP rule, in terms of its own outputs, so every derivative
+# order of the forward kinematics is these cross products instead of forward mode through the 4×4
+# products (the rule's own derivative calls the rule again).
+
+_Z, _O, _POINTS, _AXES, _FINGER = 0, 7, 14, 18, 21
+"""Element offsets: arm axes, arm joint points, (shoulder, elbow, wrist, hand), hand axes (x, y, z),
+fingers (6 each: base, flexion axis, knuckle, distal axis, distal point, tip)."""
+NUM_ELEMENTS = _FINGER + 18
+
+
+def _element_tables(point_frames):
+    """Static tables: joint axis and point elements (16,), joint variable index (16,) into
+    (q_arm, q_hand), carried-by matrix A (39, 16) and the points' mask (39,)."""
+    axis = list(range(_Z, _Z + 7)) + [_AXES + 2] * 3 + [_FINGER + 6 * k + 1 for k in range(3)] \
+        + [_FINGER + 6 * k + 3 for k in range(3)]
+    origin = list(range(_O, _O + 7)) + [_FINGER + 6 * k for k in range(3)] + [_FINGER + 6 * k + 2 for k in range(3)] \
+        + [_FINGER + 6 * k + 4 for k in range(3)]
+    var = list(range(7)) + [7] * 3 + [8, 9, 10] * 2
+    A = onp.zeros((NUM_ELEMENTS, 16))
+    is_point = onp.zeros(NUM_ELEMENTS)
+    for j in range(7):  # frame j + 1 moves with joints 0..j
+        A[_Z + j, :j + 1] = A[_O + j, :j + 1] = 1.0
+    for i, f in enumerate(point_frames):
+        A[_POINTS + i, :f] = 1.0
+    A[_AXES:_AXES + 3, :point_frames[3]] = 1.0
+    for k in range(3):
+        rows = slice(_FINGER + 6 * k, _FINGER + 6 * k + 6)
+        A[rows, :point_frames[3]] = 1.0
+        A[rows, 7 + k] = 1.0                          # spread
+        A[_FINGER + 6 * k + 3:_FINGER + 6 * k + 6, 10 + k] = 1.0  # flexion: distal axis, point, tip
+        A[_FINGER + 6 * k + 5, 13 + k] = 1.0          # distal joint: tip
+    is_point[_O:_O + 7] = is_point[_POINTS:_POINTS + 4] = 1.0
+    for k in range(3):
+        is_point[[_FINGER + 6 * k, _FINGER + 6 * k + 2, _FINGER + 6 * k + 4, _FINGER + 6 * k + 5]] = 1.0
+    return onp.array(axis), onp.array(origin), onp.array(var), A, is_point
+
+
+def _elements(point_frames, q, dh, T_world_base, hand: BarrettHand):
+    """E (39, 3) by the 4×4 products (see above); q = (q_arm (7,), q_hand (4,)) rad."""
+    frames = _frames(dh, T_world_base, q[:7])
+    h = frames[point_frames[3]]
+    fing = _finger_frames(hand, h, q[7:])  # (3, 4, 4, 4)
+    per_finger = jnp.stack([fing[:, 0, :3, 3], fing[:, 1, :3, 2], fing[:, 1, :3, 3], fing[:, 2, :3, 2],
+                            fing[:, 2, :3, 3], fing[:, 3, :3, 3]], axis=1)  # (3, 6, 3)
+    return jnp.concatenate([
+        jnp.stack([T[:3, 2] for T in frames[1:]]), jnp.stack([T[:3, 3] for T in frames[1:]]),
+        jnp.stack([frames[f][:3, 3] for f in point_frames]), h[:3, :3].T, per_finger.reshape(18, 3)])
+
+
+def _cross(a, b):
+    return jnp.stack([a[..., 1] * b[..., 2] - a[..., 2] * b[..., 1], a[..., 2] * b[..., 0] - a[..., 0] * b[..., 2],
+                      a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]], axis=-1)
+
+
+@functools.partial(jax.custom_jvp, nondiff_argnums=(0,))
+def chain_elements(point_frames, q, dh, T_world_base, hand: BarrettHand):
+    """The chain elements E (39, 3) of one arm-hand at q = (q_arm (7,), q_hand (4,)) rad (see above)."""
+    return _elements(point_frames, q, dh, T_world_base, hand)
+
+
+def _chain_elements_jvp(point_frames, primals, tangents):
+    q, dh, T0, hand = primals
+    tq, tdh, tT0, thand = tangents
+    E = chain_elements(point_frames, q, dh, T0, hand)
+    axis, origin, var, A, is_point = _element_tables(point_frames)
+    rate = jnp.concatenate([jnp.ones(7, E.dtype), hand.r_k, jnp.ones(3, E.dtype), jnp.broadcast_to(
+        hand.distal_ratio, (3,))])
+    if isinstance(tq, SymbolicZero):
+        dE = jnp.zeros_like(E)
+    else:
+        W = (rate * tq[var])[:, None] * E[axis]
+        dE = _cross(A @ W, E) - is_point[:, None] * (A @ _cross(W, E[origin]))
+    consts, tconsts = (dh, T0, hand), (tdh, tT0, thand)
+    if not all(isinstance(t, SymbolicZero) for t in jax.tree_util.tree_leaves(
+            tconsts, is_leaf=lambda t: isinstance(t, SymbolicZero))):
+        dense = jax.tree_util.tree_map(lambda t, c: jnp.zeros_like(c) if isinstance(t, SymbolicZero) else t,
+                                       tconsts, consts, is_leaf=lambda t: isinstance(t, SymbolicZero))
+        dE = dE + jax.jvp(lambda *c: _elements(point_frames, q, *c), consts, dense)[1]
+    return E, dE
+
+
+chain_elements.defjvp(_chain_elements_jvp, symbolic_zeros=True)
+
+
+def _arm_elements(robot: Robot, dh, T_world_base, q_arm, q_hand):
+    return chain_elements(robot.point_frames, jnp.concatenate([q_arm, q_hand]), dh, T_world_base, robot.hand)
+
+
+def _both_elements(robot: Robot, q_arms, q_hands):
+    """E (2, 39, 3) of both arms; q_arms (2, 7), q_hands (2, 4)."""
+    return jax.vmap(lambda dh, T0, qa, qh: _arm_elements(robot, dh, T0, qa, qh))(robot.dh, robot.T_world_base,
+                                                                                q_arms, q_hands)
+
+
+def _points_of(E) -> ArmPoints:
+    s, e, w, h = (E[_POINTS + i] for i in range(4))
+    return ArmPoints(s, e, w, h, E[_AXES:_AXES + 3].T)
+
+
+def _fingers_of(E):
+    """(3, 4, 3) finger points (base, knuckle, distal joint, tip) from E."""
+    return E[_FINGER:].reshape(3, 6, 3)[:, [0, 2, 4, 5]]
 
 
 def arm_points(robot: Robot, side: int, q_arm) -> ArmPoints:
     """Shoulder, elbow, wrist and hand points and hand axes of arm `side` at q_arm (7,) rad."""
-    return _points(robot.point_frames, robot.dh[side], robot.T_world_base[side], q_arm)
+    q_arm = jnp.asarray(q_arm)
+    return _points_of(_arm_elements(robot, robot.dh[side], robot.T_world_base[side], q_arm,
+                                    jnp.zeros(4, q_arm.dtype)))
 
 
 def hand_pose_error(pts: ArmPoints, goal_pos, goal_x, goal_z, d_ho):
@@ -104,26 +241,6 @@ def hand_transform(points: ArmPoints):
     return homogeneous(points.R_hand, points.hand)
 
 
-def _finger_chain(hand: BarrettHand, T_world_hand, q_s, r, j, q_k):
-    """Points (4, 3) of one finger: base, knuckle, distal joint, tip (see `finger_points`)."""
-    base = homogeneous(rot_z(r * q_s - 0.5 * jnp.pi * j), jnp.stack([r * hand.Aw, 0.0, 0.0]))
-    T1 = mm(T_world_hand, base)
-    T2 = mm(T1, dh_link(0.5 * jnp.pi, hand.A1, 0.0, q_k + hand.phi2))
-    T3 = mm(T2, dh_link(0.0, hand.A2, 0.0, hand.distal_ratio * q_k + hand.phi3))
-    T4 = mm(T3, dh_link(-0.5 * jnp.pi, hand.A3, hand.D3, 0.0))
-    return jnp.stack([T[:3, 3] for T in (T1, T2, T3, T4)])
-
-
-def finger_points(hand: BarrettHand, T_world_hand, q_hand):
-    """Barrett finger chains (reference §1.7) in world coordinates, (3, 4, 3) mm.
-
-    Axis 0: finger k = 1, 2, 3 (F3 = thumb); axis 1: base F_k0, knuckle F_k1, distal joint F_k2, tip.
-    q_hand = (spread, F1, F2, F3) rad; the distal joint is coupled at `distal_ratio` of the flexion.
-    """
-    chain = lambda r, j, q_k: _finger_chain(hand, T_world_hand, q_hand[0], r, j, q_k)  # noqa: E731
-    return jax.vmap(chain)(hand.r_k, hand.j_k, q_hand[1:])
-
-
 def arm_spheres(robot: Robot, side: int, q_arm, q_hand, radii: SphereRadii):
     """The 15 spheres of one arm-hand (reference §2.1), (15, 4): centre (mm) and radius (mm).
 
@@ -131,12 +248,16 @@ def arm_spheres(robot: Robot, side: int, q_arm, q_hand, radii: SphereRadii):
     13-15 fingertips of fingers 1..3. Midpoint radii are the same interpolation of the end radii.
     radii: one arm's SphereRadii (arm (4,), fingers (4, 3)).
     """
-    return spheres_from_points(robot.hand, arm_points(robot, side, q_arm), q_hand, radii)
+    E = _arm_elements(robot, robot.dh[side], robot.T_world_base[side], q_arm, q_hand)
+    return _spheres(_points_of(E), _fingers_of(E), radii)
 
 
 def spheres_from_points(hand: BarrettHand, pts: ArmPoints, q_hand, radii: SphereRadii):
     """The 15 spheres (15, 4) from an arm's points and its hand joints (see `arm_spheres`)."""
-    fing = finger_points(hand, hand_transform(pts), q_hand)
+    return _spheres(pts, finger_points(hand, hand_transform(pts), q_hand), radii)
+
+
+def _spheres(pts: ArmPoints, fing, radii: SphereRadii):
     r_sh, r_el, r_wr, r_ha = radii.arm[0], radii.arm[1], radii.arm[2], radii.arm[3]
     s4 = lambda p, r: jnp.concatenate([p, jnp.reshape(r, (1,))])  # noqa: E731
     lerp = lambda a, b, t: a + t * (b - a)  # noqa: E731
@@ -154,15 +275,15 @@ def spheres_from_points(hand: BarrettHand, pts: ArmPoints, q_hand, radii: Sphere
 
 def both_arm_points(robot: Robot, q_arms) -> ArmPoints:
     """ArmPoints of both arms at once (leaves with a leading axis 2); q_arms (2, 7) rad."""
-
-    return jax.vmap(lambda dh, T0, q: _points(robot.point_frames, dh, T0, q))(robot.dh, robot.T_world_base,
-                                                                             q_arms)
+    q_arms = jnp.asarray(q_arms)
+    return jax.vmap(_points_of)(_both_elements(robot, q_arms, jnp.zeros((2, 4), q_arms.dtype)))
 
 
 def both_arm_spheres(robot: Robot, q_arms, q_hands, radii: SphereRadii):
     """The 15 spheres of both arms, (2, 15, 4), and their ArmPoints; q_arms (2, 7), q_hands (2, 4)."""
-    pts = both_arm_points(robot, q_arms)
-    sph = jax.vmap(lambda p, qh, r: spheres_from_points(robot.hand, p, qh, r))(pts, q_hands, radii)
+    E = _both_elements(robot, q_arms, q_hands)
+    pts = jax.vmap(_points_of)(E)
+    sph = jax.vmap(lambda p, e, r: _spheres(p, _fingers_of(e), r))(pts, E, radii)
     return sph, pts
 
 
@@ -171,6 +292,7 @@ def side_radii(radii: SphereRadii, side: int) -> SphereRadii:
     return SphereRadii(arm=radii.arm[side], fingers=radii.fingers[side])
 
 
+@jax.jit
 def posture_spheres(robot: Robot, q, radii: SphereRadii | None = None):
     """Spheres of both arms at the full posture q (22,), (2, 15, 4); radii default to the robot's."""
     radii = robot.radii if radii is None else radii
@@ -182,11 +304,13 @@ def posture_spheres(robot: Robot, q, radii: SphereRadii | None = None):
     )
 
 
+@jax.jit
 def posture_points(robot: Robot, q):
     """ArmPoints of (right, left) at the full posture q (22,) rad."""
     return tuple(arm_points(robot, side, q[arm_slice(side)]) for side in (0, 1))
 
 
+@jax.jit
 def points_batched(robot: Robot, q):
     """ArmPoints of (right, left) for postures of any batch shape (..., 22)."""
     q = jnp.asarray(q)

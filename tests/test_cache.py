@@ -198,13 +198,13 @@ print(compiled_programs(), plan.verification["passed"])
 
 
 def test_a_plan_stays_within_its_compilation_budget():
-    """A new process planning and verifying Task 1's first movement makes 104 programs ready
-    (compiled or loaded from the cache: the same count with the cache filled, empty or off, measured);
-    the budget of 110 fails when the host path grows eager kernels again (each is a program)."""
+    """A new process planning and verifying Task 1's first movement makes 86 programs ready
+    (compiled or loaded from the cache: 104 before the kinematics' host calls were jitted); the budget
+    of 95 fails when the host path grows eager kernels again (each is a program)."""
     out = subprocess.run([sys.executable, "-c", BUDGET], env=dict(os.environ), capture_output=True, text=True,
                          timeout=600, check=True)
     count, passed = out.stdout.split()[-2:]
-    assert passed == "True" and int(count) <= 110, count
+    assert passed == "True" and int(count) <= 95, count
 
 
 def test_xla_cpu_flags_are_added_unless_named(monkeypatch):

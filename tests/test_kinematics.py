@@ -128,3 +128,36 @@ def test_point_and_sphere_jacobians(robot, seed):
         T = onp.asarray(K.hand_transform(K.arm_points(robot, side, qa)))
         check_jacobians(lambda x: K.finger_points(robot.hand, jnp.asarray(T), x), qh)
     check_jacobians(lambda r: K.grasp_closure(robot.hand, r[0], "precision")[1][None], onp.array([45.0]))
+
+
+@pytest.mark.parametrize("seed", [0, 1])
+def test_chain_elements_rule_equals_forward_mode(robot, seed):
+    """The twist JVP rule of `chain_elements` gives the derivatives of the 4×4 products (`_elements`
+    differentiated by JAX itself): Jacobian both ways, the Hessian of a weighted sum (the rule's own
+    derivative), and the derivative in a DH length (the constants' path), at random postures."""
+    import jax
+
+    q = random_postures(robot, 1, 30 + seed)[0]
+    w = jnp.asarray(onp.random.default_rng(seed).normal(size=(K.NUM_ELEMENTS, 3)))
+    for side in (0, 1):
+        x = jnp.asarray(onp.concatenate([q[arm_slice(side)], q[hand_slice(side)]]))
+        dh, T0 = robot.dh[side], robot.T_world_base[side]
+        rule = lambda z: K.chain_elements(robot.point_frames, z, dh, T0, robot.hand)  # noqa: E731
+        plain = lambda z: K._elements(robot.point_frames, z, dh, T0, robot.hand)  # noqa: E731
+        assert onp.array_equal(rule(x), plain(x))
+        J = onp.asarray(jax.jacfwd(plain)(x))
+        scale = onp.abs(J).max()
+        for jac in (jax.jacfwd, jax.jacrev):
+            assert onp.abs(onp.asarray(jac(rule)(x)) - J).max() <= 1e-12 * scale
+        H = onp.asarray(jax.hessian(lambda z: jnp.sum(w * plain(z)))(x))
+        H_rule = onp.asarray(jax.hessian(lambda z: jnp.sum(w * rule(z)))(x))
+        assert onp.abs(H_rule - H).max() <= 1e-11 * onp.abs(H).max()
+        d_dh = lambda f: jax.jacfwd(lambda a: f(a, x))(dh[3, 1])  # noqa: E731
+        via_rule = d_dh(lambda a, z: K.chain_elements(robot.point_frames, z, dh.at[3, 1].set(a), T0, robot.hand))
+        via_plain = d_dh(lambda a, z: K._elements(robot.point_frames, z, dh.at[3, 1].set(a), T0, robot.hand))
+        assert onp.abs(onp.asarray(via_rule) - onp.asarray(via_plain)).max() <= 1e-12
+        mixed = jax.jacfwd(jax.jacfwd(lambda a, z: jnp.sum(w * K.chain_elements(
+            robot.point_frames, z, dh.at[3, 1].set(a), T0, robot.hand)), 1), 0)(dh[3, 1], x)
+        mixed_plain = jax.jacfwd(jax.jacfwd(lambda a, z: jnp.sum(w * K._elements(
+            robot.point_frames, z, dh.at[3, 1].set(a), T0, robot.hand)), 1), 0)(dh[3, 1], x)
+        assert onp.abs(onp.asarray(mixed) - onp.asarray(mixed_plain)).max() <= 1e-11 * onp.abs(mixed_plain).max()

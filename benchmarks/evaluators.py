@@ -1,0 +1,75 @@
+"""Cost of the program evaluators per problem: (f, g), (f, ∇f, g, J) and ∇²L, with the forward
+kinematics differentiated by its twist rule (`kinematics.chain_elements`, the default) against the
+baseline of JAX's forward mode through the 4×4 products (`kinematics._elements`), in one run.
+
+Each problem of Task 2 is posed by a dry plan (every row carried); each evaluator is jitted anew per
+mode (one compilation, not timed), then called `--repeats` times at the planner's x0 with random
+row multipliers; the two modes alternate per problem. Prints the machine and medians in ms.
+
+    python benchmarks/evaluators.py [--repeats 30] [--problems P1a1 P1b P2b P3b]
+"""
+
+import argparse
+import statistics
+import sys
+import time
+from pathlib import Path
+
+import jax
+import jax.numpy as jnp
+import numpy as onp
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+from jaxplan import kinematics as K  # noqa: E402
+from jaxplan import nlp  # noqa: E402
+from jaxplan.report import machine  # noqa: E402
+from jaxplan.scene import load_scene  # noqa: E402
+from jaxplan.tasks import TaskPlanner  # noqa: E402
+
+RULE = K.chain_elements
+MODES = {"4x4 forward mode": lambda pf, q, dh, T0, hand: K._elements(pf, q, dh, T0, hand), "twist rule": RULE}
+
+
+def fresh_jit(fn):
+    """jax.jit of a new function object: traced again (jit's cache is per function)."""
+    return jax.jit(lambda *a: fn(*a))
+
+
+def median_ms(fn, args, repeats):
+    jax.block_until_ready(fn(*args))
+    times = []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        jax.block_until_ready(fn(*args))
+        times.append(time.perf_counter() - t0)
+    return 1e3 * statistics.median(times)
+
+
+def main():
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--repeats", type=int, default=30)
+    ap.add_argument("--problems", nargs="+", default=["P1a1", "P1b", "P2b", "P3b"])
+    args = ap.parse_args()
+    pl = TaskPlanner(load_scene("task2"), dry=True)
+    pl.plan()
+    posed = {q.name: q for q in pl.posed}  # the last posing of each name (a P#b's last sample set)
+    print(f"machine: {machine()}; JAX device: {jax.devices()[0].platform}")
+    print(f"{'problem':8s} {'n':>3s} {'rows':>6s} {'mode':18s} {'(f, g) ms':>10s} {'first ms':>9s} {'hessian ms':>11s}")
+    rng = onp.random.default_rng(0)
+    for name in args.problems:
+        prog, x = posed[name].program, jnp.asarray(posed[name].x0, jnp.float64)
+        lam = jnp.asarray(rng.uniform(0.0, 1.0, prog.m))
+        for mode, fn in MODES.items():
+            K.chain_elements = fn
+            try:
+                ms = [median_ms(fresh_jit(ev), a, args.repeats) for ev, a in (
+                    (nlp.objective_and_rows, (prog, x)), (nlp.first_order, (prog, x)),
+                    (nlp.lagrangian_hessian, (prog, x, lam, 1.0)))]
+            finally:
+                K.chain_elements = RULE
+            print(f"{name:8s} {prog.n:3d} {prog.m:6d} {mode:18s} {ms[0]:10.2f} {ms[1]:9.2f} {ms[2]:11.2f}", flush=True)
+
+
+if __name__ == "__main__":
+    main()
