@@ -1,6 +1,7 @@
 """Cost of the program evaluators per problem: (f, g), (f, ∇f, g, J) and ∇²L, with the forward
-kinematics differentiated by its twist rule (`kinematics.chain_elements`, the default) against the
-baseline of JAX's forward mode through the 4×4 products (`kinematics._elements`), in one run.
+kinematics differentiated by its twist rule (`kinematics.chain_elements`) and the box distance by its
+gradient rule (`geometry.box_signed_distance`), the defaults, against the baseline of JAX's own
+forward mode through the formulas (`kinematics._elements`, `geometry._box_signed_distance`), in one run.
 
 Each problem of Task 2 is posed by a dry plan (every row carried); each evaluator is jitted anew per
 mode (one compilation, not timed), then called `--repeats` times at the planner's x0 with random
@@ -21,14 +22,18 @@ import numpy as onp
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
+from jaxplan import geometry as G  # noqa: E402
 from jaxplan import kinematics as K  # noqa: E402
 from jaxplan import nlp  # noqa: E402
 from jaxplan.report import machine  # noqa: E402
 from jaxplan.scene import load_scene  # noqa: E402
 from jaxplan.tasks import TaskPlanner  # noqa: E402
 
-RULE = K.chain_elements
-MODES = {"4x4 forward mode": lambda pf, q, dh, T0, hand: K._elements(pf, q, dh, T0, hand), "twist rule": RULE}
+PLAIN_FK = lambda pf, q, dh, T0, hand: K._elements(pf, q, dh, T0, hand)  # noqa: E731
+MODES = {"JAX's own": (PLAIN_FK, G._box_signed_distance), "FK rule": (K.chain_elements, G._box_signed_distance),
+         "FK + box rules": (K.chain_elements, G.box_signed_distance)}
+"""(forward kinematics, box distance) per mode: JAX's own forward mode through the formulas, or the rules."""
+DEFAULT = (K.chain_elements, G.box_signed_distance)
 
 
 def fresh_jit(fn):
@@ -55,20 +60,20 @@ def main():
     pl.plan()
     posed = {q.name: q for q in pl.posed}  # the last posing of each name (a P#b's last sample set)
     print(f"machine: {machine()}; JAX device: {jax.devices()[0].platform}")
-    print(f"{'problem':8s} {'n':>3s} {'rows':>6s} {'mode':18s} {'(f, g) ms':>10s} {'first ms':>9s} {'hessian ms':>11s}")
+    print(f"{'problem':8s} {'n':>3s} {'rows':>6s} {'mode':15s} {'(f, g) ms':>10s} {'first ms':>9s} {'hessian ms':>11s}")
     rng = onp.random.default_rng(0)
     for name in args.problems:
         prog, x = posed[name].program, jnp.asarray(posed[name].x0, jnp.float64)
         lam = jnp.asarray(rng.uniform(0.0, 1.0, prog.m))
-        for mode, fn in MODES.items():
-            K.chain_elements = fn
+        for mode, (fk, box) in MODES.items():
+            K.chain_elements, G.box_signed_distance = fk, box
             try:
                 ms = [median_ms(fresh_jit(ev), a, args.repeats) for ev, a in (
                     (nlp.objective_and_rows, (prog, x)), (nlp.first_order, (prog, x)),
                     (nlp.lagrangian_hessian, (prog, x, lam, 1.0)))]
             finally:
-                K.chain_elements = RULE
-            print(f"{name:8s} {prog.n:3d} {prog.m:6d} {mode:18s} {ms[0]:10.2f} {ms[1]:9.2f} {ms[2]:11.2f}", flush=True)
+                K.chain_elements, G.box_signed_distance = DEFAULT
+            print(f"{name:8s} {prog.n:3d} {prog.m:6d} {mode:15s} {ms[0]:10.2f} {ms[1]:9.2f} {ms[2]:11.2f}", flush=True)
 
 
 if __name__ == "__main__":

@@ -5,8 +5,10 @@ Pure JAX. Units: mm, rad. Each clearance is >= 0 when the constraint holds (refe
 
 import math
 
+import jax
 import jax.numpy as jnp
 
+from ._jvp import variable_rule
 from ._pytree import pytree_dataclass
 
 COLLISION_MODELS = ("box", "inscribed", "enclosing")
@@ -91,20 +93,60 @@ def sphere_ellipsoid_clearance(sphere, box: Boxes, eps=0.0):
     return jnp.sum((_local(sphere[:3], box) / denom) ** 2) - 1.0
 
 
-def box_signed_distance(point, box: Boxes):
-    """Signed distance (mm) from a point (3,) to a box: ‖max(q, 0)‖ + min(max_k q_k, 0), q = |l| − a.
-
-    Outside it is the exact Euclidean distance, C¹ (its gradient is the unit vector from the nearest
-    point of the box), with a second derivative that jumps where the nearest point moves from a face
-    to an edge or a corner. Inside it is minus the depth to the nearest face (gradient: that face's
-    outward normal; where two faces are equally near, the average of their normals, JAX's choice for
-    ties of max). The norm's derivative is taken as 0 where q ≤ 0 (never NaN).
-    """
-    q = jnp.abs(_local(point, box)) - box.half_size
+def _signed_distance_of_gaps(q):
+    """‖max(q, 0)‖ + min(max_k q_k, 0) of the gaps q = |l| − a (3,), the norm's derivative 0 where q ≤ 0."""
     out2 = jnp.sum(jnp.maximum(q, 0.0) ** 2)
     outside = out2 > 0.0
     out = jnp.where(outside, jnp.sqrt(jnp.where(outside, out2, 1.0)), 0.0)
     return out + jnp.minimum(jnp.max(q), 0.0)
+
+
+def _box_signed_distance(point, box: Boxes):
+    return _signed_distance_of_gaps(jnp.abs(_local(point, box)) - box.half_size)
+
+
+def _gap_gradient(point, box: Boxes):
+    """∂sd/∂l (3,) at the point's local coordinates l, and l: JAX's derivative of the gap formula."""
+    l = _local(point, box)
+    return jnp.sign(l) * jax.grad(_signed_distance_of_gaps)(jnp.abs(l) - box.half_size), l
+
+
+def _box_distance_gradient(point, box: Boxes):
+    """∇sd (3,) = R ∂sd/∂l."""
+    return jnp.sum(box.rotation * _gap_gradient(point, box)[0][None, :], axis=1)
+
+
+def _box_gradient_tangent(grad, point, t, box: Boxes):
+    """∇²sd · t: outside, R (diag(q > 0) − u uᵀ) Rᵀ t / ‖max(q, 0)‖ with u = ∂sd/∂l (the nearest
+    point's unit vector in the box frame); inside, 0 (sd is linear in each face's region)."""
+    u, l = _gap_gradient(point, box)
+    q = jnp.abs(l) - box.half_size
+    out2 = jnp.sum(jnp.maximum(q, 0.0) ** 2)
+    outside = out2 > 0.0
+    inv = jnp.where(outside, 1.0 / jnp.sqrt(jnp.where(outside, out2, 1.0)), 0.0)
+    tl = jnp.sum(box.rotation * t[:, None], axis=0)  # Rᵀ t
+    hl = inv * (jnp.where(q > 0.0, tl, 0.0) - u * jnp.dot(u, tl))
+    return jnp.sum(box.rotation * hl[None, :], axis=1)
+
+
+box_distance_gradient = variable_rule(_box_distance_gradient, _box_gradient_tangent)
+
+
+def _box_distance_tangent(d, point, t, box: Boxes):
+    """∇sd · t."""
+    return jnp.dot(box_distance_gradient(point, box), t)
+
+
+box_signed_distance = variable_rule(_box_signed_distance, _box_distance_tangent)
+"""box_signed_distance(point, box): signed distance (mm) from a point (3,) to a box: ‖max(q, 0)‖ +
+min(max_k q_k, 0), q = |l| − a, l = Rᵀ(p − c); differentiated in the point by its gradient rule (the
+derivatives of the formula itself, fewer operations per tangent).
+
+Outside it is the exact Euclidean distance, C¹ (its gradient is the unit vector from the nearest point
+of the box), with a second derivative that jumps where the nearest point moves from a face to an edge
+or a corner. Inside it is minus the depth to the nearest face (gradient: that face's outward normal;
+where two faces are equally near, the average of their normals, JAX's choice for ties of max). The
+norm's derivative is taken as 0 where q ≤ 0 (never NaN)."""
 
 
 def sphere_box_clearance(sphere, box: Boxes, eps=0.0):

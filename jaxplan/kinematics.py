@@ -4,13 +4,11 @@ Pure JAX, float64, jit-able; written for one posture, batch with `jax.vmap` (or 
 Units: mm, rad. Frames: reference §1.2–§1.4; finger chain and grasp closure §1.7; spheres §2.1, §2.6.
 """
 
-import functools
-
 import jax
 import jax.numpy as jnp
 import numpy as onp
-from jax.custom_derivatives import SymbolicZero
 
+from ._jvp import variable_rule
 from ._pytree import pytree_dataclass
 from .robot import ARM_DOF, BarrettHand, Robot, SphereRadii, arm_slice, hand_slice
 
@@ -172,34 +170,18 @@ def _cross(a, b):
                       a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]], axis=-1)
 
 
-@functools.partial(jax.custom_jvp, nondiff_argnums=(0,))
-def chain_elements(point_frames, q, dh, T_world_base, hand: BarrettHand):
-    """The chain elements E (39, 3) of one arm-hand at q = (q_arm (7,), q_hand (4,)) rad (see above)."""
-    return _elements(point_frames, q, dh, T_world_base, hand)
-
-
-def _chain_elements_jvp(point_frames, primals, tangents):
-    q, dh, T0, hand = primals
-    tq, tdh, tT0, thand = tangents
-    E = chain_elements(point_frames, q, dh, T0, hand)
+def _chain_tangent(E, q, tq, point_frames, dh, T_world_base, hand: BarrettHand):
+    """dE (39, 3) for the joint rates tq (11,): ω_e × e − ν_e (see above)."""
     axis, origin, var, A, is_point = _element_tables(point_frames)
-    rate = jnp.concatenate([jnp.ones(7, E.dtype), hand.r_k, jnp.ones(3, E.dtype), jnp.broadcast_to(
-        hand.distal_ratio, (3,))])
-    if isinstance(tq, SymbolicZero):
-        dE = jnp.zeros_like(E)
-    else:
-        W = (rate * tq[var])[:, None] * E[axis]
-        dE = _cross(A @ W, E) - is_point[:, None] * (A @ _cross(W, E[origin]))
-    consts, tconsts = (dh, T0, hand), (tdh, tT0, thand)
-    if not all(isinstance(t, SymbolicZero) for t in jax.tree_util.tree_leaves(
-            tconsts, is_leaf=lambda t: isinstance(t, SymbolicZero))):
-        dense = jax.tree_util.tree_map(lambda t, c: jnp.zeros_like(c) if isinstance(t, SymbolicZero) else t,
-                                       tconsts, consts, is_leaf=lambda t: isinstance(t, SymbolicZero))
-        dE = dE + jax.jvp(lambda *c: _elements(point_frames, q, *c), consts, dense)[1]
-    return E, dE
+    rate = jnp.concatenate([jnp.ones(7, E.dtype), hand.r_k, jnp.ones(3, E.dtype),
+                            jnp.broadcast_to(hand.distal_ratio, (3,))])
+    W = (rate * tq[var])[:, None] * E[axis]
+    return _cross(A @ W, E) - is_point[:, None] * (A @ _cross(W, E[origin]))
 
 
-chain_elements.defjvp(_chain_elements_jvp, symbolic_zeros=True)
+chain_elements = variable_rule(_elements, _chain_tangent, static=1)
+"""chain_elements(point_frames, q, dh, T_world_base, hand): the chain elements E (39, 3) of one
+arm-hand at q = (q_arm (7,), q_hand (4,)) rad, differentiated in q by the twist rule (see above)."""
 
 
 def _arm_elements(robot: Robot, dh, T_world_base, q_arm, q_hand):
