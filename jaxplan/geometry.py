@@ -108,7 +108,8 @@ def _box_signed_distance(point, box: Boxes):
 def _gap_gradient(point, box: Boxes):
     """∂sd/∂l (3,) at the point's local coordinates l, and l: JAX's derivative of the gap formula."""
     l = _local(point, box)
-    return jnp.sign(l) * jax.grad(_signed_distance_of_gaps)(jnp.abs(l) - box.half_size), l
+    sign = jnp.where(l < 0.0, -1.0, 1.0)  # d|l|/dl as JAX's own (+1 at 0: the face of the +axis)
+    return sign * jax.grad(_signed_distance_of_gaps)(jnp.abs(l) - box.half_size), l
 
 
 def _box_distance_gradient(point, box: Boxes):

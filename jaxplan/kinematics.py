@@ -234,11 +234,6 @@ def arm_spheres(robot: Robot, side: int, q_arm, q_hand, radii: SphereRadii):
     return _spheres(_points_of(E), _fingers_of(E), radii)
 
 
-def spheres_from_points(hand: BarrettHand, pts: ArmPoints, q_hand, radii: SphereRadii):
-    """The 15 spheres (15, 4) from an arm's points and its hand joints (see `arm_spheres`)."""
-    return _spheres(pts, finger_points(hand, hand_transform(pts), q_hand), radii)
-
-
 def _spheres(pts: ArmPoints, fing, radii: SphereRadii):
     r_sh, r_el, r_wr, r_ha = radii.arm[0], radii.arm[1], radii.arm[2], radii.arm[3]
     s4 = lambda p, r: jnp.concatenate([p, jnp.reshape(r, (1,))])  # noqa: E731

@@ -152,18 +152,19 @@ def test_exact_box_clearance_derivatives():
 
 def test_box_distance_rule_equals_jax_derivatives():
     """The gradient rule of box_signed_distance gives JAX's own derivatives of the formula
-    (`_box_signed_distance`): gradient, Hessian, the derivative in the box centre and a mixed one,
-    outside (face, edge, corner regions) and inside."""
+    (`_box_signed_distance`): gradient, Hessian, the derivative in the box centre (both modes) and a
+    mixed one, outside (face, edge, corner regions), inside, at the centre and on a mid-plane."""
     b, box = _random_box(onp.random.default_rng(5))
     R, h = b.rotation, b.size / 2
     for local in ([h[0] + 20.0, 0.1 * h[1], -0.2 * h[2]], [h[0] + 15.0, h[1] + 25.0, 0.3 * h[2]],
-                  [-h[0] - 10.0, h[1] + 7.0, -h[2] - 12.0], [0.1 * h[0], -0.2 * h[1], 0.65 * h[2]]):
+                  [-h[0] - 10.0, h[1] + 7.0, -h[2] - 12.0], [0.1 * h[0], -0.2 * h[1], 0.65 * h[2]],
+                  [0.0, 0.0, 0.0], [0.3 * h[0], 0.0, 0.2 * h[2]]):  # centre; a mid-plane (l = 0)
         p = jnp.asarray(b.position + R @ onp.asarray(local))
         for name, fn in (("grad", jax.grad), ("hessian", jax.hessian)):
             got, want = fn(G.box_signed_distance)(p, box), fn(G._box_signed_distance)(p, box)
             assert onp.abs(onp.asarray(got) - onp.asarray(want)).max() <= 1e-12, name
         at = lambda f: lambda c, x: f(x, G.Boxes(c, box.rotation, box.half_size, box.scale))  # noqa: E731
-        for fn in (jax.grad, lambda f: jax.jacfwd(jax.grad(f, 1), 0)):
+        for fn in (jax.grad, jax.jacfwd, lambda f: jax.jacfwd(jax.grad(f, 1), 0)):
             got, want = fn(at(G.box_signed_distance))(box.center, p), fn(at(G._box_signed_distance))(box.center, p)
             assert onp.abs(onp.asarray(got) - onp.asarray(want)).max() <= 1e-12
 

@@ -156,6 +156,12 @@ def test_chain_elements_rule_equals_forward_mode(robot, seed):
         via_rule = d_dh(lambda a, z: K.chain_elements(robot.point_frames, z, dh.at[3, 1].set(a), T0, robot.hand))
         via_plain = d_dh(lambda a, z: K._elements(robot.point_frames, z, dh.at[3, 1].set(a), T0, robot.hand))
         assert onp.abs(onp.asarray(via_rule) - onp.asarray(via_plain)).max() <= 1e-12
+        rev = jax.jacrev(lambda a: K.chain_elements(robot.point_frames, x, dh.at[3, 1].set(a), T0, robot.hand))
+        assert onp.abs(onp.asarray(rev(dh[3, 1])) - onp.asarray(via_plain)).max() <= 1e-12
+        for frames in ((1, 2, 4, 6), (0, 3, 5, 7)):  # other point frames: the tables follow them
+            got = jax.jacrev(lambda z: K.chain_elements(frames, z, dh, T0, robot.hand))(x)
+            want = jax.jacfwd(lambda z: K._elements(frames, z, dh, T0, robot.hand))(x)
+            assert onp.abs(onp.asarray(got) - onp.asarray(want)).max() <= 1e-12 * onp.abs(onp.asarray(want)).max()
         mixed = jax.jacfwd(jax.jacfwd(lambda a, z: jnp.sum(w * K.chain_elements(
             robot.point_frames, z, dh.at[3, 1].set(a), T0, robot.hand)), 1), 0)(dh[3, 1], x)
         mixed_plain = jax.jacfwd(jax.jacfwd(lambda a, z: jnp.sum(w * K._elements(
