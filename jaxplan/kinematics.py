@@ -4,6 +4,8 @@ Pure JAX, float64, jit-able; written for one posture, batch with `jax.vmap` (or 
 Units: mm, rad. Frames: reference §1.2–§1.4; finger chain and grasp closure §1.7; spheres §2.1, §2.6.
 """
 
+import functools
+
 import jax
 import jax.numpy as jnp
 import numpy as onp
@@ -126,6 +128,7 @@ fingers (6 each: base, flexion axis, knuckle, distal axis, distal point, tip).""
 NUM_ELEMENTS = _FINGER + 18
 
 
+@functools.lru_cache(maxsize=None)
 def _element_tables(point_frames):
     """Static tables: joint axis and point elements (16,), joint variable index (16,) into
     (q_arm, q_hand), carried-by matrix A (39, 16) and the points' mask (39,)."""
@@ -165,18 +168,13 @@ def _elements(point_frames, q, dh, T_world_base, hand: BarrettHand):
         jnp.stack([frames[f][:3, 3] for f in point_frames]), h[:3, :3].T, per_finger.reshape(18, 3)])
 
 
-def _cross(a, b):
-    return jnp.stack([a[..., 1] * b[..., 2] - a[..., 2] * b[..., 1], a[..., 2] * b[..., 0] - a[..., 0] * b[..., 2],
-                      a[..., 0] * b[..., 1] - a[..., 1] * b[..., 0]], axis=-1)
-
-
 def _chain_tangent(E, q, tq, point_frames, dh, T_world_base, hand: BarrettHand):
     """dE (39, 3) for the joint rates tq (11,): ω_e × e − ν_e (see above)."""
     axis, origin, var, A, is_point = _element_tables(point_frames)
     rate = jnp.concatenate([jnp.ones(7, E.dtype), hand.r_k, jnp.ones(3, E.dtype),
                             jnp.broadcast_to(hand.distal_ratio, (3,))])
     W = (rate * tq[var])[:, None] * E[axis]
-    return _cross(A @ W, E) - is_point[:, None] * (A @ _cross(W, E[origin]))
+    return jnp.cross(A @ W, E) - is_point[:, None] * (A @ jnp.cross(W, E[origin]))
 
 
 chain_elements = variable_rule(_elements, _chain_tangent, static=1)
