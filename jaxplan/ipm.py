@@ -486,170 +486,182 @@ def _iteration(p, st: IpmState, cfg: IpmConfig) -> IpmState:
         return jnp.where(resto, jnp.sqrt(mu_) * d_ref2 * (st.x - st.x_ref), grad_f)
 
     err0 = _error(p, st, _residuals(p, grad_obj(st.mu), gt, Jt, st, 0.0, rho))
-    # μ update (monotone): the barrier problem solved well enough
-    err_mu = _error(p, st, _residuals(p, grad_obj(st.mu), gt, Jt, st, st.mu, rho))
-    mu = jnp.where(err_mu <= cfg.kappa_eps * st.mu,
-                   jnp.maximum(cfg.tol / 10.0, jnp.minimum(cfg.kappa_mu * st.mu, st.mu ** cfg.theta_mu)), st.mu)
-    # the Newton system, condensed (the elastic variables eliminated with the slacks)
-    z, y = jnp.where(m, st.z, 0.0), jnp.where(m, st.y, 0.0)
-    s = jnp.where(m, st.s, 1.0)
-    n = jnp.where(el, st.n, 0.0)
-    w = jnp.where(el, st.w, 1.0)
-    dl, du = _gaps(p, st.x)
-    zl, zu = jnp.where(bl, st.zl, 0.0), jnp.where(bu, st.zu, 0.0)
-    grad = grad_obj(mu)
-    r_d, r_p, r_c, r_l, r_u, r_n, r_w, r_y = _residuals(p, grad, gt, Jt, st, mu, rho)
-    denom = s + jnp.where(el, z * n / w, 0.0)  # s/z + n/w = denom/z
-    D = jnp.where(m, z / denom, 0.0)
-    sigma_x = jnp.where(bl, zl / dl, 0.0) + jnp.where(bu, zu / du, 0.0)
-    H = nlp.lagrangian_hessian(p, st.x, -c * y, jnp.where(resto, 0.0, 1.0))
-    K = H + (Jt * D[:, None]).T @ Jt + jnp.diag(sigma_x + jnp.where(resto, jnp.sqrt(mu) * d_ref2, 0.0))
-    L, delta, factored = _cholesky(0.5 * (K + K.T), st.delta, cfg)
-    tau = jnp.maximum(cfg.tau_min, 1.0 - mu)
-
-    def newton(rp):
-        """(direction, primal and dual step lengths) of the factored system with the rows' residual
-        rp: r_p for the Newton step, a second-order correction's c_soc for that."""
-        Dr = jnp.where(m, D * rp + (r_c + s * r_y) / denom - jnp.where(el, z * (r_w + n * r_n) / (w * denom), 0.0),
-                       0.0)
-        rhs = -r_d - Jt.T @ Dr - jnp.where(bl, r_l / dl, 0.0) + jnp.where(bu, r_u / du, 0.0)
-        dx = _chol_solve(L, rhs)
-        dy = jnp.where(m, -(D * (Jt @ dx) + Dr), 0.0)
-        dw = jnp.where(el, r_n - dy, 0.0)
-        dn = jnp.where(el, -(r_w + n * dw) / w, 0.0)
-        d = _Direction(dx=dx, ds=jnp.where(m, Jt @ dx + rp + dn, 0.0), dn=dn, dy=dy, dz=jnp.where(m, dy + r_y, 0.0),
-                       dw=dw, dzl=jnp.where(bl, -(r_l + zl * dx) / dl, 0.0),
-                       dzu=jnp.where(bu, -(r_u - zu * dx) / du, 0.0))
-        a_p_ = jnp.minimum(jnp.minimum(jnp.minimum(_max_step(s, d.ds, tau, m), _max_step(dl, dx, tau, bl)),
-                                       _max_step(du, -dx, tau, bu)), _max_step(n, dn, tau, el))
-        a_d_ = jnp.minimum(jnp.minimum(jnp.minimum(_max_step(z, d.dz, tau, m), _max_step(zl, d.dzl, tau, bl)),
-                                       _max_step(zu, d.dzu, tau, bu)), _max_step(w, dw, tau, el))
-        return d, a_p_, a_d_
-
-    d0, a_p, a_d0 = newton(r_p)
-    dx, ds, dn = d0.dx, d0.ds, d0.dn
-    # filter line search (IPOPT's: switching condition, Armijo or sufficient decrease, filter), on the
-    # lane's problem and its own filter (restoration has one of its own)
-    reset = mu != st.mu
-    f_theta = jnp.where(reset, jnp.inf, jnp.where(resto, st.rfilter_theta, st.filter_theta))
-    f_phi = jnp.where(reset, jnp.inf, jnp.where(resto, st.rfilter_phi, st.filter_phi))
-    theta_max = jnp.where(resto, 1e4, st.theta_max)
-    theta_min = jnp.where(resto, 1e-4, st.theta_min)
-    mu_main = jnp.where(resto, st.mu_main, mu)
-
-    def merit(x_, s_, n_):
-        return _merit(p, x_, s_, n_, resto, mu, mu_main, st.x_ref, rho)
-
-    theta0, phi0 = merit(st.x, s, n)[:2]
-    grad_phi = grad - mu * jnp.where(bl, 1.0 / dl, 0.0) + mu * jnp.where(bu, 1.0 / du, 0.0)
-    dphi = grad_phi @ dx - mu * jnp.sum(jnp.where(m, ds / s, 0.0)) \
-        + jnp.sum(jnp.where(el, rho * dn - mu * dn / jnp.where(el, n, 1.0), 0.0))
-    alpha_min = _alpha_min(theta0, dphi, theta_min)
-
-    def acceptable(alpha, d, alpha_test):
-        """The filter's verdict on x + α d (α_test: the step length of the switching and Armijo
-        conditions, the Newton step's also for a correction): (ok, Armijo step, θ, θ_o, φ_o, s_o,
-        the trial's rows' residual c∘g + n − s)."""
-        theta_t, phi_t, theta_o, phi_o, s_o, gt_t = merit(st.x + alpha * d.dx, s + alpha * d.ds, n + alpha * d.dn)
-        switching = (dphi < 0) & (alpha_test * (-dphi) ** 2.3 > theta0 ** 1.1)
-        armijo = phi_t <= phi0 + cfg.armijo * alpha_test * dphi
-        f_type = switching & (theta0 <= theta_min)
-        decrease = (theta_t <= (1.0 - 1e-5) * theta0) | (phi_t <= phi0 - 1e-8 * theta0)
-        dominated = jnp.any((theta_t >= f_theta) & (phi_t >= f_phi))
-        ok = jnp.isfinite(phi_t) & (theta_t <= theta_max) & ~dominated & jnp.where(f_type, armijo, decrease)
-        rp_t = jnp.where(m, gt_t + alpha * d.dn + n - (s + alpha * d.ds), 0.0)
-        return ok, f_type & armijo, theta_t, theta_o, phi_o, s_o, rp_t
-
-    # the full step first; rejected with θ not decreased, up to max_soc second-order corrections
-    # (IPOPT's: c_soc ← α_soc c_soc + (c∘g + n − s)(trial), the same factorization), until one is
-    # accepted or θ falls by less than κ_soc; then backtracking along the Newton step
-    ok1, arm1, theta1, tho1, pho1, so1, rp1 = acceptable(a_p, d0, a_p)
-
-    def soc_cond(c_):
-        k, done = c_[:2]
-        return (~done) & (k < cfg.max_soc)
-
-    def soc_body(c_):
-        k, _, theta_prev, c_soc, a_soc, rp_t, _, _, _ = c_[:9]
-        c_new = a_soc * c_soc + rp_t
-        d2, a2, ad2 = newton(c_new)
-        ok2, arm2, theta2, tho2, pho2, so2, rp2 = acceptable(a2, d2, a_p)
-        done = ok2 | (theta2 > cfg.kappa_soc * theta_prev)
-        return k + 1, done, theta2, c_new, a2, rp2, ok2, d2, ad2, arm2, tho2, pho2, so2
-
-    inf = jnp.asarray(jnp.inf, jnp.float64)
-    try_soc = ~ok1 & (theta1 >= theta0)
-    (_, _, _, _, a_soc, _, soc_ok, d_soc, a_d_soc, arm_soc, tho_soc, pho_soc, so_soc) = jax.lax.while_loop(
-        soc_cond, soc_body, (jnp.asarray(0), ~try_soc, theta1, r_p, a_p, rp1, jnp.asarray(False), d0, a_d0,
-                             jnp.asarray(False), inf, inf, s))
-
-    def ls_cond(c_):
-        alpha, k, accepted = c_[:3]
-        return (~accepted) & (k < cfg.max_backtracks) & (alpha >= alpha_min)
-
-    def ls_body(c_):
-        alpha, k = c_[:2]
-        ok, armijo_step, _, theta_o, phi_o, s_o, _ = acceptable(alpha, d0, alpha)
-        return jnp.where(ok, alpha, 0.5 * alpha), k + 1, ok, armijo_step, theta_o, phi_o, s_o
-
-    alpha, _, accepted, armijo_step, theta_o, phi_o, s_o = jax.lax.while_loop(
-        ls_cond, ls_body, (jnp.where(ok1 | soc_ok, a_p, 0.5 * a_p), jnp.asarray(1), ok1 | soc_ok, arm1, tho1, pho1,
-                           so1))
-    # a corrected step (only tried where the full step was rejected): its direction, its step lengths
-    d = jax.tree_util.tree_map(lambda a, b: jnp.where(soc_ok, a, b), d_soc, d0)
-    alpha, a_d = jnp.where(soc_ok, a_soc, alpha), jnp.where(soc_ok, a_d_soc, a_d0)
-    armijo_step, theta_o, phi_o, s_o = (jnp.where(soc_ok, a, b) for a, b in ((arm_soc, armijo_step),
-                                                                             (tho_soc, theta_o), (pho_soc, phi_o),
-                                                                             (so_soc, s_o)))
-    dx, ds, dn, dy, dz, dw, dzl, dzu = d.dx, d.ds, d.dn, d.dy, d.dz, d.dw, d.dzl, d.dzu
-    augment = accepted & ~armijo_step
-    slot = jnp.where(resto, st.rfilter_next, st.filter_next) % FILTER
-    f_theta = jnp.where(augment, f_theta.at[slot].set((1.0 - 1e-5) * theta0), f_theta)
-    f_phi = jnp.where(augment, f_phi.at[slot].set(phi0 - 1e-8 * theta0), f_phi)
-    nxt = augment.astype(st.filter_next.dtype)
-    x = st.x + alpha * dx
-    s_new = jnp.where(m, s + alpha * ds, 1.0)
-    n_new = jnp.where(el, n + alpha * dn, 0.0)
-    # restoration ends at an accepted point that the main filter accepts with θ ≤ κ θ(x_R)
-    back = resto & accepted & (theta_o <= cfg.resto_kappa * st.theta_ref) \
-        & ~jnp.any((theta_o >= st.filter_theta) & (phi_o >= st.filter_phi))
-    mu_next = jnp.where(back, st.mu_main, mu)
-
-    # IPOPT's safeguard keeps each multiplier within a factor κ_Σ of its centred value μ/gap
-    def safeguard(v, gap, mask):
-        return jnp.where(mask, jnp.clip(v, mu_next / (cfg.kappa_sigma * gap), cfg.kappa_sigma * mu_next / gap), 0.0)
-
-    dl_n, du_n = _gaps(p, x)
-    z_new = safeguard(z + a_d * dz, s_new, m)
-    zl_new, zu_new = safeguard(zl + a_d * dzl, dl_n, bl), safeguard(zu + a_d * dzu, du_n, bu)
-    w_new = jnp.where(el & ~back, safeguard(w + a_d * dw, jnp.where(el, n_new, 1.0), el), 0.0)
-    # back from restoration: the main problem's slacks s_o there, multipliers centred (mu-based)
-    s_new = jnp.where(back, s_o, s_new)
-    z_c, zl_c, zu_c = _centred_multipliers(p, s_new, dl_n, du_n, mu_next, cfg)
-    z_new, zl_new, zu_new = (jnp.where(back, a, b) for a, b in ((z_c, z_new), (zl_c, zl_new), (zu_c, zu_new)))
-    y_new = jnp.where(back, z_c, jnp.where(m, y + a_d * dy, 0.0))
-    step_ok = factored & jnp.all(jnp.isfinite(dx))
-    new = dataclasses.replace(
-        st, x=x, s=s_new, z=z_new, y=y_new, zl=zl_new, zu=zu_new, mu=mu_next,
-        filter_theta=jnp.where(resto, st.filter_theta, f_theta), filter_phi=jnp.where(resto, st.filter_phi, f_phi),
-        filter_next=st.filter_next + jnp.where(resto, 0, nxt),
-        rfilter_theta=jnp.where(resto, f_theta, st.rfilter_theta), rfilter_phi=jnp.where(resto, f_phi, st.rfilter_phi),
-        rfilter_next=st.rfilter_next + jnp.where(resto, nxt, 0),
-        delta=delta, it=st.it + 1, error=err0, alpha_p=alpha, alpha_d=a_d, resto=resto & ~back,
-        n=jnp.where(back, 0.0, n_new), w=w_new, resto_iter=st.resto_iter + resto.astype(st.resto_iter.dtype))
-    # status at x (before the step): optimal / acceptable / non-finite; a failed step: restoration
-    # (from the main phase), restoration failed (in it); restoration converged: locally infeasible
+    # a lane that stops at x (optimal, acceptable, restoration converged, non-finite) takes no step:
+    # lax.cond skips the step's Hessian and line search where the lane is not batched (one lane)
     acc = jnp.where(resto, 0, jnp.where(err0 <= cfg.acceptable_tol, st.acceptable + 1, 0))
-    main_status = jnp.where(err0 <= cfg.tol, 0, jnp.where(acc >= cfg.acceptable_iter, 1,
-                                                        jnp.where(~step_ok, 3, RUNNING)))
-    resto_status = jnp.where(err0 <= cfg.tol, 2, jnp.where(~step_ok, 3, jnp.where(~accepted, -2, RUNNING)))
-    status = jnp.where(~finite, -13, jnp.where(resto, resto_status, main_status))
-    stop = status != RUNNING
-    kept = dataclasses.replace(st, status=status, error=err0, acceptable=acc)
-    stepped = dataclasses.replace(new, acceptable=acc)
-    entered = _enter_restoration(p, dataclasses.replace(st, error=err0, acceptable=acc), gt, mu, theta0, phi0, cfg)
-    out = jax.tree_util.tree_map(lambda a, b: jnp.where(accepted | resto, a, b), stepped, entered)
-    return jax.tree_util.tree_map(lambda a, b: jnp.where(stop, a, b), kept, out)
+    early = ~finite | (err0 <= cfg.tol) | (~resto & (acc >= cfg.acceptable_iter))
+    early_status = jnp.where(~finite, -13, jnp.where(resto, 2, jnp.where(err0 <= cfg.tol, 0, 1)))
+    early_status = early_status.astype(st.status.dtype)
+
+    def step():
+        # μ update (monotone): the barrier problem solved well enough
+        err_mu = _error(p, st, _residuals(p, grad_obj(st.mu), gt, Jt, st, st.mu, rho))
+        mu = jnp.where(err_mu <= cfg.kappa_eps * st.mu,
+                       jnp.maximum(cfg.tol / 10.0, jnp.minimum(cfg.kappa_mu * st.mu, st.mu ** cfg.theta_mu)), st.mu)
+        # the Newton system, condensed (the elastic variables eliminated with the slacks)
+        z, y = jnp.where(m, st.z, 0.0), jnp.where(m, st.y, 0.0)
+        s = jnp.where(m, st.s, 1.0)
+        n = jnp.where(el, st.n, 0.0)
+        w = jnp.where(el, st.w, 1.0)
+        dl, du = _gaps(p, st.x)
+        zl, zu = jnp.where(bl, st.zl, 0.0), jnp.where(bu, st.zu, 0.0)
+        grad = grad_obj(mu)
+        r_d, r_p, r_c, r_l, r_u, r_n, r_w, r_y = _residuals(p, grad, gt, Jt, st, mu, rho)
+        denom = s + jnp.where(el, z * n / w, 0.0)  # s/z + n/w = denom/z
+        D = jnp.where(m, z / denom, 0.0)
+        sigma_x = jnp.where(bl, zl / dl, 0.0) + jnp.where(bu, zu / du, 0.0)
+        H = nlp.lagrangian_hessian(p, st.x, -c * y, jnp.where(resto, 0.0, 1.0))
+        K = H + (Jt * D[:, None]).T @ Jt + jnp.diag(sigma_x + jnp.where(resto, jnp.sqrt(mu) * d_ref2, 0.0))
+        L, delta, factored = _cholesky(0.5 * (K + K.T), st.delta, cfg)
+        tau = jnp.maximum(cfg.tau_min, 1.0 - mu)
+
+        def newton(rp):
+            """(direction, primal and dual step lengths) of the factored system with the rows' residual
+            rp: r_p for the Newton step, a second-order correction's c_soc for that."""
+            Dr = jnp.where(m, D * rp + (r_c + s * r_y) / denom - jnp.where(el, z * (r_w + n * r_n) / (w * denom), 0.0),
+                           0.0)
+            rhs = -r_d - Jt.T @ Dr - jnp.where(bl, r_l / dl, 0.0) + jnp.where(bu, r_u / du, 0.0)
+            dx = _chol_solve(L, rhs)
+            dy = jnp.where(m, -(D * (Jt @ dx) + Dr), 0.0)
+            dw = jnp.where(el, r_n - dy, 0.0)
+            dn = jnp.where(el, -(r_w + n * dw) / w, 0.0)
+            d = _Direction(dx=dx, ds=jnp.where(m, Jt @ dx + rp + dn, 0.0), dn=dn, dy=dy, dz=jnp.where(m, dy + r_y, 0.0),
+                           dw=dw, dzl=jnp.where(bl, -(r_l + zl * dx) / dl, 0.0),
+                           dzu=jnp.where(bu, -(r_u - zu * dx) / du, 0.0))
+            a_p_ = jnp.minimum(jnp.minimum(jnp.minimum(_max_step(s, d.ds, tau, m), _max_step(dl, dx, tau, bl)),
+                                           _max_step(du, -dx, tau, bu)), _max_step(n, dn, tau, el))
+            a_d_ = jnp.minimum(jnp.minimum(jnp.minimum(_max_step(z, d.dz, tau, m), _max_step(zl, d.dzl, tau, bl)),
+                                           _max_step(zu, d.dzu, tau, bu)), _max_step(w, dw, tau, el))
+            return d, a_p_, a_d_
+
+        d0, a_p, a_d0 = newton(r_p)
+        dx, ds, dn = d0.dx, d0.ds, d0.dn
+        # filter line search (IPOPT's: switching condition, Armijo or sufficient decrease, filter), on the
+        # lane's problem and its own filter (restoration has one of its own)
+        reset = mu != st.mu
+        f_theta = jnp.where(reset, jnp.inf, jnp.where(resto, st.rfilter_theta, st.filter_theta))
+        f_phi = jnp.where(reset, jnp.inf, jnp.where(resto, st.rfilter_phi, st.filter_phi))
+        theta_max = jnp.where(resto, 1e4, st.theta_max)
+        theta_min = jnp.where(resto, 1e-4, st.theta_min)
+        mu_main = jnp.where(resto, st.mu_main, mu)
+
+        def merit(x_, s_, n_):
+            return _merit(p, x_, s_, n_, resto, mu, mu_main, st.x_ref, rho)
+
+        theta0, phi0 = merit(st.x, s, n)[:2]
+        grad_phi = grad - mu * jnp.where(bl, 1.0 / dl, 0.0) + mu * jnp.where(bu, 1.0 / du, 0.0)
+        dphi = grad_phi @ dx - mu * jnp.sum(jnp.where(m, ds / s, 0.0)) \
+            + jnp.sum(jnp.where(el, rho * dn - mu * dn / jnp.where(el, n, 1.0), 0.0))
+        alpha_min = _alpha_min(theta0, dphi, theta_min)
+
+        def acceptable(alpha, d, alpha_test):
+            """The filter's verdict on x + α d (α_test: the step length of the switching and Armijo
+            conditions, the Newton step's also for a correction): (ok, Armijo step, θ, θ_o, φ_o, s_o,
+            the trial's rows' residual c∘g + n − s)."""
+            theta_t, phi_t, theta_o, phi_o, s_o, gt_t = merit(st.x + alpha * d.dx, s + alpha * d.ds, n + alpha * d.dn)
+            switching = (dphi < 0) & (alpha_test * (-dphi) ** 2.3 > theta0 ** 1.1)
+            armijo = phi_t <= phi0 + cfg.armijo * alpha_test * dphi
+            f_type = switching & (theta0 <= theta_min)
+            decrease = (theta_t <= (1.0 - 1e-5) * theta0) | (phi_t <= phi0 - 1e-8 * theta0)
+            dominated = jnp.any((theta_t >= f_theta) & (phi_t >= f_phi))
+            ok = jnp.isfinite(phi_t) & (theta_t <= theta_max) & ~dominated & jnp.where(f_type, armijo, decrease)
+            rp_t = jnp.where(m, gt_t + alpha * d.dn + n - (s + alpha * d.ds), 0.0)
+            return ok, f_type & armijo, theta_t, theta_o, phi_o, s_o, rp_t
+
+        # the full step first; rejected with θ not decreased, up to max_soc second-order corrections
+        # (IPOPT's: c_soc ← α_soc c_soc + (c∘g + n − s)(trial), the same factorization), until one is
+        # accepted or θ falls by less than κ_soc; then backtracking along the Newton step
+        ok1, arm1, theta1, tho1, pho1, so1, rp1 = acceptable(a_p, d0, a_p)
+
+        def soc_cond(c_):
+            k, done = c_[:2]
+            return (~done) & (k < cfg.max_soc)
+
+        def soc_body(c_):
+            k, _, theta_prev, c_soc, a_soc, rp_t, _, _, _ = c_[:9]
+            c_new = a_soc * c_soc + rp_t
+            d2, a2, ad2 = newton(c_new)
+            ok2, arm2, theta2, tho2, pho2, so2, rp2 = acceptable(a2, d2, a_p)
+            done = ok2 | (theta2 > cfg.kappa_soc * theta_prev)
+            return k + 1, done, theta2, c_new, a2, rp2, ok2, d2, ad2, arm2, tho2, pho2, so2
+
+        inf = jnp.asarray(jnp.inf, jnp.float64)
+        try_soc = ~ok1 & (theta1 >= theta0)
+        (_, _, _, _, a_soc, _, soc_ok, d_soc, a_d_soc, arm_soc, tho_soc, pho_soc, so_soc) = jax.lax.while_loop(
+            soc_cond, soc_body, (jnp.asarray(0), ~try_soc, theta1, r_p, a_p, rp1, jnp.asarray(False), d0, a_d0,
+                                 jnp.asarray(False), inf, inf, s))
+
+        def ls_cond(c_):
+            alpha, k, accepted = c_[:3]
+            return (~accepted) & (k < cfg.max_backtracks) & (alpha >= alpha_min)
+
+        def ls_body(c_):
+            alpha, k = c_[:2]
+            ok, armijo_step, _, theta_o, phi_o, s_o, _ = acceptable(alpha, d0, alpha)
+            return jnp.where(ok, alpha, 0.5 * alpha), k + 1, ok, armijo_step, theta_o, phi_o, s_o
+
+        alpha, _, accepted, armijo_step, theta_o, phi_o, s_o = jax.lax.while_loop(
+            ls_cond, ls_body, (jnp.where(ok1 | soc_ok, a_p, 0.5 * a_p), jnp.asarray(1), ok1 | soc_ok, arm1, tho1, pho1,
+                               so1))
+        # a corrected step (only tried where the full step was rejected): its direction, its step lengths
+        d = jax.tree_util.tree_map(lambda a, b: jnp.where(soc_ok, a, b), d_soc, d0)
+        alpha, a_d = jnp.where(soc_ok, a_soc, alpha), jnp.where(soc_ok, a_d_soc, a_d0)
+        armijo_step, theta_o, phi_o, s_o = (jnp.where(soc_ok, a, b) for a, b in ((arm_soc, armijo_step),
+                                                                                 (tho_soc, theta_o), (pho_soc, phi_o),
+                                                                                 (so_soc, s_o)))
+        dx, ds, dn, dy, dz, dw, dzl, dzu = d.dx, d.ds, d.dn, d.dy, d.dz, d.dw, d.dzl, d.dzu
+        augment = accepted & ~armijo_step
+        slot = jnp.where(resto, st.rfilter_next, st.filter_next) % FILTER
+        f_theta = jnp.where(augment, f_theta.at[slot].set((1.0 - 1e-5) * theta0), f_theta)
+        f_phi = jnp.where(augment, f_phi.at[slot].set(phi0 - 1e-8 * theta0), f_phi)
+        nxt = augment.astype(st.filter_next.dtype)
+        x = st.x + alpha * dx
+        s_new = jnp.where(m, s + alpha * ds, 1.0)
+        n_new = jnp.where(el, n + alpha * dn, 0.0)
+        # restoration ends at an accepted point that the main filter accepts with θ ≤ κ θ(x_R)
+        back = resto & accepted & (theta_o <= cfg.resto_kappa * st.theta_ref) \
+            & ~jnp.any((theta_o >= st.filter_theta) & (phi_o >= st.filter_phi))
+        mu_next = jnp.where(back, st.mu_main, mu)
+
+        # IPOPT's safeguard keeps each multiplier within a factor κ_Σ of its centred value μ/gap
+        def safeguard(v, gap, mask):
+            return jnp.where(mask, jnp.clip(v, mu_next / (cfg.kappa_sigma * gap), cfg.kappa_sigma * mu_next / gap), 0.0)
+
+        dl_n, du_n = _gaps(p, x)
+        z_new = safeguard(z + a_d * dz, s_new, m)
+        zl_new, zu_new = safeguard(zl + a_d * dzl, dl_n, bl), safeguard(zu + a_d * dzu, du_n, bu)
+        w_new = jnp.where(el & ~back, safeguard(w + a_d * dw, jnp.where(el, n_new, 1.0), el), 0.0)
+        # back from restoration: the main problem's slacks s_o there, multipliers centred (mu-based)
+        s_new = jnp.where(back, s_o, s_new)
+        z_c, zl_c, zu_c = _centred_multipliers(p, s_new, dl_n, du_n, mu_next, cfg)
+        z_new, zl_new, zu_new = (jnp.where(back, a, b) for a, b in ((z_c, z_new), (zl_c, zl_new), (zu_c, zu_new)))
+        y_new = jnp.where(back, z_c, jnp.where(m, y + a_d * dy, 0.0))
+        step_ok = factored & jnp.all(jnp.isfinite(dx))
+        new = dataclasses.replace(
+            st, x=x, s=s_new, z=z_new, y=y_new, zl=zl_new, zu=zu_new, mu=mu_next,
+            filter_theta=jnp.where(resto, st.filter_theta, f_theta), filter_phi=jnp.where(resto, st.filter_phi, f_phi),
+            filter_next=st.filter_next + jnp.where(resto, 0, nxt),
+            rfilter_theta=jnp.where(resto, f_theta, st.rfilter_theta),
+            rfilter_phi=jnp.where(resto, f_phi, st.rfilter_phi),
+            rfilter_next=st.rfilter_next + jnp.where(resto, nxt, 0),
+            delta=delta, it=st.it + 1, error=err0, alpha_p=alpha, alpha_d=a_d, resto=resto & ~back,
+            n=jnp.where(back, 0.0, n_new), w=w_new, resto_iter=st.resto_iter + resto.astype(st.resto_iter.dtype))
+        # status at x (before the step): optimal / acceptable / non-finite; a failed step: restoration
+        # (from the main phase), restoration failed (in it); restoration converged: locally infeasible
+        acc = jnp.where(resto, 0, jnp.where(err0 <= cfg.acceptable_tol, st.acceptable + 1, 0))
+        main_status = jnp.where(err0 <= cfg.tol, 0, jnp.where(acc >= cfg.acceptable_iter, 1,
+                                                            jnp.where(~step_ok, 3, RUNNING)))
+        resto_status = jnp.where(err0 <= cfg.tol, 2, jnp.where(~step_ok, 3, jnp.where(~accepted, -2, RUNNING)))
+        status = jnp.where(~finite, -13, jnp.where(resto, resto_status, main_status))
+        stop = status != RUNNING
+        kept = dataclasses.replace(st, status=status, error=err0, acceptable=acc)
+        stepped = dataclasses.replace(new, acceptable=acc)
+        entered = _enter_restoration(p, dataclasses.replace(st, error=err0, acceptable=acc), gt, mu, theta0, phi0, cfg)
+        out = jax.tree_util.tree_map(lambda a, b: jnp.where(accepted | resto, a, b), stepped, entered)
+        return jax.tree_util.tree_map(lambda a, b: jnp.where(stop, a, b), kept, out)
+
+    return jax.lax.cond(early, lambda: dataclasses.replace(st, status=early_status, error=err0, acceptable=acc),
+                        step)
 
 
 def _run(p, st: IpmState, limit, cfg: IpmConfig) -> IpmState:
@@ -701,6 +713,9 @@ def _init_batch(programs, starts, cfg: IpmConfig) -> IpmState:
 
 
 def _advance_batch(programs, states, limits, cfg: IpmConfig) -> IpmState:
+    if limits.shape[0] == 1:  # one lane: not batched, so that a stopping iteration skips its step (lax.cond)
+        one = _run(*_take((programs, states, limits), 0), cfg)
+        return jax.tree_util.tree_map(lambda a: a[None], one)
     return jax.vmap(lambda p, st, limit: _run(p, st, limit, cfg))(programs, states, limits)
 
 

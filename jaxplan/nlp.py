@@ -50,6 +50,10 @@ class Group:
     cols: tuple
     fn: Callable
     families: tuple
+    subset: Callable | None = None
+    """subset(z, data, rows) -> (f_part, g (R,)): the objective part and only the rows `rows` (R,)
+    int (indices into this group's rows) of fn, by the same formulas; lets a solver carry the rows
+    that matter without computing the others (`restrict`). None: the group's rows come whole."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -140,6 +144,71 @@ def make_layout(n: int, groups, data) -> Layout:
         _LAYOUTS[key] = Layout(n, groups, row, tuple(group_rows),
                                tuple((k, tuple(v)) for k, v in fam.items()))
     return _LAYOUTS[key]
+
+
+@pytree_dataclass
+class _Part:
+    """The data of one group of a restricted program: the original data and, for a group that
+    restricts, its rows (R,) int."""
+
+    data: Any
+    rows: jnp.ndarray | None = None
+
+
+@dataclasses.dataclass(frozen=True)
+class _PartFn:
+    """Group k's function in a restricted program: whole, or the subset of its rows that the data
+    names (`subset`: which rows these are is a value, so the layout fixes no sparsity in the block)."""
+
+    group: Group
+    k: int
+    subset: bool
+
+    def __call__(self, z, data):
+        part = data[self.k]
+        if not self.subset:
+            return self.group.fn(z, part.data)
+        f, g = self.group.subset(z, part.data, part.rows)
+        return f, (g,)
+
+
+RESTRICT_MIN = 32
+"""A restricted group's rows are padded to the next power of two, at least this (fewer layouts)."""
+
+
+def restrict(p: Program, keep):
+    """(program, rows): p carrying only the rows `keep` (m,) bool of p's mask in each group that can
+    evaluate a subset (`Group.subset`), padded to a power of two (≥ RESTRICT_MIN; pads repeat a kept
+    row, off the mask), the other groups whole with the mask p.row_mask & keep; rows (m',) int: each
+    row's index in p. (p with that mask, None) when no group restricts or no group gets smaller.
+    The restricted program has the family "subset" for a restricted group's rows; f, x and the bounds
+    are p's."""
+    keep = onp.asarray(keep, bool) & onp.asarray(p.row_mask, bool)
+    lay = p.layout
+    parts, groups, rows, smaller = [], [], [], False
+    for k, (grp, (a, b)) in enumerate(zip(lay.groups, lay.group_rows)):
+        idx = onp.nonzero(keep[a:b])[0]
+        size = max(RESTRICT_MIN, lanes_bucket(len(idx)))
+        if grp.subset is None or size >= b - a:
+            parts.append(_Part(p.data)), rows.append(onp.arange(a, b))
+            groups.append(Group(grp.cols, _PartFn(grp, k, False), grp.families))
+            continue
+        smaller = True
+        pad = onp.concatenate([idx, onp.full(size - len(idx), idx[-1] if len(idx) else 0)])
+        parts.append(_Part(p.data, jnp.asarray(pad, jnp.int32))), rows.append(a + pad)
+        groups.append(Group(grp.cols, _PartFn(grp, k, True), ("subset",)))
+    mask = jnp.asarray(keep)
+    if not smaller:
+        return dataclasses.replace(p, row_mask=mask), None
+    rows = onp.concatenate(rows)
+    sub_mask = keep[rows].copy()
+    first = onp.zeros(len(rows), bool)
+    first[onp.unique(rows, return_index=True)[1]] = True
+    sub_mask &= first  # a pad repeats a kept row: only the first copy is a row of the program
+    data = canonical(tuple(parts))
+    layout = make_layout(lay.n, groups, data)
+    return Program(data, p.lower, p.upper, jnp.asarray(sub_mask), jnp.asarray(onp.asarray(p.row_scale)[rows]),
+                   p.distance, layout), rows
 
 
 def program(n: int, groups, data, lower, upper, row_mask=None, row_scale=None, distance=None) -> Program:
@@ -293,7 +362,8 @@ _STRUCTURES: dict = {}
 def analyze(p: Program, probes: int = 3, seed: int = 0) -> Structure:
     """The sparse structure of p's layout (cached per layout and data shapes): Jacobian entries of
     each group block, and Hessian entries of each group's (cols × cols) block, nonzero at one of
-    `probes` random points in the bounds (Hessian with random multipliers in [0.5, 1.5])."""
+    `probes` random points in the bounds (Hessian with random multipliers in [0.5, 1.5]); a restricted
+    group's (`restrict`) whole block, since which rows it holds is a value of its data."""
     key = (p.layout, shape_key(p.data))
     if key in _STRUCTURES:
         return _STRUCTURES[key]
@@ -315,6 +385,9 @@ def analyze(p: Program, probes: int = 3, seed: int = 0) -> Structure:
     block = onp.zeros((n, n), bool)
     for grp, (a, b) in zip(lay.groups, lay.group_rows):
         cols = onp.asarray(grp.cols, dtype=int)
+        if isinstance(grp.fn, _PartFn) and grp.fn.subset:  # rows chosen by value: the whole block
+            jmask[onp.ix_(onp.arange(a, b), cols)] = True
+            hmask[onp.ix_(cols, cols)] = True
         r, c = onp.nonzero(jmask[a:b][:, cols])
         jr.append(r + a), jc.append(cols[c])
         block[onp.ix_(cols, cols)] = True

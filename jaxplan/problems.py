@@ -346,19 +346,84 @@ def _samples_min_jerk(d: BounceData):
     return bd.theta_0 + P @ coef, b
 
 
-def _bounce_fn(x, d: BounceData):
+def _bounce_postures(x, d: BounceData):
+    """(f = Σλ(x_0 − x)², the postures θ(t_i) (N, 22) at the sample times)."""
     th0 = d.boundary.theta_0
     th_b = theta_b_from_x(x, th0, d.free_hands)
     m, b = _samples_min_jerk(d)
-    Q = m + b[:, None] * (th_b - th0)
+    x0 = x_from_theta_jnp(th0, d.free_hands)
+    return jnp.sum(d.lam * (x0 - x) ** 2), m + b[:, None] * (th_b - th0)
 
+
+def _bounce_fn(x, d: BounceData):
+    f, Q = _bounce_postures(x, d)
     at = lambda q, eo, et, psi: posture_rows(d.robot, q, d.arms, eo, et, psi, d.arm_arm)  # noqa: E731
     (obs, tar, body, aa), S = jax.vmap(at)(Q, d.eps_obs, d.eps_tar, d.psi)
     own = jax.vmap(lambda Ss, e: own_target_rows(Ss, d.arms, e))(S, d.eps_own) if d.arms.own_target_on \
         else jnp.zeros(0)
-    x0 = x_from_theta_jnp(th0, d.free_hands)
-    f = jnp.sum(d.lam * (x0 - x) ** 2)
     return f, (obs, tar, own, body, aa)
+
+
+def _bounce_row_counts(d: BounceData) -> tuple:
+    """Rows per sample of each family of BOUNCE_FAMILIES (in `_bounce_fn`'s order; 0 where off)."""
+    n, K = d.arms.num_spheres, d.arms.obstacle_index.shape[1]
+    lo, hi = OWN_TARGET_SPHERES
+    n_sel = n - ARM_ARM_FIRST if n > 15 else ARM_ARM_LAST - ARM_ARM_FIRST
+    return (2 * K * n, 2 * n if d.arms.other_target_on else 0, 2 * (hi - lo) if d.arms.own_target_on else 0, 6,
+            n_sel * n_sel if d.arm_arm else 0)
+
+
+def _take(a, i):
+    """Rows i (R,) of a (M, k) as a product with their one-hot matrix, whose transpose (reverse mode)
+    is a product too, where a gather's is a scatter."""
+    return jax.nn.one_hot(i, a.shape[0], dtype=a.dtype) @ a
+
+
+def _bounce_subset(x, d: BounceData, rows):
+    """(f, the rows `rows` (R,) of `_bounce_fn`'s g alone): the postures' spheres at every sample,
+    then one clearance per requested row (its family, sample and pair decoded from its index), the
+    same formulas as `_bounce_fn`'s (`nlp.Group.subset`)."""
+    f, Q = _bounce_postures(x, d)
+    S, body_p, body_r = jax.vmap(lambda q: posture_geometry(d.robot, q, d.arms)[:3])(Q)
+    ad, N, n = d.arms, Q.shape[0], d.arms.num_spheres
+    per = _bounce_row_counts(d)
+    K = ad.obstacle_index.shape[1]
+    n_sel = per[4] and int(round(per[4] ** 0.5))
+    starts = onp.cumsum([0] + [N * c for c in per])
+    lo, own_per = OWN_TARGET_SPHERES[0], max(per[2] // 2, 1)
+    fam = jnp.sum(rows[:, None] >= jnp.asarray(starts[1:-1])[None, :], axis=1)
+    j = rows - jnp.asarray(starts[:-1])[fam]
+    width = jnp.asarray([max(c, 1) for c in per])[fam]
+    i_s, k = j // width, j % width
+    # sphere–box rows: obstacles (side, slot, sphere), other target (side, sphere), own target
+    side = jnp.where(fam == 0, k // max(K * n, 1), jnp.where(fam == 1, k // n, k // own_per)) % 2
+    sphere = jnp.where(fam == 2, lo + k % own_per, k % n) % n
+    S_flat = S.reshape(-1, 4)
+    sph = _take(S_flat, (i_s * 2 + side) * n + sphere)
+    boxes = [jax.tree_util.tree_map(lambda a: a[side], ad.other_target),
+             jax.tree_util.tree_map(lambda a: a[side], ad.own_target)]
+    keep = True
+    if K:
+        slot = (k % (K * n)) // n
+        box_i = ad.obstacle_index[side, slot]
+        boxes.insert(0, jax.tree_util.tree_map(lambda a: a[box_i], ad.obstacles))
+        keep = jnp.where(fam == 0, ad.obstacle_on[side, slot] & (sphere < ad.exempt_from[side, box_i]), True)
+    pick = jnp.clip(fam - (0 if K else 1), 0, len(boxes) - 1)
+    box = jax.tree_util.tree_map(lambda *a: jnp.stack(a)[pick, jnp.arange(len(rows))], *boxes)
+    eps = jnp.stack([d.eps_obs[i_s], d.eps_tar[i_s], d.eps_own[i_s]])[jnp.clip(fam, 0, 2), jnp.arange(len(rows))]
+    clear = jax.vmap(lambda s_, b_, e_: sphere_solid_clearance(s_, b_, e_, ad.exact_boxes))(sph, box, eps)
+    box_row = jnp.where(keep, clear, EXEMPT_ROW)
+    # body rows (side, point) and arm–arm rows (left sphere a, right sphere b)
+    b_at = (i_s * 2 + (k // 3) % 2) * 3 + k % 3
+    torso = lambda pt, r: torso_clearance(pt, r, d.robot.torso_center, d.robot.torso_size)  # noqa: E731
+    body = jax.vmap(torso)(_take(body_p.reshape(-1, 3), b_at), body_r.reshape(-1)[b_at])
+    if n_sel:
+        a, b = (k // n_sel) % n_sel, k % n_sel
+        left, right = (_take(S_flat, (i_s * 2 + sd) * n + ARM_ARM_FIRST + t) for sd, t in ((1, a), (0, b)))
+        aa = jax.vmap(sphere_sphere_clearance)(left, right, d.psi[i_s])
+    else:
+        aa = jnp.zeros(len(rows))
+    return f, jnp.where(fam <= 2, box_row, jnp.where(fam == 3, body, aa))
 
 
 def x_from_theta_jnp(theta, free_hands: bool):
@@ -405,7 +470,7 @@ def bounce_row_mask(layout, ad: ArmsData, num_real: int, num_samples: int, own_r
     return mask
 
 
-BOUNCE_GROUPS = {n: Group(tuple(range(n)), _bounce_fn, BOUNCE_FAMILIES) for n in (14, 18)}
+BOUNCE_GROUPS = {n: Group(tuple(range(n)), _bounce_fn, BOUNCE_FAMILIES, _bounce_subset) for n in (14, 18)}
 
 
 def bounce_program(d: BounceData, lo, hi, num_real: int, own_rows, row_scaling: dict | None = None) -> Program:

@@ -53,6 +53,9 @@ class SolvePolicy:
     """P#b: when x̄ (θ_b = θ_0) satisfies every row, return it without the solver."""
     least_distance: bool = True
     """P#b: the solver starts from least-distance QP steps (its objective is a distance to x̄)."""
+    restrict_rows: bool = True
+    """The solver gets a program that computes only the screened rows (`nlp.restrict`, where its
+    groups can: P#b), not every row with the others off the mask."""
     screen: float | None = 10.0
     """Row screening threshold on c·g (None: every row carried)."""
     screen_scaling: tuple = ()
@@ -249,9 +252,24 @@ def _solve_once_many(solver, programs, x0s, warms, least_distance, scales):
             for (sol, stats), (t, k, tc) in zip(outs, extra)]
 
 
-def screened_many(solver, programs, x0s, thresholds, scales, warms, least_distance=False) -> list:
+def _expanded(program, rows, sol, stats):
+    """A restricted program's (`nlp.restrict`) Solution as one of the full `program`: its rows g
+    evaluated at x (the time added to the stats), the multipliers at their rows, 0 elsewhere."""
+    t0 = time.perf_counter()
+    _, g = nlp.values(program, sol.x)
+    g = onp.asarray(g)
+    t = time.perf_counter() - t0
+    mult, on = onp.zeros(program.layout.m), onp.asarray(sol.mult_g) != 0.0
+    mult[rows[on]] = onp.asarray(sol.mult_g)[on]
+    return (dataclasses.replace(sol, g=g, mult_g=mult),
+            dataclasses.replace(stats, solve_time=stats.solve_time + t, eval_time=stats.eval_time + t))
+
+
+def screened_many(solver, programs, x0s, thresholds, scales, warms, least_distance=False, restrict=True) -> list:
     """`screened` of several programs together: each round solves every lane that needs another
-    one in one `solve_jobs` call. thresholds, scales, warms: one per lane."""
+    one in one `solve_jobs` call. thresholds, scales, warms: one per lane. `restrict`: the solver
+    gets the program restricted to the passed rows (`nlp.restrict`: groups that can evaluate a
+    subset of their rows compute only those), else all rows with the passed ones on the mask."""
     L = len(programs)
     masks = [onp.asarray(p.row_mask, bool) for p in programs]
     bounds = [(onp.asarray(p.lower, float), onp.asarray(p.upper, float)) for p in programs]
@@ -264,9 +282,12 @@ def screened_many(solver, programs, x0s, thresholds, scales, warms, least_distan
     runs, iterations, result = [[] for _ in range(L)], [0] * L, [None] * L
     active = list(range(L))
     while active:
-        outs = _solve_once_many(solver, [with_mask(programs[i], passed[i]) for i in active],
-                                [x_start[i] for i in active], [warms[i] for i in active], least_distance,
-                                [scales[i] for i in active])
+        posed = [nlp.restrict(programs[i], passed[i]) if restrict else (with_mask(programs[i], passed[i]), None)
+                 for i in active]
+        outs = _solve_once_many(solver, [q for q, _ in posed], [x_start[i] for i in active],
+                                [warms[i] for i in active], least_distance,
+                                [scales[i] if r is None else scales[i][r] for i, (_, r) in zip(active, posed)])
+        outs = [out if r is None else _expanded(programs[i], r, *out) for i, (_, r), out in zip(active, posed, outs)]
         again = []
         for i, (sol, stats) in zip(active, outs):
             runs[i].append(stats)
@@ -288,13 +309,13 @@ def screened_many(solver, programs, x0s, thresholds, scales, warms, least_distan
              runs[i][0].plus(*runs[i][1:])) for i in range(L)]
 
 
-def screened(solver, program, x0, threshold, scale, warm=None, least_distance=False):
+def screened(solver, program, x0, threshold, scale, warm=None, least_distance=False, restrict=True):
     """Solve with row screening: the solver carries only the masked rows with c·g < threshold at
     x0 (c = `scale`, (m,)); at its solution every masked row is evaluated, and if one left out is
     below threshold/2 (or violated), the rows below the threshold there are added and the solver
     runs again from that solution (at most SCREEN_ROUNDS runs). The result is a solution of the full
     program: every left-out row is inactive, with a zero multiplier. threshold None: one solve."""
-    return screened_many(solver, [program], [x0], [threshold], [scale], [warm], least_distance)[0]
+    return screened_many(solver, [program], [x0], [threshold], [scale], [warm], least_distance, restrict)[0]
 
 
 def _dry(program, x0):
@@ -350,7 +371,7 @@ def solve_bounce_many(policy: SolvePolicy, solver, posed: list) -> list:
     scales = [_screen_vector(policy, p) for p in progs]
     x0s = [posed[i].x0 for i in todo]
     first = screened_many(solver, progs, x0s, [policy.screen] * len(todo), scales,
-                          [solver.warm_options] * len(todo), policy.least_distance)
+                          [solver.warm_options] * len(todo), policy.least_distance, policy.restrict_rows)
     lanes = {}
     for k, (i, (sol, stats)) in enumerate(zip(todo, first)):
         if stats.ldp_steps:
@@ -371,7 +392,8 @@ def solve_bounce_many(policy: SolvePolicy, solver, posed: list) -> list:
         if not failing:
             break
         res = screened_many(solver, [progs[k] for k in failing], [x0s[k] for k in failing],
-                            [policy.screen] * len(failing), [scales[k] for k in failing], [options] * len(failing))
+                            [policy.screen] * len(failing), [scales[k] for k in failing], [options] * len(failing),
+                            restrict=policy.restrict_rows)
         for k, (sol, stats) in zip(failing, res):
             v = lanes[k]
             v["sol"], v["it"] = sol, v["it"] + int(sol.iterations)

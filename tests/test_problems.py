@@ -123,3 +123,82 @@ def test_ipopt_adapter_hs071():
     assert onp.allclose(sol.x, [1.0, 4.74299963, 3.82114998, 1.37940829], atol=1e-6)
     assert abs(sol.f - 17.0140173) < 1e-6
     assert sol.max_violation < 1e-6 and sol.mult_g.min() >= 0.0
+
+
+BOUNCE_CASES = [(t, n) for t, n in CASES if n.endswith("b")]
+
+
+@pytest.mark.parametrize("task,name", BOUNCE_CASES)
+def test_restricted_rows_are_the_full_programs(task, name):
+    """A P#b restricted to some rows (`nlp.restrict`, `Group.subset`) has the full program's values,
+    Jacobian and Lagrangian Hessian on those rows; rows drawn from every family, exempt and masked
+    rows included (the latter leave the restricted mask)."""
+    b = built(task)[name]
+    p = b.program
+    lo, hi = onp.asarray(p.lower), onp.asarray(p.upper)
+    rng = onp.random.default_rng(zlib.crc32(name.encode()) % 1000)
+    x = onp.clip(b.x0 + 0.3 * (lo + (hi - lo) * rng.random(p.n) - b.x0), lo, hi)
+    keep = onp.zeros(p.m, bool)
+    for fam, ranges in p.layout.family_slices.items():
+        for a, c in ranges:
+            keep[rng.choice(onp.arange(a, c), size=min(5, c - a), replace=False)] = True
+    _, g = nlp.values(p, x)
+    exempt = onp.nonzero(onp.asarray(g) == P.EXEMPT_ROW)[0]
+    keep[exempt[:3]] = True
+    off = onp.nonzero(~onp.asarray(p.row_mask))[0]
+    keep[off[:3]] = True
+    sub, rows = nlp.restrict(p, keep)
+    assert rows is not None and sub.m == max(nlp.RESTRICT_MIN, nlp.lanes_bucket(keep.sum() - len(off[:3])))
+    on = onp.asarray(sub.row_mask)
+    assert set(rows[on]) == set(onp.nonzero(keep & onp.asarray(p.row_mask))[0])
+    f, grad, g, J = (onp.asarray(v) for v in nlp.first(p, x))
+    fs, grads, gs, Js = (onp.asarray(v) for v in nlp.first(sub, x))
+    assert fs == pytest.approx(f, rel=1e-14) and onp.allclose(grads, grad, rtol=1e-13, atol=0)
+    assert onp.abs(gs - g[rows]).max() <= 1e-12 * onp.abs(g[rows]).max()
+    assert onp.abs(Js - J[rows]).max() <= 1e-12 * onp.abs(J[rows]).max()
+    assert onp.array_equal(onp.asarray(sub.row_scale), onp.asarray(p.row_scale)[rows])
+    lam_s = onp.where(on, rng.uniform(0.5, 1.5, sub.m), 0.0)
+    lam = onp.zeros(p.m)
+    lam[rows[on]] = lam_s[on]
+    H, Hs = onp.asarray(nlp.hessian(p, x, lam, 0.7)), onp.asarray(nlp.hessian(sub, x, lam_s, 0.7))
+    assert onp.abs(Hs - H).max() <= 1e-10 * onp.abs(H).max()
+    # the restricted Jacobian against central differences of the restricted rows
+    Jfd = central_jacobian(lambda z: onp.asarray(nlp.values(sub, z)[1]), x)
+    assert relative_error(Js[on], Jfd[on]) <= 1e-6
+
+
+def test_restrict_whole_when_nothing_gets_smaller():
+    """Programs without a subset (P#a) or with most rows kept come back whole, on the mask."""
+    pa = built("task2")["P1a1"].program
+    keep = onp.zeros(pa.m, bool)
+    keep[:5] = True
+    q, rows = nlp.restrict(pa, keep)
+    assert rows is None and q.layout == pa.layout and onp.array_equal(onp.asarray(q.row_mask), keep)
+    pb = built("task2")["P3b"].program
+    q, rows = nlp.restrict(pb, onp.ones(pb.m, bool))
+    if nlp.lanes_bucket(int(onp.asarray(pb.row_mask).sum())) >= pb.m:
+        assert rows is None and q.layout == pb.layout
+    else:  # enough rows are off the mask that the kept ones fit a smaller program
+        assert q.m < pb.m and onp.array_equal(rows[onp.asarray(q.row_mask)], onp.nonzero(onp.asarray(pb.row_mask))[0])
+    full = dataclasses.replace(pb, row_mask=jnp.ones(pb.m, bool))
+    q, rows = nlp.restrict(full, onp.ones(pb.m, bool))
+    assert rows is None and q.layout == pb.layout
+    q, rows = nlp.restrict(pb, onp.zeros(pb.m, bool))
+    assert q.m == nlp.RESTRICT_MIN and not onp.asarray(q.row_mask).any()
+
+
+def test_screened_solve_on_restricted_rows_equals_masked():
+    """The planner's P#b solve (known optimum, screening, least-distance start, IPOPT) on the
+    restricted program gives the solution of the masked full one: x, f, g and multipliers of
+    every row."""
+    from jaxplan import strategies
+
+    b = built("task2")["P2b"]  # its θ_b = θ_0 breaks rows: a solver runs
+    solver = ipopt.IpoptSolver()
+    out = {r: strategies.solve(strategies.SolvePolicy(restrict_rows=r), solver, b) for r in (False, True)}
+    a, c = out[False].solution, out[True].solution
+    assert a.status == c.status == 0 and out[True].stats.rows_passed == out[False].stats.rows_passed > 0
+    assert onp.abs(a.x - c.x).max() <= 1e-9 and c.f == pytest.approx(a.f, rel=1e-9)
+    assert len(c.g) == len(c.mult_g) == b.program.m
+    assert onp.abs(onp.asarray(a.g) - onp.asarray(c.g)).max() <= 1e-6
+    assert onp.allclose(c.mult_g, a.mult_g, rtol=1e-6, atol=1e-9 * onp.abs(a.mult_g).max())
