@@ -7,7 +7,8 @@ read the program (its row mask, row scale, distance objective and data) and pass
 the solver:
 - known optimum: a weighted-distance program whose x̄ satisfies every row is solved at x̄;
 - least-distance start: linearized least-distance QP steps give a primal–dual start;
-- row screening: an active-set wrapper that only edits the row mask;
+- row screening: an active-set wrapper that hands the solver the screened rows' program
+  (`nlp.restrict`: only those rows computed, where the program's groups can) or edits the row mask;
 - the P#a hand-pose IK start, the reaching fallback and multi-start retries;
 - P#b retries with other warm-start options.
 One frozen `SolvePolicy` holds the choices; the outcome is a `Solved` record.
@@ -96,7 +97,7 @@ def _screen_vector(policy: SolvePolicy, program) -> onp.ndarray:
 
 
 def with_mask(program, mask):
-    """The program with another row mask (the only edit a strategy makes to the rows)."""
+    """The program with another row mask (all rows computed, the others never constrain)."""
     return dataclasses.replace(program, row_mask=jnp.asarray(mask, bool))
 
 
