@@ -872,7 +872,7 @@ class IpmSolver:
         prepared = [self._start(p, x, s, w) for p, x, s, w in jobs]
         groups = {}
         for i, ((p, _, _, _), (cfg, _, _)) in enumerate(zip(jobs, prepared)):
-            groups.setdefault((p.layout, cfg), []).append(i)
+            groups.setdefault((nlp.shape_key(p), cfg), []).append(i)  # the layout and every leaf's shape
         out = [None] * len(jobs)
         for (_, cfg), idx in groups.items():
             for a in range(0, len(idx), self.max_lanes):

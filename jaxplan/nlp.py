@@ -163,6 +163,9 @@ class _PartFn:
     group: Group
     k: int
     subset: bool
+    source: Layout
+    """The full program's layout: restricted programs of other shapes (samples, obstacle slots,
+    spheres) never share a layout, though their row counts may be equal."""
 
     def __call__(self, z, data):
         part = data[self.k]
@@ -191,12 +194,12 @@ def restrict(p: Program, keep):
         size = max(RESTRICT_MIN, lanes_bucket(len(idx)))
         if grp.subset is None or size >= b - a:
             parts.append(_Part(p.data)), rows.append(onp.arange(a, b))
-            groups.append(Group(grp.cols, _PartFn(grp, k, False), grp.families))
+            groups.append(Group(grp.cols, _PartFn(grp, k, False, lay), grp.families))
             continue
         smaller = True
         pad = onp.concatenate([idx, onp.full(size - len(idx), idx[-1] if len(idx) else 0)])
         parts.append(_Part(p.data, jnp.asarray(pad, jnp.int32))), rows.append(a + pad)
-        groups.append(Group(grp.cols, _PartFn(grp, k, True), ("subset",)))
+        groups.append(Group(grp.cols, _PartFn(grp, k, True, lay), ("subset",)))
     mask = jnp.asarray(keep)
     if not smaller:
         return dataclasses.replace(p, row_mask=mask), None

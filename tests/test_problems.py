@@ -202,3 +202,16 @@ def test_screened_solve_on_restricted_rows_equals_masked():
     assert len(c.g) == len(c.mult_g) == b.program.m
     assert onp.abs(onp.asarray(a.g) - onp.asarray(c.g)).max() <= 1e-6
     assert onp.allclose(c.mult_g, a.mult_g, rtol=1e-6, atol=1e-9 * onp.abs(a.mult_g).max())
+
+
+def test_restricted_layouts_of_other_shapes_differ():
+    """Two P#b of one variable count but other sample counts, restricted to as many rows, have
+    different layouts (a batched solver groups lanes by layout and stacks their data)."""
+    progs = [built("task2")[n].program for n in ("P1b", "P3b")]
+    assert progs[0].n == progs[1].n and len(progs[0].data.taus) != len(progs[1].data.taus)
+    subs = []
+    for p in progs:
+        keep = onp.zeros(p.m, bool)
+        keep[onp.nonzero(onp.asarray(p.row_mask))[0][:20]] = True
+        subs.append(nlp.restrict(p, keep)[0])
+    assert subs[0].m == subs[1].m == nlp.RESTRICT_MIN and subs[0].layout != subs[1].layout
