@@ -646,13 +646,9 @@ def _iteration(p, st: IpmState, cfg: IpmConfig) -> IpmState:
             rfilter_next=st.rfilter_next + jnp.where(resto, nxt, 0),
             delta=delta, it=st.it + 1, error=err0, alpha_p=alpha, alpha_d=a_d, resto=resto & ~back,
             n=jnp.where(back, 0.0, n_new), w=w_new, resto_iter=st.resto_iter + resto.astype(st.resto_iter.dtype))
-        # status at x (before the step): optimal / acceptable / non-finite; a failed step: restoration
-        # (from the main phase), restoration failed (in it); restoration converged: locally infeasible
-        acc = jnp.where(resto, 0, jnp.where(err0 <= cfg.acceptable_tol, st.acceptable + 1, 0))
-        main_status = jnp.where(err0 <= cfg.tol, 0, jnp.where(acc >= cfg.acceptable_iter, 1,
-                                                            jnp.where(~step_ok, 3, RUNNING)))
-        resto_status = jnp.where(err0 <= cfg.tol, 2, jnp.where(~step_ok, 3, jnp.where(~accepted, -2, RUNNING)))
-        status = jnp.where(~finite, -13, jnp.where(resto, resto_status, main_status))
+        # a failed step (the lane did not stop at x, `early`): stalled, or restoration failed (in it);
+        # a step the line search rejects in the main phase enters restoration
+        status = jnp.where(~step_ok, 3, jnp.where(resto & ~accepted, -2, RUNNING)).astype(st.status.dtype)
         stop = status != RUNNING
         kept = dataclasses.replace(st, status=status, error=err0, acceptable=acc)
         stepped = dataclasses.replace(new, acceptable=acc)

@@ -127,10 +127,16 @@ def vs_box(S, box: Boxes, eps, exact: bool):
     return jax.vmap(lambda s: sphere_solid_clearance(s, box, eps, exact))(S)
 
 
+def arm_arm_last(n: int) -> int:
+    """One past the last sphere of the arm–arm rows of an arm of n spheres: 9, or all n (spheres 4..15
+    and the carried ones) when the hands hold objects (n > 15)."""
+    return n if n > 15 else ARM_ARM_LAST
+
+
 def arm_arm_rows(S, gamma):
     """‖p_L − p_R‖² − (r_L + r_R + γ)² for spheres 4..9 of both arms (4..15 + carried when the
     hands hold objects, reference §2.5); S (2, n, 4) -> (n_sel, n_sel) mm²."""
-    hi = S.shape[1] if S.shape[1] > 15 else ARM_ARM_LAST
+    hi = arm_arm_last(S.shape[1])
     a, b = S[1, ARM_ARM_FIRST:hi], S[0, ARM_ARM_FIRST:hi]
     return jax.vmap(lambda s: jax.vmap(lambda t: sphere_sphere_clearance(s, t, gamma))(b))(a)
 
@@ -364,13 +370,13 @@ def _bounce_fn(x, d: BounceData):
     return f, (obs, tar, own, body, aa)
 
 
-def _bounce_row_counts(d: BounceData) -> tuple:
-    """Rows per sample of each family of BOUNCE_FAMILIES (in `_bounce_fn`'s order; 0 where off)."""
+def _bounce_row_counts(d: BounceData, n_sel: int) -> tuple:
+    """Rows per sample of each family of BOUNCE_FAMILIES (in `_bounce_fn`'s order; 0 where off), with
+    n_sel spheres per arm in the arm–arm rows (0 where off)."""
     n, K = d.arms.num_spheres, d.arms.obstacle_index.shape[1]
     lo, hi = OWN_TARGET_SPHERES
-    n_sel = n - ARM_ARM_FIRST if n > 15 else ARM_ARM_LAST - ARM_ARM_FIRST
     return (2 * K * n, 2 * n if d.arms.other_target_on else 0, 2 * (hi - lo) if d.arms.own_target_on else 0, 6,
-            n_sel * n_sel if d.arm_arm else 0)
+            n_sel * n_sel)
 
 
 def _take(a, i):
@@ -386,9 +392,9 @@ def _bounce_subset(x, d: BounceData, rows):
     f, Q = _bounce_postures(x, d)
     S, body_p, body_r = jax.vmap(lambda q: posture_geometry(d.robot, q, d.arms)[:3])(Q)
     ad, N, n = d.arms, Q.shape[0], d.arms.num_spheres
-    per = _bounce_row_counts(d)
+    n_sel = arm_arm_last(n) - ARM_ARM_FIRST if d.arm_arm else 0
+    per = _bounce_row_counts(d, n_sel)
     K = ad.obstacle_index.shape[1]
-    n_sel = per[4] and int(round(per[4] ** 0.5))
     starts = onp.cumsum([0] + [N * c for c in per])
     lo, own_per = OWN_TARGET_SPHERES[0], max(per[2] // 2, 1)
     fam = jnp.sum(rows[:, None] >= jnp.asarray(starts[1:-1])[None, :], axis=1)
