@@ -177,13 +177,19 @@ class _PartFn:
 
 RESTRICT_MIN = 32
 """A restricted group's rows are padded to the next power of two, at least this (fewer layouts)."""
+RESTRICT_FRACTION = 0.125
+"""A group is restricted only when its padded rows are at most this fraction of its rows: a subset's
+row costs more than a row of the whole group (its family, sample and pair gathered per row); Task
+2's P1b and P3b evaluated as fast restricted as whole at 0.15-0.30 of their rows, 1.3-2x faster at
+0.02-0.07 (`benchmarks/restricted_rows.py`, 2026-12-17)."""
 
 
 def restrict(p: Program, keep):
     """(program, rows): p carrying only the rows `keep` (m,) bool of p's mask in each group that can
-    evaluate a subset (`Group.subset`), padded to a power of two (≥ RESTRICT_MIN; pads repeat a kept
-    row, off the mask), the other groups whole with the mask p.row_mask & keep; rows (m',) int: each
-    row's index in p. (p with that mask, None) when no group restricts or no group gets smaller.
+    evaluate a subset (`Group.subset`) and whose kept rows, padded to a power of two (≥ RESTRICT_MIN;
+    pads repeat a kept row, off the mask), are at most RESTRICT_FRACTION of its rows; the other groups
+    whole with the mask p.row_mask & keep; rows (m',) int: each row's index in p. (p with that mask,
+    None) when no group restricts.
     The restricted program has the family "subset" for a restricted group's rows; f, x and the bounds
     are p's."""
     keep = onp.asarray(keep, bool) & onp.asarray(p.row_mask, bool)
@@ -192,7 +198,7 @@ def restrict(p: Program, keep):
     for k, (grp, (a, b)) in enumerate(zip(lay.groups, lay.group_rows)):
         idx = onp.nonzero(keep[a:b])[0]
         size = max(RESTRICT_MIN, lanes_bucket(len(idx)))
-        if grp.subset is None or size >= b - a:
+        if grp.subset is None or size > RESTRICT_FRACTION * (b - a):
             parts.append(_Part(p.data)), rows.append(onp.arange(a, b))
             groups.append(Group(grp.cols, _PartFn(grp, k, False, lay), grp.families))
             continue

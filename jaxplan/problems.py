@@ -379,12 +379,6 @@ def _bounce_row_counts(d: BounceData, n_sel: int) -> tuple:
             n_sel * n_sel)
 
 
-def _take(a, i):
-    """Rows i (R,) of a (M, k) as a product with their one-hot matrix, whose transpose (reverse mode)
-    is a product too, where a gather's is a scatter."""
-    return jax.nn.one_hot(i, a.shape[0], dtype=a.dtype) @ a
-
-
 def _bounce_subset(x, d: BounceData, rows):
     """(f, the rows `rows` (R,) of `_bounce_fn`'s g alone): the postures' spheres at every sample,
     then one clearance per requested row (its family, sample and pair decoded from its index), the
@@ -405,7 +399,7 @@ def _bounce_subset(x, d: BounceData, rows):
     side = jnp.where(fam == 0, k // max(K * n, 1), jnp.where(fam == 1, k // n, k // own_per)) % 2
     sphere = jnp.where(fam == 2, lo + k % own_per, k % n) % n
     S_flat = S.reshape(-1, 4)
-    sph = _take(S_flat, (i_s * 2 + side) * n + sphere)
+    sph = S_flat[(i_s * 2 + side) * n + sphere]
     boxes = [jax.tree_util.tree_map(lambda a: a[side], ad.other_target),
              jax.tree_util.tree_map(lambda a: a[side], ad.own_target)]
     keep = True
@@ -422,10 +416,10 @@ def _bounce_subset(x, d: BounceData, rows):
     # body rows (side, point) and arm–arm rows (left sphere a, right sphere b)
     b_at = (i_s * 2 + (k // 3) % 2) * 3 + k % 3
     torso = lambda pt, r: torso_clearance(pt, r, d.robot.torso_center, d.robot.torso_size)  # noqa: E731
-    body = jax.vmap(torso)(_take(body_p.reshape(-1, 3), b_at), body_r.reshape(-1)[b_at])
+    body = jax.vmap(torso)(body_p.reshape(-1, 3)[b_at], body_r.reshape(-1)[b_at])
     if n_sel:
         a, b = (k // n_sel) % n_sel, k % n_sel
-        left, right = (_take(S_flat, (i_s * 2 + sd) * n + ARM_ARM_FIRST + t) for sd, t in ((1, a), (0, b)))
+        left, right = (S_flat[(i_s * 2 + sd) * n + ARM_ARM_FIRST + t] for sd, t in ((1, a), (0, b)))
         aa = jax.vmap(sphere_sphere_clearance)(left, right, d.psi[i_s])
     else:
         aa = jnp.zeros(len(rows))

@@ -168,21 +168,22 @@ def test_restricted_rows_are_the_full_programs(task, name):
 
 
 def test_restrict_whole_when_nothing_gets_smaller():
-    """Programs without a subset (P#a) or with most rows kept come back whole, on the mask."""
+    """Programs without a subset (P#a), or whose kept rows would be more than RESTRICT_FRACTION of a
+    group's rows, come back whole, on the mask; a quarter or less restricts."""
     pa = built("task2")["P1a1"].program
     keep = onp.zeros(pa.m, bool)
     keep[:5] = True
     q, rows = nlp.restrict(pa, keep)
     assert rows is None and q.layout == pa.layout and onp.array_equal(onp.asarray(q.row_mask), keep)
     pb = built("task2")["P3b"].program
-    q, rows = nlp.restrict(pb, onp.ones(pb.m, bool))
-    if nlp.lanes_bucket(int(onp.asarray(pb.row_mask).sum())) >= pb.m:
+    on = onp.nonzero(onp.asarray(pb.row_mask))[0]
+    for keep in (onp.ones(pb.m, bool), onp.isin(onp.arange(pb.m), on[:int(0.26 * pb.m)])):
+        q, rows = nlp.restrict(pb, keep)
         assert rows is None and q.layout == pb.layout
-    else:  # enough rows are off the mask that the kept ones fit a smaller program
-        assert q.m < pb.m and onp.array_equal(rows[onp.asarray(q.row_mask)], onp.nonzero(onp.asarray(pb.row_mask))[0])
-    full = dataclasses.replace(pb, row_mask=jnp.ones(pb.m, bool))
-    q, rows = nlp.restrict(full, onp.ones(pb.m, bool))
-    assert rows is None and q.layout == pb.layout
+        assert onp.array_equal(onp.asarray(q.row_mask), keep & onp.asarray(pb.row_mask))
+    size = nlp.lanes_bucket(int(nlp.RESTRICT_FRACTION * pb.m)) // 2  # a power of two within the fraction
+    q, rows = nlp.restrict(pb, onp.isin(onp.arange(pb.m), on[:size]))
+    assert q.m == size and onp.array_equal(rows[onp.asarray(q.row_mask)], on[:size])
     q, rows = nlp.restrict(pb, onp.zeros(pb.m, bool))
     assert q.m == nlp.RESTRICT_MIN and not onp.asarray(q.row_mask).any()
 
