@@ -357,11 +357,13 @@ def _max_step(v, dv, tau, mask):
 @pytree_dataclass
 class Start:
     """Where and how a lane starts, as traced values (lanes with other starts or barrier options
-    share one compiled loop): x0 (n,), row multipliers z0 (m,, unscaled, used where `dual`), μ_0 and
-    IPOPT's bound_push / bound_frac."""
+    share one compiled loop): x0 (n,), row multipliers z0 (m,, unscaled) and bound multipliers zl,
+    zu (n,) (used where `dual`), μ_0 and IPOPT's bound_push / bound_frac."""
 
     x: jnp.ndarray
     z: jnp.ndarray
+    zl: jnp.ndarray
+    zu: jnp.ndarray
     dual: jnp.ndarray
     mu: jnp.ndarray
     bound_push: jnp.ndarray
@@ -370,10 +372,12 @@ class Start:
     """A primal–dual start's row multipliers are at least mult_push·μ/s (its centred value)."""
 
 
-def make_start(p, x0, cfg: IpmConfig, mu_init=None, z0=None) -> Start:
-    """The Start of x0 (and row multipliers z0 when given) with cfg's μ_0 (or mu_init) and pushes."""
+def make_start(p, x0, cfg: IpmConfig, mu_init=None, z0=None, zl0=None, zu0=None) -> Start:
+    """The Start of x0 (and, for a primal–dual start, row multipliers z0 and bound multipliers zl0,
+    zu0, 0 where not given) with cfg's μ_0 (or mu_init) and pushes."""
     f64 = jnp.float64
-    return Start(x=jnp.asarray(x0, f64), z=jnp.zeros(p.layout.m, f64) if z0 is None else jnp.asarray(z0, f64),
+    zeros = lambda k, v: jnp.zeros(k, f64) if v is None else jnp.asarray(v, f64)  # noqa: E731
+    return Start(x=jnp.asarray(x0, f64), z=zeros(p.layout.m, z0), zl=zeros(p.n, zl0), zu=zeros(p.n, zu0),
                  dual=jnp.asarray(z0 is not None), mu=jnp.asarray(cfg.mu_init if mu_init is None else mu_init, f64),
                  bound_push=jnp.asarray(cfg.bound_push, f64), bound_frac=jnp.asarray(cfg.bound_frac, f64),
                  mult_push=jnp.asarray(cfg.mult_push, f64))
@@ -383,7 +387,8 @@ def init_state(p, start: Start, cfg: IpmConfig) -> IpmState:
     """The start: x0 pushed into the bounds' interior (IPOPT's bound_push / bound_frac), slacks
     s = max(c∘g(x), push), multipliers by cfg.bound_mult_init_method (constant: all
     bound_mult_init_val; mu-based: z = min(μ/s, mult_init_max), z_l = μ/(x − lower), z_u =
-    μ/(upper − x)) or, for a primal–dual start, z = max(z0/c, mult_push·μ/s) and z_l, z_u centred."""
+    μ/(upper − x)) or, for a primal–dual start, z = max(z0/c, mult_push·μ/s), z_l = max(zl0,
+    mult_push·μ/(x − lower)), z_u = max(zu0, mult_push·μ/(upper − x))."""
     mu = start.mu
     lo, up = p.lower, p.upper
     bl, bu = _bound_masks(p)
@@ -402,8 +407,10 @@ def init_state(p, start: Start, cfg: IpmConfig) -> IpmState:
     z_c, zl_c, zu_c = _centred_multipliers(p, s, dl, du, mu, cfg)
     z = jnp.where(m, jnp.where(start.dual, jnp.maximum(start.z / p.row_scale, start.mult_push * mu / s),
                                v if constant else z_c), 0.0)
-    zl = jnp.where(start.dual | (not constant), zl_c, jnp.where(bl, v, 0.0))
-    zu = jnp.where(start.dual | (not constant), zu_c, jnp.where(bu, v, 0.0))
+    zl = jnp.where(start.dual, jnp.where(bl, jnp.maximum(start.zl, start.mult_push * zl_c), 0.0),
+                   zl_c if not constant else jnp.where(bl, v, 0.0))
+    zu = jnp.where(start.dual, jnp.where(bu, jnp.maximum(start.zu, start.mult_push * zu_c), 0.0),
+                   zu_c if not constant else jnp.where(bu, v, 0.0))
     zero = jnp.asarray(0.0, jnp.float64)
     theta0 = jnp.sum(jnp.where(m, jnp.abs(gt - s), 0.0))
     empty = jnp.full(FILTER, jnp.inf)
@@ -845,7 +852,7 @@ class IpmSolver:
         """(static cfg, Start) of one job: the traced fields (TRACED) in the Start, defaults in cfg."""
         if start is not None:
             cfg = self.run_config(self.primal_dual_options)
-            st = make_start(program, start.x, cfg, None, start.mult_g)
+            st = make_start(program, start.x, cfg, None, start.mult_g, start.mult_lower, start.mult_upper)
         else:
             cfg = self.run_config(warm)
             st = make_start(program, x0, cfg)
