@@ -3,7 +3,9 @@
 Sequential linearization (Gauss–Newton SQP): at x_k solve the least-distance QP
   min Σ w (x − x̄)²  s.t.  g(x_k) + J(x_k)(x − x_k) ≥ 0,  lo ≤ x ≤ hi
 exactly, by Lawson & Hanson's LDP reduction to non-negative least squares (scipy.optimize.nnls),
-which also gives the QP's multipliers. Near a solution whose rows are nearly linear (P#b: θ_b close
+which also gives the QP's multipliers; from the second step on, first on the previous step's active
+set (an equality-constrained QP, taken where its multipliers are ≥ 0 and every other row holds: then
+it is the QP's solution; else NNLS). Near a solution whose rows are nearly linear (P#b: θ_b close
 to θ_0) a few steps land next to the optimum with its active set and multipliers, from which an
 interior-point solver needs few iterations. Host side (numpy); knows nothing about robots.
 """
@@ -11,6 +13,7 @@ interior-point solver needs few iterations. Host side (numpy); knows nothing abo
 import dataclasses
 
 import numpy as onp
+from scipy.linalg import solve_triangular
 from scipy.optimize import nnls
 
 
@@ -23,13 +26,37 @@ class LdpStep:
     """(m,) ≥ 0: multipliers of the rows g + J dx ≥ 0 for the objective Σ w (x − x̄)²."""
     mult_lo: onp.ndarray
     mult_hi: onp.ndarray
+    active: onp.ndarray | None = None
+    """Indices of the rows with a positive multiplier among [rows, finite lower bounds, finite upper
+    bounds] (the warm start of the next step)."""
+    warm: bool = False
+    """Solved on the given active set (no NNLS)."""
 
 
-def ldp_step(g, J, x, w, xbar, lo, hi, row_scale=None):
+def _on_active_set(G, h, active):
+    """min ‖y‖² s.t. G y ≥ h by the equality-constrained problem of the rows `active` (G_a y = h_a,
+    by the QR factors of G_aᵀ): (y, u ≥ 0 the multipliers of ½‖y‖² on those rows) where it is the
+    solution (G_a of full rank, u ≥ 0, every row holding to 1e-12 of its size), else None."""
+    if not 0 < len(active) <= G.shape[1]:
+        return None
+    Q, R = onp.linalg.qr(G[active].T)  # G_aᵀ = Q R, y = Q R⁻ᵀ h_a, u = R⁻¹ R⁻ᵀ h_a
+    d = onp.abs(onp.diag(R))
+    if d.min() <= 1e-10 * d.max():
+        return None
+    v = solve_triangular(R, h[active], trans="T")
+    y, u = Q @ v, solve_triangular(R, v)
+    tol = 1e-12 * (1.0 + onp.abs(h) + onp.abs(G) @ onp.abs(y))
+    if not (onp.isfinite(u).all() and u.min() >= 0.0 and onp.all(G @ y >= h - tol)):
+        return None
+    return y, u
+
+
+def ldp_step(g, J, x, w, xbar, lo, hi, row_scale=None, active=None):
     """The linearized least-distance QP at x (see the module docstring); None when infeasible.
 
     g (m,), J (m, n) dense, x, w > 0, xbar, lo, hi (n,); row_scale (m,) > 0 rescales the rows for
-    conditioning (the solution and the returned multipliers are those of the unscaled rows).
+    conditioning (the solution and the returned multipliers are those of the unscaled rows);
+    active: a guess of the active rows (LdpStep.active of the step before), tried first.
     """
     g, J = onp.asarray(g, float), onp.asarray(J, float)
     lo, hi = onp.asarray(lo, float), onp.asarray(hi, float)
@@ -46,19 +73,26 @@ def ldp_step(g, J, x, w, xbar, lo, hi, row_scale=None):
     s = 1.0 / onp.sqrt(w)  # x' = x̄ + s·y: min ‖y‖² s.t. G y >= h
     G = A * s[None, :]
     h = b - A @ xbar
-    E = onp.vstack([G.T, h[None, :]])
-    f = onp.zeros(n + 1)
-    f[n] = 1.0
-    u, _ = nnls(E, f, maxiter=50 * (m + 2 * n))
-    r = E @ u - f
-    if not onp.isfinite(r).all() or -r[n] < 1e-12:
-        return None  # the linearized rows are inconsistent
-    y = -r[:n] / r[n]
-    mu = 2.0 * u / (-r[n])  # for Σ w (x − x̄)² = ‖y‖² (LDP's own multipliers are for ½‖y‖²)
+    found = None if active is None else _on_active_set(G, h, onp.asarray(active, int))
+    if found is not None:
+        y, ua = found
+        mu = onp.zeros(A.shape[0])
+        mu[active] = 2.0 * ua  # for Σ w (x − x̄)² = ‖y‖² (the multipliers above are for ½‖y‖²)
+    else:
+        E = onp.vstack([G.T, h[None, :]])
+        f = onp.zeros(n + 1)
+        f[n] = 1.0
+        u, _ = nnls(E, f, maxiter=50 * (m + 2 * n))
+        r = E @ u - f
+        if not onp.isfinite(r).all() or -r[n] < 1e-12:
+            return None  # the linearized rows are inconsistent
+        y = -r[:n] / r[n]
+        mu = 2.0 * u / (-r[n])  # for Σ w (x − x̄)² = ‖y‖² (LDP's own multipliers are for ½‖y‖²)
     mult_lo, mult_hi = onp.zeros(n), onp.zeros(n)
     k = m + int(has_lo.sum())
     mult_lo[has_lo], mult_hi[has_hi] = mu[m:k], mu[k:]
-    return LdpStep(x=xbar + s * y, mult_g=c * mu[:m], mult_lo=mult_lo, mult_hi=mult_hi)
+    return LdpStep(x=xbar + s * y, mult_g=c * mu[:m], mult_lo=mult_lo, mult_hi=mult_hi,
+                   active=onp.nonzero(mu > 0.0)[0], warm=found is not None)
 
 
 @dataclasses.dataclass
@@ -94,7 +128,8 @@ def sequential_ldp_many(linearize, xs, ws, xbars, los, his, row_scales=None, max
             break
         going = []
         for i, (g, J) in zip(active, linearize(active, [x[i] for i in active])):
-            s = ldp_step(g, J, x[i], ws[i], xbars[i], los[i], his[i], row_scales[i])
+            s = ldp_step(g, J, x[i], ws[i], xbars[i], los[i], his[i], row_scales[i],
+                         None if best[i] is None else best[i].active)
             if s is None:
                 continue
             move = float(onp.max(onp.abs(s.x - x[i])))

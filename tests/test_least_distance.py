@@ -39,6 +39,30 @@ def test_ldp_step_satisfies_the_kkt_conditions_of_its_qp(seed):
     assert onp.abs(s.mult_hi[fh] * (hi - s.x)[fh]).max() < 1e-8
 
 
+@pytest.mark.parametrize("seed", range(4))
+def test_ldp_step_on_the_previous_active_set_is_the_qps_solution(seed):
+    """A step started on the active set of the step before (a nearby QP) gives the NNLS solution and
+    multipliers; a wrong guess (too many rows, a row that must not be active) falls back to NNLS."""
+    rng = onp.random.default_rng(seed)
+    n, m = 6, 40
+    J, x, x_f = rng.normal(size=(m, n)), rng.normal(size=n), rng.uniform(-1.0, 1.0, n)
+    g = onp.abs(rng.normal(size=m)) - J @ (x_f - x)
+    w, xbar, c = rng.uniform(0.5, 3.0, n), rng.normal(size=n), rng.uniform(0.1, 10.0, m)
+    lo, hi = -2.0 * onp.ones(n), 2.0 * onp.ones(n)
+    first = ldp_step(g, J, x, w, xbar, lo, hi, c)
+    assert first is not None and not first.warm and len(first.active) > 0
+    g2, J2 = g + 1e-4 * rng.normal(size=m), J + 1e-4 * rng.normal(size=(m, n))
+    cold = ldp_step(g2, J2, x, w, xbar, lo, hi, c)
+    inactive = onp.setdiff1d(onp.arange(m), cold.active)[:1]
+    for guess, warm in ((first.active, True), (onp.arange(n + 1), False),
+                        (onp.union1d(first.active, inactive), False)):
+        s = ldp_step(g2, J2, x, w, xbar, lo, hi, c, guess)
+        assert s.warm == warm
+        assert onp.abs(s.x - cold.x).max() < 1e-10
+        for a, b in ((s.mult_g, cold.mult_g), (s.mult_lo, cold.mult_lo), (s.mult_hi, cold.mult_hi)):
+            assert onp.abs(a - b).max() < 1e-9 * max(1.0, onp.abs(b).max())
+
+
 def test_ldp_step_reports_inconsistent_rows():
     # x >= 1 and x <= 0
     J = onp.array([[1.0], [-1.0]])
