@@ -835,7 +835,8 @@ class IpmSolver:
     """A start from a primal–dual estimate (the least-distance steps): μ_0 and the pushes below tol/10,
     so that a start at a KKT point can pass the first test. Task 2's P1b at t_b 0.3, 0.5, 0.7 took
     30, 29, 20 iterations in all with 1e-8 and 24, 24, 19 with 1e-9, the same optima; 14 perturbed
-    P1b from their least-distance starts 1–9 (10 of them 1) where 1e-8 took 2–10 (2026-12-17)."""
+    P1b from their least-distance starts 1–9 (10 of them 1) where 1e-8 took 2–10 (2026-12-17, with
+    the bounds' multipliers centred; with the steps' bound multipliers Task 2's P#b take 0)."""
 
     def __init__(self, config: IpmConfig = IpmConfig(), options=None, max_lanes: int = 256, segment: int = 40):
         self.config = config
