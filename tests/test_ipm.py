@@ -208,3 +208,22 @@ def test_planner_on_the_ipm_agrees_with_ipopt_on_task1_movement_1():
         assert abs(ra.objective - rb.objective) <= 1e-6 * max(1.0, abs(rb.objective)), (ra.name, ra.objective,
                                                                                        rb.objective)
         assert onp.abs(ra.x - rb.x).max() <= 1e-4, ra.name
+
+
+def test_a_primal_dual_start_at_a_kkt_point_with_an_active_bound_stops_there():
+    """min 0.01((x_1 + 1)² + (x_2 − 0.5)²), 0 ≤ x ≤ 1, x_1 + x_2 ≤ 5: the optimum (0, 0.5) has x_1 at its
+    lower bound with multiplier 0.02. A primal–dual start there (IpmSolver.primal_dual_options) with
+    that bound multiplier passes the first test (0 iterations); without it (the bound's start then
+    mult_push·μ/gap) the dual infeasibility 0.02 needs steps to the same point."""
+    def fn(x, data):
+        return 0.01 * ((x[0] + 1.0) ** 2 + (x[1] - 0.5) ** 2), (jnp.stack([5.0 - x[0] - x[1]]),)
+
+    p = program(2, [Group((0, 1), fn, ("sum",))], jnp.zeros(0), onp.zeros(2), onp.ones(2))
+    cfg = ipm.IpmSolver().run_config(ipm.IpmSolver.primal_dual_options)
+    x, z = onp.array([0.0, 0.5]), onp.zeros(1)
+    with_bound = ipm.solve_from(p, ipm.make_start(p, x, cfg, None, z, onp.array([0.02, 0.0]), onp.zeros(2)), cfg)
+    without = ipm.solve_from(p, ipm.make_start(p, x, cfg, None, z), cfg)
+    assert int(with_bound.status) == 0 and int(with_bound.iterations) == 0
+    assert abs(float(with_bound.mult_lower[0]) - 0.02) < 1e-12
+    assert int(without.status) == 0 and int(without.iterations) > 0
+    assert onp.abs(onp.asarray(without.x) - x).max() < 1e-6 and abs(float(without.mult_lower[0]) - 0.02) < 1e-6
