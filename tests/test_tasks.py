@@ -50,7 +50,11 @@ def test_task_is_solved_and_verified(task, tmp_path, robot, capsys):
     assert in_jax["passed"] and in_jax["distances"] == "jax"
     for a, b in zip(in_jax["stages"], rep["stages"]):
         assert abs(a["true_min_distance_mm"] - b["true_min_distance_mm"]) <= 1e-6
-        assert a["true_worst"] == b["true_worst"]
+        # the same arm and box; the sample may be the next one: an optimum holds several samples at
+        # the clearance ε, whose distances tie to 1e-6 (Task 2's movement 3 at t = 4.22 / 4.23 s)
+        wa, wb = a["true_worst"], b["true_worst"]
+        assert (wa["arm"], wa["box"]) == (wb["arm"], wb["box"])
+        assert abs(wa["t"] - wb["t"]) <= 1.01 * b["T"] / (b["samples"] - 1)
     for j in rep["junctions"]:
         assert j["position"] < 1e-9 and j["velocity"] < 1e-9
     for errs in rep["hand_errors"].values():
