@@ -40,22 +40,18 @@ def evaluators(last, sizes, repeats):
     print("evaluators at x0 on R random masked rows, ms (all rows masked / restricted to R):")
     print(f"{'problem':<8} {'m':>5} {'R':>5} {'R/m':>5} {'(f, g)':>15} {'(f, ∇f, g, J)':>15} {'∇²L':>15}")
     rng = onp.random.default_rng(0)
-    fraction, nlp.RESTRICT_FRACTION = nlp.RESTRICT_FRACTION, 1.0
-    try:
-        for name in ("P1b", "P3b"):
-            p, x = last[name].program, jnp.asarray(last[name].x0)
-            on = onp.nonzero(onp.asarray(p.row_mask))[0]
-            for R in (r for r in sizes if r <= len(on)):
-                keep = onp.zeros(p.m, bool)
-                keep[rng.choice(on, R, replace=False)] = True
-                progs = (strategies.with_mask(p, keep), nlp.restrict(p, keep)[0])
-                t = [[_median_ms(lambda q=q: ev(q), repeats) for q in progs]
-                     for ev in (lambda q: nlp.values(q, x), lambda q: nlp.first(q, x),
-                                lambda q: nlp.hessian(q, x, jnp.zeros(q.m)))]
-                print(f"{name:<8} {p.m:>5} {progs[1].m:>5} {progs[1].m / p.m:>5.2f} "
-                      + " ".join(f"{a:>6.2f} / {c:<6.2f}" for a, c in t), flush=True)
-    finally:
-        nlp.RESTRICT_FRACTION = fraction
+    for name in ("P1b", "P3b"):
+        p, x = last[name].program, jnp.asarray(last[name].x0)
+        on = onp.nonzero(onp.asarray(p.row_mask))[0]
+        for R in (r for r in sizes if r <= len(on)):
+            keep = onp.zeros(p.m, bool)
+            keep[rng.choice(on, R, replace=False)] = True
+            progs = (strategies.with_mask(p, keep), nlp.restrict(p, keep, fraction=1.0)[0])
+            t = [[_median_ms(lambda q=q: ev(q), repeats) for q in progs]
+                 for ev in (lambda q: nlp.values(q, x), lambda q: nlp.first(q, x),
+                            lambda q: nlp.hessian(q, x, jnp.zeros(q.m)))]
+            print(f"{name:<8} {p.m:>5} {progs[1].m:>5} {progs[1].m / p.m:>5.2f} "
+                  + " ".join(f"{a:>6.2f} / {c:<6.2f}" for a, c in t), flush=True)
 
 
 def solves(pl, last, solver_names, repeats):
@@ -77,9 +73,9 @@ def solves(pl, last, solver_names, repeats):
                         ts[r].append(1e3 * out[r].stats.solve_time)
                 a, c = out[False], out[True]
                 passed = c.stats.rows_passed
-                _, g0 = nlp.values(b.program, b.x0)
-                keep = onp.asarray(b.program.row_mask) & (
-                    onp.asarray(g0) * strategies._screen_vector(policy, b.program) < policy.screen)
+                x0 = onp.clip(b.x0, onp.asarray(b.program.lower), onp.asarray(b.program.upper))
+                keep = strategies.screened_rows(b.program, x0, policy.screen,
+                                                strategies._screen_vector(policy, b.program))
                 m_on = nlp.restrict(b.program, keep)[0].m
                 ma, mc = statistics.median(ts[False]), statistics.median(ts[True])
                 print(f"{sname:<6} {screen:<9} {name:<8} {passed:>6} {m_on:>5} {ma:>8.1f} {mc:>8.1f} {ma / mc:>8.2f} "

@@ -73,7 +73,8 @@ def ldp_step(g, J, x, w, xbar, lo, hi, row_scale=None, active=None):
     s = 1.0 / onp.sqrt(w)  # x' = x̄ + s·y: min ‖y‖² s.t. G y >= h
     G = A * s[None, :]
     h = b - A @ xbar
-    found = None if active is None else _on_active_set(G, h, onp.asarray(active, int))
+    active = None if active is None else onp.asarray(active, int)
+    found = None if active is None else _on_active_set(G, h, active)
     if found is not None:
         y, ua = found
         mu = onp.zeros(A.shape[0])

@@ -184,21 +184,23 @@ row costs more than a row of the whole group (its family, sample and pair gather
 0.02-0.07 (`benchmarks/restricted_rows.py`, 2026-12-17)."""
 
 
-def restrict(p: Program, keep):
+def restrict(p: Program, keep, fraction: float | None = None):
     """(program, rows): p carrying only the rows `keep` (m,) bool of p's mask in each group that can
     evaluate a subset (`Group.subset`) and whose kept rows, padded to a power of two (≥ RESTRICT_MIN;
-    pads repeat a kept row, off the mask), are at most RESTRICT_FRACTION of its rows; the other groups
+    pads repeat a kept row, off the mask), are at most `fraction` (default RESTRICT_FRACTION) of its
+    rows; the other groups
     whole with the mask p.row_mask & keep; rows (m',) int: each row's index in p. (p with that mask,
     None) when no group restricts.
     The restricted program has the family "subset" for a restricted group's rows; f, x and the bounds
     are p's."""
     keep = onp.asarray(keep, bool) & onp.asarray(p.row_mask, bool)
+    fraction = RESTRICT_FRACTION if fraction is None else fraction
     lay = p.layout
     parts, groups, rows, smaller = [], [], [], False
     for k, (grp, (a, b)) in enumerate(zip(lay.groups, lay.group_rows)):
         idx = onp.nonzero(keep[a:b])[0]
         size = max(RESTRICT_MIN, lanes_bucket(len(idx)))
-        if grp.subset is None or size > RESTRICT_FRACTION * (b - a):
+        if grp.subset is None or size > fraction * (b - a):
             parts.append(_Part(p.data)), rows.append(onp.arange(a, b))
             groups.append(Group(grp.cols, _PartFn(grp, k, False, lay), grp.families))
             continue

@@ -266,6 +266,16 @@ def _expanded(program, rows, sol, stats):
             dataclasses.replace(stats, solve_time=stats.solve_time + t, eval_time=stats.eval_time + t))
 
 
+def screened_rows(program, x, threshold, scale) -> onp.ndarray:
+    """(m,) bool: the masked rows that screening passes at x, c·g(x) < threshold (c = `scale`, (m,);
+    threshold None: every masked row)."""
+    mask = onp.asarray(program.row_mask, bool)
+    if threshold is None:
+        return mask.copy()
+    _, g = nlp.values(program, x)
+    return mask & (onp.asarray(g) * scale < threshold)
+
+
 def screened_many(solver, programs, x0s, thresholds, scales, warms, least_distance=False, restrict=True) -> list:
     """`screened` of several programs together: each round solves every lane that needs another
     one in one `solve_jobs` call. thresholds, scales, warms: one per lane. `restrict`: the solver
@@ -275,11 +285,7 @@ def screened_many(solver, programs, x0s, thresholds, scales, warms, least_distan
     masks = [onp.asarray(p.row_mask, bool) for p in programs]
     bounds = [(onp.asarray(p.lower, float), onp.asarray(p.upper, float)) for p in programs]
     x_start = [onp.clip(onp.asarray(x, dtype=onp.float64), lo, hi) for x, (lo, hi) in zip(x0s, bounds)]
-    passed = [m.copy() for m in masks]
-    for i, th in enumerate(thresholds):
-        if th is not None:
-            _, g0 = nlp.values(programs[i], x_start[i])
-            passed[i] &= onp.asarray(g0) * scales[i] < th
+    passed = [screened_rows(p, x, th, c) for p, x, th, c in zip(programs, x_start, thresholds, scales)]
     runs, iterations, result = [[] for _ in range(L)], [0] * L, [None] * L
     active = list(range(L))
     while active:
