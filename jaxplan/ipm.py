@@ -397,8 +397,8 @@ def init_state(p, start: Start, cfg: IpmConfig) -> IpmState:
     pl = jnp.minimum(start.bound_push * jnp.maximum(1.0, jnp.abs(jnp.where(bl, lo, 0.0))), start.bound_frac * width)
     pu = jnp.minimum(start.bound_push * jnp.maximum(1.0, jnp.abs(jnp.where(bu, up, 0.0))), start.bound_frac * width)
     x = jnp.clip(start.x, jnp.where(bl, lo0 + pl, -jnp.inf), jnp.where(bu, up0 - pu, jnp.inf))
-    _, grad, g, J = nlp.first_order(p, x)
-    gt = _scaled_rows(p, g)
+    f, grad, g, J = nlp.first_order(p, x)
+    gt, Jt, finite = _scaled_first_order(p, f, grad, g, J)
     m = p.row_mask
     s = _pushed_slacks(p, gt, start.bound_push)
     dl, du = _gaps(p, x)
@@ -414,16 +414,21 @@ def init_state(p, start: Start, cfg: IpmConfig) -> IpmState:
     zero = jnp.asarray(0.0, jnp.float64)
     theta0 = jnp.sum(jnp.where(m, jnp.abs(gt - s), 0.0))
     empty = jnp.full(FILTER, jnp.inf)
-    Jt = jnp.where(m[:, None], p.row_scale[:, None] * J, 0.0)
     y = jnp.where(start.dual, z, _least_squares_multipliers(grad - zl + zu, Jt, z, cfg.constr_mult_init_max))
-    return IpmState(x=x, s=s, z=z, y=y, zl=zl, zu=zu, mu=mu, filter_theta=empty, filter_phi=empty,
-                    filter_next=jnp.asarray(0), theta_max=1e4 * jnp.maximum(1.0, theta0),
-                    theta_min=1e-4 * jnp.maximum(1.0, theta0), delta=zero,
-                    it=jnp.asarray(0), status=jnp.asarray(RUNNING), acceptable=jnp.asarray(0),
-                    error=jnp.asarray(jnp.inf, jnp.float64), alpha_p=zero, alpha_d=zero,
-                    resto=jnp.asarray(False), n=jnp.zeros_like(s), w=jnp.zeros_like(s), mu_main=mu, x_ref=x,
-                    theta_ref=zero, rfilter_theta=empty, rfilter_phi=empty, rfilter_next=jnp.asarray(0),
-                    resto_iter=jnp.asarray(0))
+    st = IpmState(x=x, s=s, z=z, y=y, zl=zl, zu=zu, mu=mu, filter_theta=empty, filter_phi=empty,
+                  filter_next=jnp.asarray(0), theta_max=1e4 * jnp.maximum(1.0, theta0),
+                  theta_min=1e-4 * jnp.maximum(1.0, theta0), delta=zero,
+                  it=jnp.asarray(0), status=jnp.asarray(RUNNING), acceptable=jnp.asarray(0),
+                  error=jnp.asarray(jnp.inf, jnp.float64), alpha_p=zero, alpha_d=zero,
+                  resto=jnp.asarray(False), n=jnp.zeros_like(s), w=jnp.zeros_like(s), mu_main=mu, x_ref=x,
+                  theta_ref=zero, rfilter_theta=empty, rfilter_phi=empty, rfilter_next=jnp.asarray(0),
+                  resto_iter=jnp.asarray(0))
+    # iteration 0's stopping test (optimal or non-finite: the status it would set there), so that a
+    # start at a solution (a converged least-distance start) needs no iteration call; the
+    # acceptable count is left to the iterations
+    err0 = _error(p, st, _residuals(p, grad, gt, Jt, st, 0.0, cfg.resto_penalty))
+    status = jnp.where(~finite, -13, jnp.where(err0 <= cfg.tol, 0, RUNNING)).astype(st.status.dtype)
+    return dataclasses.replace(st, status=status, error=err0)
 
 
 def _least_squares_multipliers(q, Jt, z, cap):
@@ -473,6 +478,16 @@ def _alpha_min(theta0, dphi, theta_min):
     return 0.05 * jnp.where(descent, a, 1e-5)
 
 
+def _scaled_first_order(p, f, grad_f, g, J):
+    """(c∘g, c∘J, whether f, ∇f and the masked rows' values and derivatives are finite), the rows
+    off the mask 0."""
+    m = p.row_mask
+    gt, Jt = _scaled_rows(p, g), p.row_scale[:, None] * J
+    finite = jnp.isfinite(f) & jnp.all(jnp.isfinite(grad_f)) & jnp.all(jnp.where(m, jnp.isfinite(gt), True)) \
+        & jnp.all(jnp.where(m[:, None], jnp.isfinite(Jt), True))
+    return jnp.where(m, gt, 0.0), jnp.where(m[:, None], Jt, 0.0), finite
+
+
 def _iteration(p, st: IpmState, cfg: IpmConfig) -> IpmState:
     m = p.row_mask
     resto = st.resto
@@ -481,11 +496,7 @@ def _iteration(p, st: IpmState, cfg: IpmConfig) -> IpmState:
     bl, bu = _bound_masks(p)
     f, grad_f, g, J = nlp.first_order(p, st.x)
     c = p.row_scale
-    gt, Jt = _scaled_rows(p, g), c[:, None] * J
-    finite = jnp.isfinite(f) & jnp.all(jnp.isfinite(grad_f)) & jnp.all(jnp.where(m, jnp.isfinite(gt), True)) \
-        & jnp.all(jnp.where(m[:, None], jnp.isfinite(Jt), True))
-    gt = jnp.where(m, gt, 0.0)
-    Jt = jnp.where(m[:, None], Jt, 0.0)
+    gt, Jt, finite = _scaled_first_order(p, f, grad_f, g, J)
     d_ref2 = _resto_scaling(st.x_ref) ** 2
 
     def grad_obj(mu_):
@@ -760,12 +771,6 @@ TRACED = ("mu_init", "bound_push", "bound_frac", "mult_push")
 """IpmConfig fields that a Start carries as values (they never make another compilation)."""
 
 
-def _host_stack(trees):
-    import numpy as onp
-
-    return jax.tree_util.tree_map(lambda *a: onp.stack([onp.asarray(v) for v in a]), *trees)
-
-
 def _take(tree, idx):
     return jax.tree_util.tree_map(lambda a: a[idx], tree)
 
@@ -797,12 +802,12 @@ def solve_lanes(programs, starts, cfg: IpmConfig, segment: int = 40) -> Solution
 
     _check_count("solve_lanes segment", segment)
     L = len(programs)
-    P = _host_stack(programs)
+    P = nlp.host_stack(programs)
     lanes = onp.arange(L)
     pad = onp.concatenate([lanes, onp.full(nlp.lanes_bucket(L) - L, L - 1)])
-    states = init_batch(_take(P, pad), _take(_host_stack(starts), pad), cfg)
+    states = init_batch(_take(P, pad), _take(nlp.host_stack(starts), pad), cfg)
     states = jax.tree_util.tree_map(lambda a: onp.array(a[:L]), states)
-    running = lanes
+    running = lanes[states.status == RUNNING]  # the others stopped at their start (init_state's test)
     while len(running):
         bucket = nlp.lanes_bucket(len(running))
         sel = onp.concatenate([running, onp.full(bucket - len(running), running[-1])])

@@ -105,16 +105,28 @@ class LdpStart:
     steps: int
 
 
-def sequential_ldp(linearize, x, w, xbar, lo, hi, row_scale=None, max_steps: int = 10,
+MAX_STEPS = 20
+GROWTH = 2.0
+"""The steps stop after MAX_STEPS, or when a step would move x more than GROWTH times as far as the
+step before it (the linearization is not contracting; that step is not taken). Until 2026-12-17
+they stopped at any growth and after 10: Task 2's P1b moves 7.8e-3 and then 1.3e-2 rad before it
+converges quadratically, and two of its refinements stopped one step in, 9–11 IPM iterations (about
+0.2 s each) from the optimum; its P2b refined once (the arms' rows nearly tangent) converges in 19.
+On 96 P1b solves of 16 perturbed Task 2 cases (`benchmarks/throughput.py`'s first 16): IPM
+iterations 438 → 306 (0 iterations on 79 against 63), steps 570 → 754, every status 0, the same
+optima (within 1.7e-6 relative) except two (0.02054 → 0.01140, 0.006706 → 0.007929)."""
+
+
+def sequential_ldp(linearize, x, w, xbar, lo, hi, row_scale=None, max_steps: int = MAX_STEPS,
                    tol: float = 1e-9) -> LdpStart:
     """Least-distance QP steps from x until a step moves x by less than tol·(1 + max|x|) or
-    `max_steps` were taken. `linearize(x)` -> (g (m,), J (m, n) dense). A step that moves farther
-    than the one before it (the linearization is no longer contracting) is not taken."""
+    `max_steps` were taken. `linearize(x)` -> (g (m,), J (m, n) dense). A step that moves more
+    than GROWTH times as far as the one before it is not taken (and the steps stop)."""
     return sequential_ldp_many(lambda lanes, xs: [linearize(xs[0])], [x], [w], [xbar], [lo], [hi], [row_scale],
                                max_steps, tol)[0]
 
 
-def sequential_ldp_many(linearize, xs, ws, xbars, los, his, row_scales=None, max_steps: int = 10,
+def sequential_ldp_many(linearize, xs, ws, xbars, los, his, row_scales=None, max_steps: int = MAX_STEPS,
                         tol: float = 1e-9) -> list:
     """`sequential_ldp` of several programs, the lanes that still step linearized together:
     `linearize(lanes, points)` -> [(g, J), ...] of those lane indices at those points (a batched
@@ -134,7 +146,7 @@ def sequential_ldp_many(linearize, xs, ws, xbars, los, his, row_scales=None, max
             if s is None:
                 continue
             move = float(onp.max(onp.abs(s.x - x[i])))
-            if best[i] is not None and move > moved[i]:
+            if best[i] is not None and move > GROWTH * moved[i]:
                 continue
             x[i], best[i], moved[i], steps[i] = onp.clip(s.x, los[i], his[i]), s, move, k
             if move > tol * (1.0 + float(onp.max(onp.abs(x[i])))):

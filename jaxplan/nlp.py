@@ -440,10 +440,16 @@ def map_lanes(fn, lanes, *extra):
     """fn(stacked lanes, *extra) on the lanes (pytrees of one shape_key) padded to lanes_bucket:
     (outputs per lane, seconds, compile seconds)."""
     pad = lanes + [lanes[-1]] * (lanes_bucket(len(lanes)) - len(lanes))
-    stacked = jax.tree_util.tree_map(lambda *v: jnp.stack([jnp.asarray(x) for x in v]), *pad)
-    out, t, tc = timed(fn, stacked, *extra)
+    out, t, tc = timed(fn, host_stack(pad), *extra)
     out = jax.tree_util.tree_map(onp.asarray, out)
     return [jax.tree_util.tree_map(lambda v: v[k], out) for k in range(len(lanes))], t, tc
+
+
+def host_stack(trees):
+    """Pytrees of one structure stacked leaf by leaf on the host (numpy): one transfer per leaf when
+    a compiled function takes them, where jnp.stack dispatched a device op per leaf and lane (16
+    lanes of a P#b program, 63 leaves: 4.5 ms against 43 ms, as long as evaluating them)."""
+    return jax.tree_util.tree_map(lambda *a: onp.stack([onp.asarray(v) for v in a]), *trees)
 
 
 def stack(programs):

@@ -2,6 +2,8 @@
 statuses instead of exceptions, and agreement with IPOPT on the planner's problems (Task 1's first
 movement; all 17 problems in benchmarks/ipm_agreement.py)."""
 
+import dataclasses
+
 import jax
 import jax.numpy as jnp
 import numpy as onp
@@ -227,3 +229,35 @@ def test_a_primal_dual_start_at_a_kkt_point_with_an_active_bound_stops_there():
     assert abs(float(with_bound.mult_lower[0]) - 0.02) < 1e-12
     assert int(without.status) == 0 and int(without.iterations) > 0
     assert onp.abs(onp.asarray(without.x) - x).max() < 1e-6 and abs(float(without.mult_lower[0]) - 0.02) < 1e-6
+
+
+def test_a_start_that_passes_the_first_test_stops_in_init_state_and_solve_lanes_does_not_iterate_it(monkeypatch):
+    """init_state applies iteration 0's stopping test: at the KKT point of the test above (with its
+    bound multiplier) the state is optimal at iteration 0 with the error the iteration would find;
+    solve_lanes then calls no iteration for it (a batch of it alone), and in a batch with a lane
+    that needs steps both lanes end as their solve_from."""
+    def fn(x, data):
+        return 0.01 * ((x[0] + 1.0) ** 2 + (x[1] - 0.5) ** 2), (jnp.stack([5.0 - x[0] - x[1]]),)
+
+    p = program(2, [Group((0, 1), fn, ("sum",))], jnp.zeros(0), onp.zeros(2), onp.ones(2))
+    cfg = ipm.IpmSolver().run_config(ipm.IpmSolver.primal_dual_options)
+    x, z = onp.array([0.0, 0.5]), onp.zeros(1)
+    at_kkt = ipm.make_start(p, x, cfg, None, z, onp.array([0.02, 0.0]), onp.zeros(2))
+    away = ipm.make_start(p, x, cfg, None, z)
+    q = ipm.relaxed(p, cfg.bound_relax_factor)
+    st, st_away = ipm.init_state(q, at_kkt, cfg), ipm.init_state(q, away, cfg)
+    assert int(st.status) == 0 and int(st.it) == 0 and float(st.error) <= cfg.tol
+    assert int(st_away.status) == ipm.RUNNING and float(st_away.error) > cfg.tol
+    stepped = ipm._iteration(q, dataclasses.replace(st, status=jnp.asarray(ipm.RUNNING)), cfg)
+    assert int(stepped.status) == 0 and float(stepped.error) == float(st.error)  # the same test
+    calls = []
+    advance = ipm.advance_batch
+    monkeypatch.setattr(ipm, "advance_batch", lambda *a: calls.append(1) or advance(*a))
+    alone = ipm.solve_lanes([p], [at_kkt], cfg)
+    assert not calls and int(alone.status[0]) == 0 and int(alone.iterations[0]) == 0
+    both = ipm.solve_lanes([p, p], [at_kkt, away], cfg)
+    assert calls
+    for k, start in enumerate((at_kkt, away)):
+        one = ipm.solve_from(p, start, cfg)
+        assert int(both.status[k]) == int(one.status) and int(both.iterations[k]) == int(one.iterations)
+        onp.testing.assert_allclose(both.x[k], onp.asarray(one.x), atol=1e-10)

@@ -107,6 +107,22 @@ def test_sequential_ldp_converges_on_a_curved_row_and_ipopt_starts_there():
     assert abs(fast.mult_g[0] - start.step.mult_g[0]) < 1e-6  # one multiplier convention (λ ≥ 0)
 
 
+def test_sequential_ldp_takes_a_step_that_grows_less_than_growth_and_stops_at_one_that_grows_more():
+    """Row x ≥ r_k at the k-th linearization (x̄ = 0): the steps move 1, 0.5, 0.9 (< GROWTH·0.5, taken,
+    though farther than the one before) and then 2.1 (> GROWTH·0.9: not taken, the steps stop)."""
+    from jaxplan.least_distance import GROWTH
+
+    targets = iter([1.0, 1.5, 2.4, 4.5, 4.6])
+
+    def linearize(z):
+        return onp.array([z[0] - next(targets)]), onp.ones((1, 1))
+
+    assert 0.9 < GROWTH * 0.5 and 2.1 > GROWTH * 0.9
+    start = sequential_ldp(linearize, onp.zeros(1), onp.ones(1), onp.zeros(1), -10 * onp.ones(1), 10 * onp.ones(1))
+    assert start.steps == 3 and abs(start.x[0] - 2.4) < 1e-12
+    assert abs(start.step.mult_g[0] - 2 * 2.4) < 1e-9  # 2 w (x − x̄) = μ
+
+
 def test_least_distance_steps_of_lanes_together_equal_each_alone():
     """strategies.least_distance_start_many linearizes the stepping lanes in one vmapped call;
     lanes of other step counts, an inconsistent lane (the circle's centre) and lanes of two
