@@ -22,6 +22,7 @@ import jax.numpy as jnp
 import numpy as onp
 
 from . import ik, nlp
+from ._config import compile_seconds
 from .exported import Exported
 from .problems import reach_program
 from .robot import arm_slice
@@ -109,14 +110,14 @@ def known_optimum(program, x) -> tuple | None:
     distance objective): if x is inside the bounds and every masked row holds (g ≥ 0), x is the
     global minimum, solved with no iteration; else None."""
     x = onp.asarray(x, dtype=onp.float64)
-    compile_time = nlp.warm_up(program, x)
-    t0 = time.perf_counter()
-    f, g = nlp.values(program, x)
+    t0, c0 = time.perf_counter(), compile_seconds()
+    f, g = nlp.values(program, x)  # only (f, g): a solver compiles its own evaluators when it runs
     g = onp.asarray(g)
     mask = onp.asarray(program.row_mask, bool)
     lo, hi = onp.asarray(program.lower), onp.asarray(program.upper)
     ok = bool(onp.all(g[mask] >= 0.0) and onp.all(x >= lo) and onp.all(x <= hi))
-    t = time.perf_counter() - t0
+    compile_time = compile_seconds() - c0
+    t = max(0.0, time.perf_counter() - t0 - compile_time)
     if not ok:
         return None
     n = len(x)
@@ -135,19 +136,18 @@ def least_distance_start_many(programs, xs, row_scales) -> list:
     from .least_distance import sequential_ldp_many
 
     rows = [onp.nonzero(onp.asarray(p.row_mask, bool))[0] for p in programs]
-    compile_s = [0.0]
+    c0 = compile_seconds()
 
     def linearize(lanes, points):
         out, groups = [None] * len(lanes), {}
         for k, i in enumerate(lanes):
             groups.setdefault(nlp.shape_key(programs[i]), []).append(k)
         for ks in groups.values():
-            if len(ks) == 1:  # one lane: the evaluator that warm_up compiled (no batch of 1 to compile)
+            if len(ks) == 1:  # one lane: the one-program evaluator (no batch of 1 to compile)
                 res = [nlp.first(programs[lanes[k]], points[k]) for k in ks]
             else:
                 lanes_in = [(programs[lanes[k]], jnp.asarray(points[k], dtype=jnp.float64)) for k in ks]
-                res, _, tc = nlp.map_lanes(nlp.first_order_lanes, lanes_in)
-                compile_s[0] += tc
+                res = nlp.map_lanes(nlp.first_order_lanes, lanes_in)[0]
             for k, (_, _, g, J) in zip(ks, res):
                 r = rows[lanes[k]]
                 out[k] = (onp.asarray(g)[r], onp.asarray(J)[r])
@@ -168,7 +168,7 @@ def least_distance_start_many(programs, xs, row_scales) -> list:
         out.append((st, Solution(x=st.x, f=0.0, g=onp.zeros(0), mult_g=mult, mult_lower=st.step.mult_lo,
                                  mult_upper=st.step.mult_hi, status=NOT_SOLVED, iterations=0,
                                  max_violation=0.0)))
-    return out, compile_s[0]
+    return out, compile_seconds() - c0
 
 
 def _ik_args(program, x0):
