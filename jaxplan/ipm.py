@@ -57,7 +57,9 @@ from .exported import Exported
 from ._pytree import pytree_dataclass
 from .solution import Solution
 
-RUNNING = -2  # a lane's status while it iterates
+RUNNING = -50
+"""A lane's status while it iterates: no code of `solution.STATUS` (until 2026-12-17 it was −2,
+restoration failed, so a lane whose restoration line search failed iterated on as running)."""
 FILTER = 32  # entries of the line search's filter (a ring buffer)
 S_MAX = 100.0  # IPOPT's s_max of the scaled stopping test
 RESTO_SLACK = 1e-8  # the smallest slack (relative) that restoration hands back to the main phase

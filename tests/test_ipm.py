@@ -261,3 +261,11 @@ def test_a_start_that_passes_the_first_test_stops_in_init_state_and_solve_lanes_
         one = ipm.solve_from(p, start, cfg)
         assert int(both.status[k]) == int(one.status) and int(both.iterations[k]) == int(one.iterations)
         onp.testing.assert_allclose(both.x[k], onp.asarray(one.x), atol=1e-10)
+
+
+def test_the_running_code_is_no_status():
+    """A lane that stops with any status leaves the loop: RUNNING is none of solution.STATUS (it had
+    been −2, restoration failed, which then never stopped a lane)."""
+    from jaxplan.solution import STATUS
+
+    assert ipm.RUNNING not in STATUS
