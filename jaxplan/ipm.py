@@ -95,6 +95,13 @@ class IpmConfig:
     with it (tol 1e-10; measured)."""
     mult_push: float = 1e-3
     """A primal–dual start's row multipliers: at least this fraction of their centred value μ/s."""
+    hessian_rows: int | None = None
+    """None: the exact Hessian of the Lagrangian (every row). K: the rows' terms only of the K rows
+    of largest |y| in each group that can evaluate a subset (`nlp.lagrangian_hessian`; the P#b),
+    cheaper, exact where the other rows' multipliers are 0. Measured 2026-12-17 (AMD EPYC, from x0
+    with the warm options): Task 2's P2b, first sample set, 132 iterations / 1.45 s exact, K = 256
+    104 / 1.11 s, the same optimum; a P1b refinement 47 / 0.88 s against 39 / 0.43 s. Not the
+    planner's default (not yet measured on the perturbed lanes)."""
     resto_penalty: float = 1000.0
     """ρ of the restoration problem min ρ Σ n + (ζ/2)‖D_R(x − x_R)‖², ζ = √μ (IPOPT's resto_penalty_parameter)."""
     resto_kappa: float = 0.9
@@ -122,6 +129,8 @@ class IpmConfig:
         if self.bound_mult_init_method not in ("constant", "mu-based"):
             raise ValueError(f"IpmConfig.bound_mult_init_method = {self.bound_mult_init_method!r}: expected "
                              "'constant' or 'mu-based'")
+        if self.hessian_rows is not None:
+            _check_count("IpmConfig.hessian_rows", self.hessian_rows)
 
 
 @pytree_dataclass
@@ -530,7 +539,7 @@ def _iteration(p, st: IpmState, cfg: IpmConfig) -> IpmState:
         denom = s + jnp.where(el, z * n / w, 0.0)  # s/z + n/w = denom/z
         D = jnp.where(m, z / denom, 0.0)
         sigma_x = jnp.where(bl, zl / dl, 0.0) + jnp.where(bu, zu / du, 0.0)
-        H = nlp.lagrangian_hessian(p, st.x, -c * y, jnp.where(resto, 0.0, 1.0))
+        H = nlp.lagrangian_hessian(p, st.x, -c * y, jnp.where(resto, 0.0, 1.0), cfg.hessian_rows)
         K = H + (Jt * D[:, None]).T @ Jt + jnp.diag(sigma_x + jnp.where(resto, jnp.sqrt(mu) * d_ref2, 0.0))
         L, delta, factored = _cholesky(0.5 * (K + K.T), st.delta, cfg)
         tau = jnp.maximum(cfg.tau_min, 1.0 - mu)

@@ -278,17 +278,26 @@ def first_order(p: Program, x):
     return f_tot, grad, jnp.concatenate(gs), J
 
 
-def lagrangian_hessian(p: Program, x, lam, sigma):
-    """The dense Hessian (n, n) of σ f + Σ λ_i g_i (every row; give masked rows λ = 0)."""
+def lagrangian_hessian(p: Program, x, lam, sigma, rows: int | None = None):
+    """The dense Hessian (n, n) of σ f + Σ λ_i g_i (every row; give masked rows λ = 0). rows = K:
+    in each group that evaluates a subset of its rows (`Group.subset`) and has more than K, only
+    its K rows of largest |λ_i| (the others' terms left out: exact where their λ are 0)."""
     TRACES["hessian"] += 1
     n = p.layout.n
     H = jnp.zeros((n, n), dtype=x.dtype)
     for grp, (a, b) in zip(p.layout.groups, p.layout.group_rows):
         cols = jnp.asarray(grp.cols)
+        lk = lam[a:b]
+        if rows is not None and grp.subset is not None and rows < b - a:
+            idx = jax.lax.top_k(jnp.abs(lk), rows)[1]
 
-        def lagr(z, g=grp, lk=lam[a:b]):
-            f, rows = _group_rows(g, z, p.data)
-            return sigma * f + jnp.dot(lk, rows)
+            def lagr(z, g=grp, lk=lk[idx], idx=idx):
+                f, gs = g.subset(z, p.data, idx)
+                return sigma * f + jnp.dot(lk, gs)
+        else:
+            def lagr(z, g=grp, lk=lk):
+                f, gs = _group_rows(g, z, p.data)
+                return sigma * f + jnp.dot(lk, gs)
 
         H = H.at[jnp.ix_(cols, cols)].add(jax.hessian(lagr)(x[cols]))
     return H

@@ -269,3 +269,49 @@ def test_the_running_code_is_no_status():
     from jaxplan.solution import STATUS
 
     assert ipm.RUNNING not in STATUS
+
+
+def _eight_discs_fn(z, centres):
+    return jnp.sum((z - 1.0) ** 2), (jnp.sum((z[None, :] - centres) ** 2, axis=1) - 0.25,)
+
+
+def _eight_discs_subset(z, centres, rows):
+    f, (g,) = _eight_discs_fn(z, centres)
+    return f, g[rows]
+
+
+def test_the_top_rows_hessian_is_the_exact_one_of_those_rows_and_the_ipm_reaches_the_same_optimum():
+    """nlp.lagrangian_hessian(rows=K) on a group with a subset: the exact Hessian (checked against
+    finite differences of the exact gradient) of σf + Σ λ_i g_i over the K rows of largest |λ|,
+    equal to the full one when only those λ are nonzero; the IPM with IpmConfig(hessian_rows=2)
+    ends at the exact-Hessian optimum (min (x − 1)² outside 8 discs of radius 0.5)."""
+    rng = onp.random.default_rng(3)
+    centres = rng.uniform(-1.0, 2.0, size=(8, 2))
+    p = program(2, [Group((0, 1), _eight_discs_fn, ("disc",), subset=_eight_discs_subset)], jnp.asarray(centres),
+                -3.0 * onp.ones(2), 3.0 * onp.ones(2))
+    x = jnp.asarray([0.3, -0.2])
+    lam = jnp.asarray(rng.uniform(0.1, 1.0, 8))
+    top = onp.argsort(-onp.abs(onp.asarray(lam)))[:3]
+    only = jnp.zeros(8).at[top].set(lam[top])
+    H3 = onp.asarray(nlp.lagrangian_hessian(p, x, lam, 0.7, 3))
+    onp.testing.assert_allclose(H3, onp.asarray(nlp.lagrangian_hessian(p, x, only, 0.7)), atol=1e-12)
+    onp.testing.assert_allclose(onp.asarray(nlp.lagrangian_hessian(p, x, only, 0.7, 3)), H3, atol=1e-12)
+    assert onp.abs(H3 - onp.asarray(nlp.lagrangian_hessian(p, x, lam, 0.7))).max() > 1e-3  # the others left out
+
+    def grad(v):  # ∇(σf + Σ λ_i g_i) of the top rows, exact
+        _, gf, _, J = nlp.first_order(p, v)
+        return 0.7 * gf + J.T @ only
+
+    h = 1e-6
+    fd = onp.stack([(onp.asarray(grad(x + h * e)) - onp.asarray(grad(x - h * e))) / (2 * h) for e in jnp.eye(2)])
+    onp.testing.assert_allclose(H3, fd, atol=1e-6)
+    exact = ipm.solve_jit(p, x, ipm.IpmConfig())
+    cheap = ipm.solve_jit(p, x, ipm.IpmConfig(hessian_rows=2))
+    assert int(exact.status) == 0 and int(cheap.status) == 0
+    onp.testing.assert_allclose(onp.asarray(cheap.x), onp.asarray(exact.x), atol=1e-6)
+    try:
+        ipm.IpmConfig(hessian_rows=0)
+    except ValueError as err:
+        assert "hessian_rows" in str(err)
+    else:
+        raise AssertionError("hessian_rows = 0 accepted")
