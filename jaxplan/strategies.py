@@ -146,7 +146,7 @@ def least_distance_start_many(programs, xs, row_scales) -> list:
             if len(ks) == 1:  # one lane: the one-program evaluator (no batch of 1 to compile)
                 res = [nlp.first(programs[lanes[k]], points[k]) for k in ks]
             else:
-                lanes_in = [(programs[lanes[k]], jnp.asarray(points[k], dtype=jnp.float64)) for k in ks]
+                lanes_in = [(programs[lanes[k]], onp.asarray(points[k], dtype=onp.float64)) for k in ks]
                 res = nlp.map_lanes(nlp.first_order_lanes, lanes_in)[0]
             for k, (_, _, g, J) in zip(ks, res):
                 r = rows[lanes[k]]
