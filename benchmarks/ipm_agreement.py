@@ -9,7 +9,7 @@ IPM needs its restoration phase). Prints a markdown table: statuses, iterations 
 brackets), objectives, their relative difference, the largest |Δx|, the IPM's warm time (median of
 3) and compile time, IPOPT's time.
 
-    python benchmarks/ipm_agreement.py [--tasks task2 task1]
+    python benchmarks/ipm_agreement.py [--tasks task2 task1] [--hessian-rows K]
 """
 
 import argparse
@@ -33,9 +33,10 @@ from jaxplan.tasks import TaskPlanner  # noqa: E402
 def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--tasks", nargs="+", default=["task2", "task1"])
+    ap.add_argument("--hessian-rows", type=int, help="the IPM's IpmConfig.hessian_rows (default: the exact Hessian)")
     args = ap.parse_args()
-    cfg = ipm.IpmConfig(mu_init=1e-3, bound_push=1e-6, bound_frac=1e-6)
-    print(f"machine: {machine()}")
+    cfg = ipm.IpmConfig(mu_init=1e-3, bound_push=1e-6, bound_frac=1e-6, hessian_rows=args.hessian_rows)
+    print(f"machine: {machine()}; IPM hessian_rows {args.hessian_rows}")
     print("| task | problem | rows | IPOPT status / it | IPOPT f | IPM status / it | IPM f | rel. diff f | max abs dx "
           "| IPM warm ms | IPM compile s | IPOPT ms |")
     print("|---|---|---|---|---|---|---|---|---|---|---|---|")

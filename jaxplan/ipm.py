@@ -737,11 +737,14 @@ def _init_batch(programs, starts, cfg: IpmConfig) -> IpmState:
     return jax.vmap(lambda p, s: init_state(relaxed(p, cfg.bound_relax_factor), s, cfg))(programs, starts)
 
 
-def _advance_batch(programs, states, limits, cfg: IpmConfig) -> IpmState:
-    if limits.shape[0] == 1:  # one lane: not batched, so that a stopping iteration skips its step (lax.cond)
-        one = _run(*_take((programs, states, limits), 0), cfg)
-        return jax.tree_util.tree_map(lambda a: a[None], one)
-    return jax.vmap(lambda p, st, limit: _run(p, st, limit, cfg))(programs, states, limits)
+def _advance_batch(programs, states, limits, cfg: IpmConfig, width: int | None) -> IpmState:
+    B = limits.shape[0]
+    w = B if width is None else min(width, B)
+    if w == B and B > 1:
+        return jax.vmap(lambda p, st, limit: _run(p, st, limit, cfg))(programs, states, limits)
+    # lanes one after another (w = 1: unbatched, so that a stopping iteration skips its step under
+    # lax.cond and each lane's loops run their own trip counts), or w at a time vmapped
+    return jax.lax.map(lambda a: _run(*a, cfg), (programs, states, limits), batch_size=None if w == 1 else w)
 
 
 def _finish_batch(programs, states) -> Solution:
@@ -751,13 +754,15 @@ def _finish_batch(programs, states) -> Solution:
 _BATCH: dict = {}
 
 
-def _evaluators(cfg: IpmConfig):
-    """The compiled batch steps for cfg (exported.Exported: loaded by later processes)."""
-    if cfg not in _BATCH:
+def _evaluators(cfg: IpmConfig, width: int | None = None):
+    """The compiled batch steps for cfg and a vector width (exported.Exported: loaded by later
+    processes)."""
+    if (cfg, width) not in _BATCH:
         key = repr(cfg)
-        _BATCH[cfg] = (Exported("ipm-init", functools.partial(_init_batch, cfg=cfg), key),
-                       Exported("ipm-advance", functools.partial(_advance_batch, cfg=cfg), key))
-    return _BATCH[cfg]
+        _BATCH[cfg, width] = (Exported("ipm-init", functools.partial(_init_batch, cfg=cfg), key),
+                              Exported("ipm-advance", functools.partial(_advance_batch, cfg=cfg, width=width),
+                                       f"{key}|width={width}"))
+    return _BATCH[cfg, width]
 
 
 _FINISH = Exported("ipm-finish", _finish_batch)
@@ -768,9 +773,10 @@ def init_batch(programs, starts, cfg: IpmConfig) -> IpmState:
     return _evaluators(cfg)[0](programs, starts)
 
 
-def advance_batch(programs, states, limits, cfg: IpmConfig) -> IpmState:
-    """Stacked states iterated until each lane stops or reaches its iteration count `limits` (B,)."""
-    return _evaluators(cfg)[1](programs, states, limits)
+def advance_batch(programs, states, limits, cfg: IpmConfig, width: int | None = None) -> IpmState:
+    """Stacked states iterated until each lane stops or reaches its iteration count `limits` (B,);
+    `width` lanes vectorized together (vector_lanes)."""
+    return _evaluators(cfg, width)[1](programs, states, limits)
 
 
 def finish_batch(programs, states) -> Solution:
@@ -801,17 +807,20 @@ def segment_limit(it: int, segment: int, first: int = 2) -> int:
     return it + min(segment, max(first, it))
 
 
-def solve_lanes(programs, starts, cfg: IpmConfig, segment: int = 40) -> Solution:
-    """Solve programs of one layout from their Starts, stacked (numpy, host), with lane compaction:
-    the running lanes (padded to `nlp.lanes_bucket`) advance per compiled call to `segment_limit`
-    (2, 4, 8, … iterations, then `segment` more per call), then the lanes that stopped leave the
-    batch (which shrinks to the bucket of the lanes still running), so a lane that takes many
-    iterations (or runs to max_iter) does not keep the finished ones computing under vmap. Returns
-    the stacked Solutions (numpy); every lane's result is the one of `solve_from` (up to
-    the batched arithmetic's roundoff)."""
+def solve_lanes(programs, starts, cfg: IpmConfig, segment: int = 40, width: int | None = None) -> Solution:
+    """Solve programs of one layout from their Starts, stacked (numpy, host), `width` lanes
+    vectorized together (None: all; see vector_lanes). Vectorized lanes are compacted: the running
+    lanes (padded to `nlp.lanes_bucket`) advance per compiled call to `segment_limit` (2, 4, 8, …
+    iterations, then `segment` more per call), then the lanes that stopped leave the batch (which
+    shrinks to the bucket of the lanes still running), so a lane that takes many iterations (or runs
+    to max_iter) does not keep the finished ones computing under vmap; with width 1 every lane runs
+    to its end in one call (padding lanes take no iteration). Returns the stacked Solutions (numpy);
+    every lane's result is the one of `solve_from` (up to the batched arithmetic's roundoff)."""
     import numpy as onp
 
     _check_count("solve_lanes segment", segment)
+    if width is not None:
+        _check_count("solve_lanes width", width)
     L = len(programs)
     P = nlp.host_stack(programs)
     lanes = onp.arange(L)
@@ -823,9 +832,11 @@ def solve_lanes(programs, starts, cfg: IpmConfig, segment: int = 40) -> Solution
         bucket = nlp.lanes_bucket(len(running))
         sel = onp.concatenate([running, onp.full(bucket - len(running), running[-1])])
         S = _take(states, sel)
-        limits = onp.full_like(S.it, min(segment_limit(int(S.it.max()), segment), cfg.max_iter))
-        S = jax.tree_util.tree_map(onp.asarray, advance_batch(_take(P, sel), S, limits, cfg))
         k = len(running)
+        limits = onp.full_like(S.it, cfg.max_iter if width == 1 else
+                               min(segment_limit(int(S.it.max()), segment), cfg.max_iter))
+        limits[k:] = S.it[k:]  # the padding lanes: no iteration (where lanes are not vectorized)
+        S = jax.tree_util.tree_map(onp.asarray, advance_batch(_take(P, sel), S, limits, cfg, width))
         for a, b in zip(jax.tree_util.tree_leaves(states), jax.tree_util.tree_leaves(S)):
             a[running] = b[:k]
         keep = (S.status[:k] == RUNNING) & (S.it[:k] < cfg.max_iter)
@@ -833,12 +844,22 @@ def solve_lanes(programs, starts, cfg: IpmConfig, segment: int = 40) -> Solution
     return jax.tree_util.tree_map(onp.asarray, finish_batch(P, states))
 
 
+def default_vector_lanes() -> int | None:
+    """How many lanes of a batch are vectorized together by default: 1 on the CPU (each lane
+    unbatched, one after another inside one compiled call: under vmap a lane computes both branches of
+    every lax.cond and every loop runs the batch's longest trip count; measured on 8 perturbed Task 2
+    P1b solved from x0 on a 2-core CPU, 2026-12-17: 9.1 ms per lane iteration against vmap's 15.5),
+    None (all of them, one vmapped program) on an accelerator."""
+    return 1 if jax.default_backend() == "cpu" else None
+
+
 class IpmSolver:
     """The interior-point method behind the solver interface of `strategies` (as ipopt.IpoptSolver):
     `solve(program, x0, start=None, warm=None) -> (Solution, SolveStats)` and the batched
     `solve_many([(program, x0, start, warm), ...])`, which stacks the jobs of each layout and solves
-    them together (`solve_lanes`: at most `max_lanes` at once, at most `segment` more iterations
-    per compiled call). `warm` and `options` may set the IpmConfig fields that IPOPT's options of
+    them together (`solve_lanes`: at most `max_lanes` at once, `vector_lanes` of them vectorized
+    together, at most `segment` more iterations per compiled call where they are). `warm` and
+    `options` may set the IpmConfig fields that IPOPT's options of
     the same name mean (mu_init, bound_push, bound_frac, tol, acceptable_tol, acceptable_iter,
     max_iter); others are ignored. A
     primal–dual start (a Solution) starts from its x and row multipliers with
@@ -854,11 +875,29 @@ class IpmSolver:
     P1b from their least-distance starts 1–9 (10 of them 1) where 1e-8 took 2–10 (2026-12-17, with
     the bounds' multipliers centred; with the steps' bound multipliers Task 2's P#b take 0)."""
 
-    def __init__(self, config: IpmConfig = IpmConfig(), options=None, max_lanes: int = 256, segment: int = 40):
+    config_default = IpmConfig(hessian_rows=256)
+    """The planner's IPM: the Lagrangian's Hessian over the 256 rows of largest |y| (IpmConfig.hessian_rows;
+    exact for every P#a, whose rows are not a subset group). Measured on the AMD EPYC, 2026-12-17
+    (README, "The top-rows Hessian"): Task 2's plan the same objectives, P2b 132 → 104 iterations (its
+    solves 2.5–2.9 s → 2.3–2.6 s in all); 16 perturbed cases of its movement 1, the same objectives,
+    the batches' P1b solves 25.5 s → 15.0–16.3 s. With every row carried (no screening) P2b takes more
+    iterations (78 → 104, from x0 127 → 204): an `IpmConfig()` is the exact Hessian."""
+
+    def __init__(self, config: IpmConfig = config_default, options=None, max_lanes: int = 256, segment: int = 40,
+                 vector_lanes="auto"):
         self.config = config
         self.options = dict(options or {})
         self.max_lanes = _check_count("IpmSolver max_lanes", max_lanes)
         self.segment = _check_count("IpmSolver segment", segment)
+        if isinstance(vector_lanes, str) and vector_lanes == "auto":
+            vector_lanes = default_vector_lanes()
+        count = isinstance(vector_lanes, numbers.Integral) and not isinstance(vector_lanes, bool)
+        if not (vector_lanes is None or (count and vector_lanes >= 1)):
+            raise ValueError(f"IpmSolver vector_lanes = {vector_lanes!r}: expected an integer >= 1, None (every lane "
+                             f"of a batch vectorized) or 'auto' (default_vector_lanes())")
+        self.vector_lanes = vector_lanes
+        """Lanes vectorized together in a compiled call (None: all of them, one vmapped program; 1: one
+        lane after another; default_vector_lanes())."""
 
     def run_config(self, extra=None) -> IpmConfig:
         names = {f.name for f in dataclasses.fields(IpmConfig)}
@@ -898,7 +937,8 @@ class IpmSolver:
             for a in range(0, len(idx), self.max_lanes):
                 chunk = idx[a:a + self.max_lanes]
                 t0, c0 = time.perf_counter(), compile_seconds()
-                sols = solve_lanes([jobs[i][0] for i in chunk], [prepared[i][1] for i in chunk], cfg, self.segment)
+                sols = solve_lanes([jobs[i][0] for i in chunk], [prepared[i][1] for i in chunk], cfg, self.segment,
+                                   self.vector_lanes)
                 compile_time = compile_seconds() - c0
                 share = max(0.0, time.perf_counter() - t0 - compile_time) / len(chunk)
                 for k, i in enumerate(chunk):

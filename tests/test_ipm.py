@@ -114,23 +114,54 @@ def test_compacted_lanes_with_short_segments_equal_single_solves():
     programs = [_shifted(v) for v in lowers]
     cfg = ipm.IpmConfig(max_iter=60)
     starts = [ipm.make_start(p, jnp.zeros(1), cfg) for p in programs]
-    for segment in (1, 3, 40):
-        sols = ipm.solve_lanes(programs, starts, cfg, segment)
+    for segment, width in ((1, None), (3, None), (40, None), (3, 2), (40, 1)):
+        sols = ipm.solve_lanes(programs, starts, cfg, segment, width)
         for i, p in enumerate(programs):
             one = ipm.solve_jit(p, jnp.zeros(1), cfg)
             assert int(sols.status[i]) == int(one.status) and int(sols.iterations[i]) == int(one.iterations)
             assert onp.allclose(sols.x[i], one.x, atol=1e-9)
 
 
+def test_lanes_one_after_another_run_to_their_end_in_one_call_and_padding_lanes_take_no_iteration(monkeypatch):
+    """With vector width 1 (the CPU default), solve_lanes advances every lane to max_iter in one
+    compiled call (lax.map: each lane unbatched), and the lanes that pad the batch to its bucket are
+    given no iteration; the results are the single solves'."""
+    programs = [_shifted(v) for v in (-1.0, 0.5, 2.0)]  # 3 lanes, padded to 4
+    cfg = ipm.IpmConfig(max_iter=60)
+    starts = [ipm.make_start(p, jnp.zeros(1), cfg) for p in programs]
+    calls = []
+    advance = ipm.advance_batch
+
+    def spy(P, S, limits, cfg_, width):
+        calls.append((onp.array(S.it), onp.array(limits), width))
+        return advance(P, S, limits, cfg_, width)
+
+    monkeypatch.setattr(ipm, "advance_batch", spy)
+    sols = ipm.solve_lanes(programs, starts, cfg, 2, 1)
+    assert len(calls) == 1
+    it, limits, width = calls[0]
+    assert width == 1 and limits.tolist() == [60, 60, 60, int(it[3])]
+    for i, p in enumerate(programs):
+        one = ipm.solve_jit(p, jnp.zeros(1), cfg)
+        assert int(sols.status[i]) == int(one.status) == 0 and int(sols.iterations[i]) == int(one.iterations)
+        assert onp.allclose(sols.x[i], one.x, atol=1e-9)
+
+
 def test_bad_ipm_solver_options_are_refused():
     import pytest
 
     for kwargs, msg in (({"max_lanes": 0}, "max_lanes = 0"), ({"segment": 2.5}, "segment = 2.5"),
-                        ({"max_lanes": True}, "max_lanes = True")):
+                        ({"max_lanes": True}, "max_lanes = True"), ({"vector_lanes": 0}, "vector_lanes = 0"),
+                        ({"vector_lanes": "all"}, "vector_lanes = 'all'")):
         with pytest.raises(ValueError, match=msg + ": expected an integer >= 1"):
             ipm.IpmSolver(**kwargs)
     with pytest.raises(ValueError, match="segment = 0: expected an integer >= 1"):  # before any work
         ipm.solve_lanes([_shifted(1.0)], [None], ipm.IpmConfig(), 0)
+    with pytest.raises(ValueError, match="width = 0: expected an integer >= 1"):
+        ipm.solve_lanes([_shifted(1.0)], [None], ipm.IpmConfig(), 40, 0)
+    cpu = jax.default_backend() == "cpu"
+    assert ipm.IpmSolver().vector_lanes == (1 if cpu else None)
+    assert ipm.IpmSolver(vector_lanes=None).vector_lanes is None
 
 
 def test_non_finite_values_are_a_status():
