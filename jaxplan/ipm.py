@@ -880,7 +880,7 @@ class IpmSolver:
     exact for every P#a, whose rows are not a subset group). Measured on the AMD EPYC, 2026-12-17
     (README, "The top-rows Hessian"): Task 2's plan the same objectives, P2b 132 → 104 iterations (its
     solves 2.5–2.9 s → 2.3–2.6 s in all); 16 perturbed cases of its movement 1, the same objectives,
-    the batches' P1b solves 25.5 s → 15.0–16.3 s. With every row carried (no screening) P2b takes more
+    the batches' P1b solves 12.7 s → 7.5–8.2 s. With every row carried (no screening) P2b takes more
     iterations (78 → 104, from x0 127 → 204): an `IpmConfig()` is the exact Hessian."""
 
     def __init__(self, config: IpmConfig = config_default, options=None, max_lanes: int = 256, segment: int = 40,
