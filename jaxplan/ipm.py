@@ -847,9 +847,9 @@ def solve_lanes(programs, starts, cfg: IpmConfig, segment: int = 40, width: int 
 def default_vector_lanes() -> int | None:
     """How many lanes of a batch are vectorized together by default: 1 on the CPU (each lane
     unbatched, one after another inside one compiled call: under vmap a lane computes both branches of
-    every lax.cond and every loop runs the batch's longest trip count; measured on 8 perturbed Task 2
-    P1b solved from x0 on a 2-core CPU, 2026-12-17: 9.1 ms per lane iteration against vmap's 15.5),
-    None (all of them, one vmapped program) on an accelerator."""
+    every lax.cond and every loop runs the batch's longest trip count; benchmarks/vector_lanes.py on a
+    2-core CPU, 2026-12-17: Task 2's P1b 17.1 ms per lane-iteration against vmap's 26.9, P1a1 0.61
+    against 0.89), None (all of them, one vmapped program) on an accelerator."""
     return 1 if jax.default_backend() == "cpu" else None
 
 
