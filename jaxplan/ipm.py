@@ -100,8 +100,8 @@ class IpmConfig:
     of largest |y| in each group that can evaluate a subset (`nlp.lagrangian_hessian`; the P#b),
     cheaper, exact where the other rows' multipliers are 0. Measured 2026-12-17 (AMD EPYC, from x0
     with the warm options): Task 2's P2b, first sample set, 132 iterations / 1.45 s exact, K = 256
-    104 / 1.11 s, the same optimum; a P1b refinement 47 / 0.88 s against 39 / 0.43 s. Not the
-    planner's default (not yet measured on the perturbed lanes)."""
+    104 / 1.11 s, the same optimum; a P1b refinement 47 / 0.88 s against 39 / 0.43 s. The planner's
+    IPM uses K = 256 (IpmSolver.config_default); IpmConfig's default stays exact."""
     resto_penalty: float = 1000.0
     """ρ of the restoration problem min ρ Σ n + (ζ/2)‖D_R(x − x_R)‖², ζ = √μ (IPOPT's resto_penalty_parameter)."""
     resto_kappa: float = 0.9
@@ -751,18 +751,16 @@ def _finish_batch(programs, states) -> Solution:
     return jax.vmap(solution)(programs, _finished(states))
 
 
-_BATCH: dict = {}
+@functools.cache
+def _init_program(cfg: IpmConfig) -> Exported:
+    """The compiled initial-state step for cfg (exported.Exported: loaded by later processes)."""
+    return Exported("ipm-init", functools.partial(_init_batch, cfg=cfg), repr(cfg))
 
 
-def _evaluators(cfg: IpmConfig, width: int | None = None):
-    """The compiled batch steps for cfg and a vector width (exported.Exported: loaded by later
-    processes)."""
-    if (cfg, width) not in _BATCH:
-        key = repr(cfg)
-        _BATCH[cfg, width] = (Exported("ipm-init", functools.partial(_init_batch, cfg=cfg), key),
-                              Exported("ipm-advance", functools.partial(_advance_batch, cfg=cfg, width=width),
-                                       f"{key}|width={width}"))
-    return _BATCH[cfg, width]
+@functools.cache
+def _advance_program(cfg: IpmConfig, width: int | None) -> Exported:
+    """The compiled iteration step for cfg and a vector width (exported.Exported)."""
+    return Exported("ipm-advance", functools.partial(_advance_batch, cfg=cfg, width=width), f"{cfg!r}|width={width}")
 
 
 _FINISH = Exported("ipm-finish", _finish_batch)
@@ -770,13 +768,13 @@ _FINISH = Exported("ipm-finish", _finish_batch)
 
 def init_batch(programs, starts, cfg: IpmConfig) -> IpmState:
     """The initial states of stacked programs (of one layout) from stacked Starts."""
-    return _evaluators(cfg)[0](programs, starts)
+    return _init_program(cfg)(programs, starts)
 
 
 def advance_batch(programs, states, limits, cfg: IpmConfig, width: int | None = None) -> IpmState:
     """Stacked states iterated until each lane stops or reaches its iteration count `limits` (B,);
     `width` lanes vectorized together (vector_lanes)."""
-    return _evaluators(cfg, width)[1](programs, states, limits)
+    return _advance_program(cfg, width)(programs, states, limits)
 
 
 def finish_batch(programs, states) -> Solution:
@@ -792,10 +790,11 @@ def _take(tree, idx):
     return jax.tree_util.tree_map(lambda a: a[idx], tree)
 
 
-def _check_count(what: str, v) -> int:
-    """v as an int, or a ValueError naming `what` when v is not an integer >= 1."""
+def _check_count(what: str, v, also: str = "") -> int:
+    """v as an int, or a ValueError naming `what` when v is not an integer >= 1 (`also`: what else
+    the field takes, for the message)."""
     if isinstance(v, bool) or not isinstance(v, numbers.Integral) or v < 1:
-        raise ValueError(f"{what} = {v!r}: expected an integer >= 1")
+        raise ValueError(f"{what} = {v!r}: expected an integer >= 1{also}")
     return int(v)
 
 
@@ -820,7 +819,7 @@ def solve_lanes(programs, starts, cfg: IpmConfig, segment: int = 40, width: int 
 
     _check_count("solve_lanes segment", segment)
     if width is not None:
-        _check_count("solve_lanes width", width)
+        _check_count("solve_lanes width", width, " or None (every lane vectorized)")
     L = len(programs)
     P = nlp.host_stack(programs)
     lanes = onp.arange(L)
@@ -891,11 +890,8 @@ class IpmSolver:
         self.segment = _check_count("IpmSolver segment", segment)
         if isinstance(vector_lanes, str) and vector_lanes == "auto":
             vector_lanes = default_vector_lanes()
-        count = isinstance(vector_lanes, numbers.Integral) and not isinstance(vector_lanes, bool)
-        if not (vector_lanes is None or (count and vector_lanes >= 1)):
-            raise ValueError(f"IpmSolver vector_lanes = {vector_lanes!r}: expected an integer >= 1, None (every lane "
-                             f"of a batch vectorized) or 'auto' (default_vector_lanes())")
-        self.vector_lanes = vector_lanes
+        self.vector_lanes = None if vector_lanes is None else _check_count(
+            "IpmSolver vector_lanes", vector_lanes, ", None (every lane of a batch vectorized) or 'auto'")
         """Lanes vectorized together in a compiled call (None: all of them, one vmapped program; 1: one
         lane after another; default_vector_lanes())."""
 
