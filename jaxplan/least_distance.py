@@ -7,7 +7,12 @@ which also gives the QP's multipliers; from the second step on, first on the pre
 set (an equality-constrained QP, taken where its multipliers are ≥ 0 and every other row holds: then
 it is the QP's solution; else NNLS). Near a solution whose rows are nearly linear (P#b: θ_b close
 to θ_0) a few steps land next to the optimum with its active set and multipliers, from which an
-interior-point solver needs few iterations. Host side (numpy); knows nothing about robots.
+interior-point solver needs few iterations. Where the first linearization is inconsistent (no x
+meets the linearized rows and bounds, e.g. rows violated where x has little effect on them),
+elastic steps come first: the same QP with every violated row relaxed by an elastic e ≥ 0 priced
+ρ Σ e² and the step kept within a box of half-width Δ (a trust region), so it is always feasible
+and mostly reduces the violation; the least-distance steps begin at the first point where the
+linearization is consistent. Host side (numpy); knows nothing about robots.
 """
 
 import dataclasses
@@ -96,16 +101,44 @@ def ldp_step(g, J, x, w, xbar, lo, hi, row_scale=None, active=None):
                    active=onp.nonzero(mu > 0.0)[0], warm=found is not None)
 
 
+def elastic_step(g, J, x, w, xbar, lo, hi, row_scale=None, radius: float = 0.02, rho: float = 1e4) -> LdpStep:
+    """The elastic QP at x: min Σ w (x' − x̄)² + ρ Σ_v e_v² s.t. c(g + J(x' − x)) + e ≥ 0 (e only on
+    the violated rows v, g_v < 0; c = row_scale, so ρ prices the scaled violation), lo ≤ x' ≤ hi,
+    |x' − x| ≤ radius. Always feasible (x' = x, e = −c g_v); its multipliers are the relaxed QP's."""
+    g, J = onp.asarray(g, float), onp.asarray(J, float)
+    m, n = J.shape
+    c = onp.ones(m) if row_scale is None else onp.asarray(row_scale, float)
+    v = onp.nonzero(g < 0.0)[0]
+    E = onp.zeros((m, len(v)))
+    E[v, onp.arange(len(v))] = 1.0 / c[v]  # e enters the unscaled row as e / c
+    lo_t = onp.concatenate([onp.maximum(lo, x - radius), onp.full(len(v), -onp.inf)])
+    hi_t = onp.concatenate([onp.minimum(hi, x + radius), onp.full(len(v), onp.inf)])
+    s = ldp_step(g, onp.hstack([J, E]), onp.concatenate([x, onp.zeros(len(v))]),
+                 onp.concatenate([w, onp.full(len(v), rho)]), onp.concatenate([xbar, onp.zeros(len(v))]),
+                 lo_t, hi_t, c)
+    return LdpStep(x=onp.clip(s.x[:n], lo_t[:n], hi_t[:n]), mult_g=s.mult_g, mult_lo=s.mult_lo[:n],
+                   mult_hi=s.mult_hi[:n])
+
+
 @dataclasses.dataclass
 class LdpStart:
-    """Outcome of `sequential_ldp`: the last iterate and its QP multipliers (None: no QP step)."""
+    """Outcome of `sequential_ldp`: the last iterate and its QP multipliers (None: no least-distance
+    step, the linearization inconsistent at every point reached)."""
 
     x: onp.ndarray
     step: LdpStep | None
     steps: int
+    """Least-distance steps taken."""
+    elastic: int = 0
+    """Elastic steps taken before them (then `step` is None unless the least-distance steps settled:
+    their last move under SETTLED·(1 + max|x|))."""
 
 
 MAX_STEPS = 20
+MAX_ELASTIC = 20
+ELASTIC_RADIUS = 0.02
+ELASTIC_RHO = 1e4
+SETTLED = 1e-6
 GROWTH = 2.0
 """The steps stop after MAX_STEPS, or when a step would move x more than GROWTH times as far as the
 step before it (the linearization is not contracting; that step is not taken). Until 2026-12-17
@@ -118,38 +151,49 @@ optima (within 1.7e-6 relative) except two (0.02054 → 0.01140, 0.006706 → 0.
 
 
 def sequential_ldp(linearize, x, w, xbar, lo, hi, row_scale=None, max_steps: int = MAX_STEPS,
-                   tol: float = 1e-9) -> LdpStart:
+                   tol: float = 1e-9, max_elastic: int = MAX_ELASTIC, radius: float = ELASTIC_RADIUS,
+                   rho: float = ELASTIC_RHO) -> LdpStart:
     """Least-distance QP steps from x until a step moves x by less than tol·(1 + max|x|) or
     `max_steps` were taken. `linearize(x)` -> (g (m,), J (m, n) dense). A step that moves more
-    than GROWTH times as far as the one before it is not taken (and the steps stop)."""
+    than GROWTH times as far as the one before it is not taken (and the steps stop). While the
+    linearization is inconsistent and no least-distance step was taken, up to `max_elastic`
+    `elastic_step`s (radius Δ, ρ) are taken instead (0 turns them off); the least-distance steps
+    after them give a start only where they settle (LdpStart.elastic)."""
     return sequential_ldp_many(lambda lanes, xs: [linearize(xs[0])], [x], [w], [xbar], [lo], [hi], [row_scale],
-                               max_steps, tol)[0]
+                               max_steps, tol, max_elastic, radius, rho)[0]
 
 
 def sequential_ldp_many(linearize, xs, ws, xbars, los, his, row_scales=None, max_steps: int = MAX_STEPS,
-                        tol: float = 1e-9) -> list:
+                        tol: float = 1e-9, max_elastic: int = MAX_ELASTIC, radius: float = ELASTIC_RADIUS,
+                        rho: float = ELASTIC_RHO) -> list:
     """`sequential_ldp` of several programs, the lanes that still step linearized together:
     `linearize(lanes, points)` -> [(g, J), ...] of those lane indices at those points (a batched
     evaluation). The other arguments are per lane; returns [LdpStart, ...] in order."""
     L = len(xs)
     row_scales = [None] * L if row_scales is None else row_scales
     x = [onp.asarray(v, float) for v in xs]
-    best, moved, steps = [None] * L, [onp.inf] * L, [0] * L
+    best, moved, steps, elastic = [None] * L, [onp.inf] * L, [0] * L, [0] * L
     active = list(range(L))
-    for k in range(1, max_steps + 1):
-        if not active:
-            break
+    while active:
         going = []
         for i, (g, J) in zip(active, linearize(active, [x[i] for i in active])):
             s = ldp_step(g, J, x[i], ws[i], xbars[i], los[i], his[i], row_scales[i],
                          None if best[i] is None else best[i].active)
             if s is None:
+                if best[i] is None and elastic[i] < max_elastic:
+                    e = elastic_step(g, J, x[i], ws[i], xbars[i], los[i], his[i], row_scales[i], radius, rho)
+                    x[i], elastic[i] = onp.clip(e.x, los[i], his[i]), elastic[i] + 1
+                    going.append(i)
                 continue
             move = float(onp.max(onp.abs(s.x - x[i])))
             if best[i] is not None and move > GROWTH * moved[i]:
                 continue
-            x[i], best[i], moved[i], steps[i] = onp.clip(s.x, los[i], his[i]), s, move, k
-            if move > tol * (1.0 + float(onp.max(onp.abs(x[i])))):
+            x[i], best[i], moved[i], steps[i] = onp.clip(s.x, los[i], his[i]), s, move, steps[i] + 1
+            if move > tol * (1.0 + float(onp.max(onp.abs(x[i])))) and steps[i] < max_steps:
                 going.append(i)
         active = going
-    return [LdpStart(x=x[i], step=best[i], steps=steps[i]) for i in range(L)]
+    for i in range(L):  # after elastic steps only a settled point is a start (not one left mid-way)
+        if elastic[i] and best[i] is not None and moved[i] > SETTLED * (1.0 + float(onp.max(onp.abs(x[i])))):
+            best[i] = None
+    return [LdpStart(x=x[i] if best[i] is not None else onp.asarray(xs[i], float), step=best[i], steps=steps[i],
+                     elastic=elastic[i]) for i in range(L)]

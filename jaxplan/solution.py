@@ -80,6 +80,9 @@ class SolveStats:
     """Solver runs (several under row screening or retries)."""
     ldp_steps: int = 0
     """Least-distance QP steps taken before the solver."""
+    elastic_steps: int = 0
+    """Elastic QP steps taken before those (`least_distance.elastic_step`: the first linearization
+    was inconsistent)."""
     options: dict = dataclasses.field(default_factory=dict)
     """Solver options of the last run."""
 
@@ -92,4 +95,5 @@ class SolveStats:
             last, solve_time=sum(r.solve_time for r in runs) + extra_time,
             eval_time=sum(r.eval_time for r in runs),
             compile_time=sum(r.compile_time for r in runs) + extra_compile,
-            solves=sum(r.solves for r in runs), ldp_steps=sum(r.ldp_steps for r in runs))
+            solves=sum(r.solves for r in runs), ldp_steps=sum(r.ldp_steps for r in runs),
+            elastic_steps=sum(r.elastic_steps for r in runs))

@@ -238,19 +238,20 @@ def solve_jobs(solver, jobs) -> list:
 def _solve_once_many(solver, programs, x0s, warms, least_distance, scales):
     """One solve of each program on its rows: from least-distance steps when asked (and
     consistent), else from x0 with its `warm` options."""
-    starts, extra = [None] * len(programs), [(0.0, 0, 0.0)] * len(programs)
+    starts = [None] * len(programs)
     if least_distance:  # each lane's share of the steps' time; their compilation to the first lane
         t0 = time.perf_counter()
         ldps, tc = least_distance_start_many(programs, x0s, scales)
         share = max(0.0, time.perf_counter() - t0 - tc) / len(programs)
         starts = [start for _, start in ldps]
-        extra = [(share, ldp.steps, tc if i == 0 else 0.0) for i, (ldp, _) in enumerate(ldps)]
     outs = solve_jobs(solver, list(zip(programs, x0s, starts, warms)))
     if not least_distance:
         return outs
-    return [(sol, dataclasses.replace(stats, solve_time=stats.solve_time + t, eval_time=stats.eval_time + t,
-                                      compile_time=stats.compile_time + tc, ldp_steps=k))
-            for (sol, stats), (t, k, tc) in zip(outs, extra)]
+    return [(sol, dataclasses.replace(stats, solve_time=stats.solve_time + share, eval_time=stats.eval_time + share,
+                                      compile_time=stats.compile_time + (tc if i == 0 else 0.0),
+                                      ldp_steps=ldp.steps if start is not None else 0,
+                                      elastic_steps=ldp.elastic))
+            for i, ((sol, stats), (ldp, start)) in enumerate(zip(outs, ldps))]
 
 
 def _expanded(program, rows, sol, stats):
@@ -383,10 +384,14 @@ def solve_bounce_many(policy: SolvePolicy, solver, posed: list) -> list:
     for k, (i, (sol, stats)) in enumerate(zip(todo, first)):
         if stats.ldp_steps:
             start = {"method": "least_distance", "steps": stats.ldp_steps}
+            if stats.elastic_steps:
+                start["elastic_steps"] = stats.elastic_steps
         else:
             start = {"method": "previous"}
             if policy.least_distance:
                 start["least_distance"] = "the linearized rows are inconsistent"
+                if stats.elastic_steps:
+                    start["least_distance"] += f"; {stats.elastic_steps} elastic steps found no settled start"
         if sol.success or not policy.retries:
             out[i] = Solved(sol, stats, start)
         else:

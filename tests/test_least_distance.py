@@ -6,7 +6,7 @@ import numpy as onp
 import pytest
 
 from jaxplan import ipopt, nlp, strategies
-from jaxplan.least_distance import ldp_step, sequential_ldp
+from jaxplan.least_distance import MAX_ELASTIC, elastic_step, ldp_step, sequential_ldp
 from jaxplan.nlp import Group, program
 
 
@@ -79,10 +79,11 @@ def _two_circles_fn(x, xb):
     return jnp.sum((x - xb) ** 2), (jnp.stack([jnp.dot(x, x) - 1.0, jnp.dot(x - c, x - c) - 0.25]),)
 
 
-def _outside_circle(xbar, fn=_circle_fn):
-    """min Σ (x − x̄)² s.t. ‖x‖² − 1 >= 0, x̄ inside the circle: solution x̄/‖x̄‖ (one layout for every
-    x̄). fn=_two_circles_fn: also outside a circle of radius 0.5 at (0, 1.2) (another layout)."""
-    return program(2, [Group((0, 1), fn, ("c",))], jnp.asarray(xbar), -3.0 * onp.ones(2), 3.0 * onp.ones(2),
+def _outside_circle(xbar, fn=_circle_fn, bound=3.0):
+    """min Σ (x − x̄)² s.t. ‖x‖² − 1 >= 0, |x| ≤ bound, x̄ inside the circle: solution x̄/‖x̄‖ (one
+    layout for every x̄). fn=_two_circles_fn: also outside a circle of radius 0.5 at (0, 1.2)
+    (another layout); bound < 1/√2: infeasible."""
+    return program(2, [Group((0, 1), fn, ("c",))], jnp.asarray(xbar), -bound * onp.ones(2), bound * onp.ones(2),
                    distance=(onp.ones(2), xbar))
 
 
@@ -125,11 +126,13 @@ def test_sequential_ldp_takes_a_step_that_grows_less_than_growth_and_stops_at_on
 
 def test_least_distance_steps_of_lanes_together_equal_each_alone():
     """strategies.least_distance_start_many linearizes the stepping lanes in one vmapped call;
-    lanes of other step counts, an inconsistent lane (the circle's centre) and lanes of two
-    layouts (other row counts) each end where the one-lane steps end."""
+    lanes of other step counts, a lane that takes elastic steps first (the circle's centre), one
+    whose rows no point within its bounds meets, and lanes of two layouts (other row counts) each
+    end where the one-lane steps end."""
     xbars = [onp.array([0.5, 0.2]), onp.array([0.1, -0.3]), onp.zeros(2), onp.array([0.9, 0.0]),
              onp.array([-0.2, 0.6])]
     programs = [_outside_circle(xb) for xb in xbars[:4]] + [_outside_circle(xbars[4], _two_circles_fn)] * 2
+    programs[3], xbars[3] = _outside_circle(onp.array([0.3, 0.0]), bound=0.5), onp.array([0.3, 0.0])
     programs[5] = strategies.with_mask(programs[5], onp.array([True, False]))  # the second circle left out
     xbars.append(xbars[4])
     x0s = [xb + 1e-3 for xb in xbars]
@@ -137,7 +140,9 @@ def test_least_distance_steps_of_lanes_together_equal_each_alone():
     calls = nlp.first_order_lanes._cache_size()
     both, _ = strategies.least_distance_start_many(programs, x0s, scales)
     assert nlp.first_order_lanes._cache_size() > calls  # linearized by the batched evaluator
-    assert len({st.steps for st, _ in both}) >= 3 and both[2][1] is None and both[2][0].steps == 0
+    assert len({st.steps for st, _ in both}) >= 3
+    assert both[2][0].elastic > 0 and both[2][1] is not None and abs(onp.linalg.norm(both[2][0].x) - 1.0) < 1e-6
+    assert both[3][1] is None and both[3][0].steps == 0 and both[3][0].elastic == MAX_ELASTIC
     assert both[5][1].mult_g[1] == 0.0 and both[4][1].mult_g[1] > 0.0  # the masked row has none
     for p, x0, c, (st, sol) in zip(programs, x0s, scales, both):
         lo, hi = onp.asarray(p.lower), onp.asarray(p.upper)
@@ -148,18 +153,94 @@ def test_least_distance_steps_of_lanes_together_equal_each_alone():
             return onp.asarray(g)[rows], onp.asarray(J)[rows]
 
         alone = sequential_ldp(linearize, x0, onp.ones(2), onp.asarray(p.distance.x_bar), lo, hi, c[rows])
-        assert st.steps == alone.steps
+        assert (st.steps, st.elastic) == (alone.steps, alone.elastic)
         onp.testing.assert_allclose(st.x, alone.x, atol=1e-12)
         if alone.step is not None:
             onp.testing.assert_allclose(sol.mult_g[rows], alone.step.mult_g, atol=1e-12)
 
 
-def test_an_infeasible_linearization_falls_back_to_the_plain_start():
-    # from the centre of the circle the linearized row reads −1 >= 0: no QP step, IPOPT from x0
+def test_elastic_steps_lead_out_of_an_inconsistent_linearization_and_the_solver_starts_there():
+    # from near the circle's centre the linearized row reads −1 + 2e-3 dx >= 0 with |x| ≤ 3: no
+    # least-distance step; elastic steps (each within ELASTIC_RADIUS) move out until it has one
+    from jaxplan.least_distance import ELASTIC_RADIUS
+
+    xbar, x0 = onp.zeros(2), onp.array([1e-3, 0.0])
+    seen = []
+
+    def linearize(z):
+        seen.append(z.copy())
+        return onp.array([z @ z - 1.0]), 2.0 * z[None, :]
+
+    start = sequential_ldp(linearize, x0, onp.ones(2), xbar, -3.0 * onp.ones(2), 3.0 * onp.ones(2))
+    moves = onp.abs(onp.diff(onp.array(seen[:start.elastic + 1]), axis=0)).max(axis=1)
+    assert start.elastic >= 1 and moves.max() <= ELASTIC_RADIUS + 1e-12
+    assert start.steps >= 1 and onp.abs(start.x - [1.0, 0.0]).max() < 1e-6
+    off = sequential_ldp(linearize, x0, onp.ones(2), xbar, -3.0 * onp.ones(2), 3.0 * onp.ones(2), max_elastic=0)
+    assert off.step is None and off.elastic == 0 and off.steps == 0
+    solver = ipopt.IpoptSolver()
+    res, stats = strategies.screened(solver, _outside_circle(xbar), x0, None, onp.ones(1),
+                                     warm=solver.warm_options, least_distance=True)
+    assert res.status == 0 and abs(onp.linalg.norm(res.x) - 1.0) < 1e-7 and res.iterations <= 2
+    assert (stats.elastic_steps, stats.ldp_steps) == (start.elastic, start.steps)
+    assert stats.options["warm_start_init_point"] == "yes"
+
+
+def test_least_distance_steps_after_elastic_ones_give_a_start_only_where_they_settle():
+    """1-D: at x = 0 the rows x ≥ 1 and x ≤ −1 are inconsistent (one elastic step); then the row
+    x ≥ r_k moves x to 1 and would move it by 2.5 > GROWTH·1: the steps stop unsettled, no start."""
+    from jaxplan.least_distance import GROWTH
+
+    calls, targets = [], iter([1.0, 3.5, 3.6])
+
+    def linearize(z):
+        calls.append(z.copy())
+        if len(calls) == 1:
+            return onp.array([-1.0, -1.0]), onp.array([[1.0], [-1.0]])
+        return onp.array([z[0] - next(targets)]), onp.ones((1, 1))
+
+    assert 2.5 > GROWTH * 1.0
+    start = sequential_ldp(linearize, onp.zeros(1), onp.ones(1), onp.zeros(1), -10 * onp.ones(1), 10 * onp.ones(1))
+    assert start.elastic == 1 and start.steps == 1 and len(calls) == 3
+    assert start.step is None and start.x[0] == 0.0  # no start: x is the given one
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_elastic_step_is_the_relaxed_qps_solution_within_its_radius(seed):
+    """Random rows, some violated and inconsistent together: the step stays within the radius and
+    the bounds, keeps every row that held (g ≥ 0) linearly satisfied, and its value is no more
+    than that of staying (x' = x, e = −c g_v) or of any other point of the box with its elastics."""
+    rng = onp.random.default_rng(seed)
+    n, m = 4, 10
+    J, x = rng.normal(size=(m, n)), rng.uniform(-0.5, 0.5, n)
+    g = rng.normal(size=m)
+    g[:2] = [-1.0, -1.0]
+    J[1] = -J[0]  # rows 0 and 1 want opposite moves: inconsistent
+    w, xbar, c = rng.uniform(0.5, 2.0, n), rng.normal(size=n), rng.uniform(0.5, 2.0, m)
+    lo, hi, radius, rho = -onp.ones(n), onp.ones(n), 0.1, 1e3
+    assert ldp_step(g, J, x, w, xbar, lo, hi, c) is None
+    s = elastic_step(g, J, x, w, xbar, lo, hi, c, radius, rho)
+    assert onp.abs(s.x - x).max() <= radius + 1e-12 and onp.all(s.x >= lo - 1e-12) and onp.all(s.x <= hi + 1e-12)
+    lin = g + J @ (s.x - x)
+    assert lin[g >= 0].min() >= -1e-9
+
+    def value(z):  # the QP's value at z with its best elastics e_v = max(0, −c(g + J dz))_v
+        r = c * (g + J @ (z - x))
+        return float(onp.sum(w * (z - xbar) ** 2) + rho * onp.sum(onp.minimum(r[g < 0], 0.0) ** 2))
+
+    best = value(s.x)
+    assert best <= value(x) + 1e-9
+    for _ in range(200):
+        z = onp.clip(x + rng.uniform(-radius, radius, n), lo, hi)
+        if (g + J @ (z - x))[g >= 0].min() >= 0:
+            assert best <= value(z) + 1e-9
+
+
+def test_a_linearization_inconsistent_everywhere_falls_back_to_the_plain_start():
+    # |x| ≤ 0.5 keeps every point inside the circle: no elastic step finds a consistent linearization
     xbar = onp.zeros(2)
     solver = ipopt.IpoptSolver()
-    res, stats = strategies.screened(solver, _outside_circle(xbar), onp.array([1e-3, 0.0]), None, onp.ones(1),
-                                     warm=solver.warm_options, least_distance=True)
-    assert res.status == 0 and abs(onp.linalg.norm(res.x) - 1.0) < 1e-7 and stats.ldp_steps == 0
+    res, stats = strategies.screened(solver, _outside_circle(xbar, bound=0.5), onp.array([1e-3, 0.0]), None,
+                                     onp.ones(1), warm=solver.warm_options, least_distance=True)
+    assert res.status != 0 and stats.ldp_steps == 0 and stats.elastic_steps == MAX_ELASTIC
     assert stats.options["mu_init"] == ipopt.WARM_START["mu_init"]
     assert "warm_start_init_point" not in stats.options
