@@ -12,7 +12,9 @@ meets the linearized rows and bounds, e.g. rows violated where x has little effe
 elastic steps come first: the same QP with every violated row relaxed by an elastic e ≥ 0 priced
 ρ Σ e² and the step kept within a box of half-width Δ (a trust region), so it is always feasible
 and mostly reduces the violation; the least-distance steps begin at the first point where the
-linearization is consistent. Host side (numpy); knows nothing about robots.
+linearized QP is consistent and its step stays within Δ (a longer one leaps across the rows'
+curvature: an elastic step is taken instead), and their point is a start only where they settle.
+Host side (numpy); knows nothing about robots.
 """
 
 import dataclasses
@@ -157,8 +159,9 @@ def sequential_ldp(linearize, x, w, xbar, lo, hi, row_scale=None, max_steps: int
     `max_steps` were taken. `linearize(x)` -> (g (m,), J (m, n) dense). A step that moves more
     than GROWTH times as far as the one before it is not taken (and the steps stop). While the
     linearization is inconsistent and no least-distance step was taken, up to `max_elastic`
-    `elastic_step`s (radius Δ, ρ) are taken instead (0 turns them off); the least-distance steps
-    after them give a start only where they settle (LdpStart.elastic)."""
+    `elastic_step`s (radius Δ, ρ) are taken instead (0 turns them off), until a least-distance step
+    stays within Δ; the least-distance steps after them give a start only where they settle
+    (LdpStart.elastic)."""
     return sequential_ldp_many(lambda lanes, xs: [linearize(xs[0])], [x], [w], [xbar], [lo], [hi], [row_scale],
                                max_steps, tol, max_elastic, radius, rho)[0]
 
@@ -179,13 +182,14 @@ def sequential_ldp_many(linearize, xs, ws, xbars, los, his, row_scales=None, max
         for i, (g, J) in zip(active, linearize(active, [x[i] for i in active])):
             s = ldp_step(g, J, x[i], ws[i], xbars[i], los[i], his[i], row_scales[i],
                          None if best[i] is None else best[i].active)
-            if s is None:
-                if best[i] is None and elastic[i] < max_elastic:
+            move = onp.inf if s is None else float(onp.max(onp.abs(s.x - x[i])))
+            # inconsistent, or (after elastic steps) a step beyond the trust region: an elastic step
+            if best[i] is None and (s is None or (elastic[i] and move > radius)):
+                if elastic[i] < max_elastic:
                     e = elastic_step(g, J, x[i], ws[i], xbars[i], los[i], his[i], row_scales[i], radius, rho)
                     x[i], elastic[i] = onp.clip(e.x, los[i], his[i]), elastic[i] + 1
                     going.append(i)
                 continue
-            move = float(onp.max(onp.abs(s.x - x[i])))
             if best[i] is not None and move > GROWTH * moved[i]:
                 continue
             x[i], best[i], moved[i], steps[i] = onp.clip(s.x, los[i], his[i]), s, move, steps[i] + 1

@@ -132,10 +132,12 @@ def test_least_distance_steps_of_lanes_together_equal_each_alone():
     xbars = [onp.array([0.5, 0.2]), onp.array([0.1, -0.3]), onp.zeros(2), onp.array([0.9, 0.0]),
              onp.array([-0.2, 0.6])]
     programs = [_outside_circle(xb) for xb in xbars[:4]] + [_outside_circle(xbars[4], _two_circles_fn)] * 2
+    programs[2] = _outside_circle(xbars[2], bound=1.05)
     programs[3], xbars[3] = _outside_circle(onp.array([0.3, 0.0]), bound=0.5), onp.array([0.3, 0.0])
     programs[5] = strategies.with_mask(programs[5], onp.array([True, False]))  # the second circle left out
     xbars.append(xbars[4])
     x0s = [xb + 1e-3 for xb in xbars]
+    x0s[2] = onp.array([0.72, 0.0])  # |x| ≤ 1.05: inconsistent below |x| = 1.05 − √(1.05² − 1) ≈ 0.73
     scales = [onp.ones(p.layout.m) for p in programs[:4]] + [onp.array([3.0, 0.5])] * 2
     calls = nlp.first_order_lanes._cache_size()
     both, _ = strategies.least_distance_start_many(programs, x0s, scales)
@@ -160,25 +162,28 @@ def test_least_distance_steps_of_lanes_together_equal_each_alone():
 
 
 def test_elastic_steps_lead_out_of_an_inconsistent_linearization_and_the_solver_starts_there():
-    # from near the circle's centre the linearized row reads −1 + 2e-3 dx >= 0 with |x| ≤ 3: no
-    # least-distance step; elastic steps (each within ELASTIC_RADIUS) move out until it has one
+    # outside the unit circle within |x| ≤ 1.05, from (0.72, 0): the linearized row
+    # |x|² − 1 + 2x·dx ≥ 0 has no step within the bounds (below |x| ≈ 0.73); elastic steps (each
+    # within ELASTIC_RADIUS) move out until a least-distance step is within the radius too
     from jaxplan.least_distance import ELASTIC_RADIUS
 
-    xbar, x0 = onp.zeros(2), onp.array([1e-3, 0.0])
+    xbar, x0, lo, hi = onp.zeros(2), onp.array([0.72, 0.0]), -1.05 * onp.ones(2), 1.05 * onp.ones(2)
     seen = []
 
     def linearize(z):
         seen.append(z.copy())
         return onp.array([z @ z - 1.0]), 2.0 * z[None, :]
 
-    start = sequential_ldp(linearize, x0, onp.ones(2), xbar, -3.0 * onp.ones(2), 3.0 * onp.ones(2))
+    assert ldp_step(*linearize(x0), x0, onp.ones(2), xbar, lo, hi) is None
+    seen.clear()
+    start = sequential_ldp(linearize, x0, onp.ones(2), xbar, lo, hi)
     moves = onp.abs(onp.diff(onp.array(seen[:start.elastic + 1]), axis=0)).max(axis=1)
-    assert start.elastic >= 1 and moves.max() <= ELASTIC_RADIUS + 1e-12
+    assert start.elastic >= 2 and moves.max() <= ELASTIC_RADIUS + 1e-12
     assert start.steps >= 1 and onp.abs(start.x - [1.0, 0.0]).max() < 1e-6
-    off = sequential_ldp(linearize, x0, onp.ones(2), xbar, -3.0 * onp.ones(2), 3.0 * onp.ones(2), max_elastic=0)
+    off = sequential_ldp(linearize, x0, onp.ones(2), xbar, lo, hi, max_elastic=0)
     assert off.step is None and off.elastic == 0 and off.steps == 0
     solver = ipopt.IpoptSolver()
-    res, stats = strategies.screened(solver, _outside_circle(xbar), x0, None, onp.ones(1),
+    res, stats = strategies.screened(solver, _outside_circle(xbar, bound=1.05), x0, None, onp.ones(1),
                                      warm=solver.warm_options, least_distance=True)
     assert res.status == 0 and abs(onp.linalg.norm(res.x) - 1.0) < 1e-7 and res.iterations <= 2
     assert (stats.elastic_steps, stats.ldp_steps) == (start.elastic, start.steps)
@@ -187,7 +192,8 @@ def test_elastic_steps_lead_out_of_an_inconsistent_linearization_and_the_solver_
 
 def test_least_distance_steps_after_elastic_ones_give_a_start_only_where_they_settle():
     """1-D: at x = 0 the rows x ≥ 1 and x ≤ −1 are inconsistent (one elastic step); then the row
-    x ≥ r_k moves x to 1 and would move it by 2.5 > GROWTH·1: the steps stop unsettled, no start."""
+    x ≥ r_k moves x to 1 (within the radius 2) and would move it by 2.5 > GROWTH·1: the steps stop
+    unsettled, no start."""
     from jaxplan.least_distance import GROWTH
 
     calls, targets = [], iter([1.0, 3.5, 3.6])
@@ -199,9 +205,33 @@ def test_least_distance_steps_after_elastic_ones_give_a_start_only_where_they_se
         return onp.array([z[0] - next(targets)]), onp.ones((1, 1))
 
     assert 2.5 > GROWTH * 1.0
-    start = sequential_ldp(linearize, onp.zeros(1), onp.ones(1), onp.zeros(1), -10 * onp.ones(1), 10 * onp.ones(1))
+    start = sequential_ldp(linearize, onp.zeros(1), onp.ones(1), onp.zeros(1), -10 * onp.ones(1), 10 * onp.ones(1),
+                           radius=2.0)
     assert start.elastic == 1 and start.steps == 1 and len(calls) == 3
     assert start.step is None and start.x[0] == 0.0  # no start: x is the given one
+
+
+def test_after_elastic_steps_a_least_distance_step_beyond_the_radius_is_an_elastic_step_instead():
+    """1-D: inconsistent at the start (one elastic step), then the row x ≥ 1: its least-distance
+    step from near 0 would move x by 1 > radius 0.1, so elastic steps of 0.1 go on until it is
+    within 0.1; then least-distance steps end at 1 (settled: a start)."""
+    calls = []
+
+    def linearize(z):
+        calls.append(z.copy())
+        if len(calls) == 1:
+            return onp.array([-1.0, -1.0]), onp.array([[1.0], [-1.0]])
+        return onp.array([z[0] - 1.0]), onp.ones((1, 1))
+
+    start = sequential_ldp(linearize, onp.zeros(1), onp.ones(1), onp.zeros(1), -10 * onp.ones(1), 10 * onp.ones(1),
+                           radius=0.1)
+    moves = onp.abs(onp.diff(onp.array(calls)[:, 0]))
+    assert 9 <= start.elastic <= 11 and moves[:start.elastic].max() <= 0.1 + 1e-12
+    assert start.step is not None and abs(start.x[0] - 1.0) < 1e-12 and start.steps >= 1
+    calls.clear()
+    short = sequential_ldp(linearize, onp.zeros(1), onp.ones(1), onp.zeros(1), -10 * onp.ones(1), 10 * onp.ones(1),
+                           radius=0.1, max_elastic=5)
+    assert short.elastic == 5 and short.step is None and short.steps == 0  # the radius never reached: no start
 
 
 @pytest.mark.parametrize("seed", range(4))
