@@ -103,7 +103,19 @@ def ldp_step(g, J, x, w, xbar, lo, hi, row_scale=None, active=None):
                    active=onp.nonzero(mu > 0.0)[0], warm=found is not None)
 
 
-def elastic_step(g, J, x, w, xbar, lo, hi, row_scale=None, radius: float = 0.02, rho: float = 1e4) -> LdpStep:
+MAX_ELASTIC = 20
+ELASTIC_RADIUS = 0.02
+ELASTIC_RHO = 1e4
+SETTLED = 1e-6
+"""Elastic steps: at most MAX_ELASTIC, each within ±ELASTIC_RADIUS of the point (x's units: 0.02
+rad for joint angles), ELASTIC_RHO the price of the squared scaled violation; the least-distance
+steps after them give a start where their last move is under SETTLED·(1 + max|x|). Chosen on Task
+2's P2b (first sample set: 12 elastic steps to IPOPT's minimum) and the perturbed cases of
+benchmarks/throughput.py (README, "The planner")."""
+
+
+def elastic_step(g, J, x, w, xbar, lo, hi, row_scale=None, radius: float = ELASTIC_RADIUS,
+                 rho: float = ELASTIC_RHO) -> LdpStep:
     """The elastic QP at x: min Σ w (x' − x̄)² + ρ Σ_v e_v² s.t. c(g + J(x' − x)) + e ≥ 0 (e only on
     the violated rows v, g_v < 0; c = row_scale, so ρ prices the scaled violation), lo ≤ x' ≤ hi,
     |x' − x| ≤ radius. Always feasible (x' = x, e = −c g_v); its multipliers are the relaxed QP's."""
@@ -124,8 +136,9 @@ def elastic_step(g, J, x, w, xbar, lo, hi, row_scale=None, radius: float = 0.02,
 
 @dataclasses.dataclass
 class LdpStart:
-    """Outcome of `sequential_ldp`: the last iterate and its QP multipliers (None: no least-distance
-    step, the linearization inconsistent at every point reached)."""
+    """Outcome of `sequential_ldp`: the last iterate and its QP multipliers; step None (and x the
+    given point): no start, no consistent least-distance step was reached (or, after elastic steps,
+    none settled)."""
 
     x: onp.ndarray
     step: LdpStep | None
@@ -137,10 +150,6 @@ class LdpStart:
 
 
 MAX_STEPS = 20
-MAX_ELASTIC = 20
-ELASTIC_RADIUS = 0.02
-ELASTIC_RHO = 1e4
-SETTLED = 1e-6
 GROWTH = 2.0
 """The steps stop after MAX_STEPS, or when a step would move x more than GROWTH times as far as the
 step before it (the linearization is not contracting; that step is not taken). Until 2026-12-17
