@@ -118,7 +118,8 @@ def elastic_step(g, J, x, w, xbar, lo, hi, row_scale=None, radius: float = ELAST
                  rho: float = ELASTIC_RHO) -> LdpStep:
     """The elastic QP at x: min Σ w (x' − x̄)² + ρ Σ_v e_v² s.t. c(g + J(x' − x)) + e ≥ 0 (e only on
     the violated rows v, g_v < 0; c = row_scale, so ρ prices the scaled violation), lo ≤ x' ≤ hi,
-    |x' − x| ≤ radius. Always feasible (x' = x, e = −c g_v); its multipliers are the relaxed QP's."""
+    |x' − x| ≤ radius, for x within [lo, hi]. Always feasible there (x' = x, e = −c g_v); its
+    multipliers are the relaxed QP's."""
     g, J = onp.asarray(g, float), onp.asarray(J, float)
     m, n = J.shape
     c = onp.ones(m) if row_scale is None else onp.asarray(row_scale, float)
@@ -161,6 +162,11 @@ iterations 438 → 306 (0 iterations on 79 against 63), steps 570 → 754, every
 optima (within 1.7e-6 relative) except two (0.02054 → 0.01140, 0.006706 → 0.007929)."""
 
 
+def _small(move: float, x, tol: float) -> bool:
+    """A step's move (max-norm) at most tol·(1 + max|x|)."""
+    return move <= tol * (1.0 + float(onp.max(onp.abs(x))))
+
+
 def sequential_ldp(linearize, x, w, xbar, lo, hi, row_scale=None, max_steps: int = MAX_STEPS,
                    tol: float = 1e-9, max_elastic: int = MAX_ELASTIC, radius: float = ELASTIC_RADIUS,
                    rho: float = ELASTIC_RHO) -> LdpStart:
@@ -196,17 +202,17 @@ def sequential_ldp_many(linearize, xs, ws, xbars, los, his, row_scales=None, max
             if best[i] is None and (s is None or (elastic[i] and move > radius)):
                 if elastic[i] < max_elastic:
                     e = elastic_step(g, J, x[i], ws[i], xbars[i], los[i], his[i], row_scales[i], radius, rho)
-                    x[i], elastic[i] = onp.clip(e.x, los[i], his[i]), elastic[i] + 1
+                    x[i], elastic[i] = e.x, elastic[i] + 1  # e.x is within the bounds
                     going.append(i)
                 continue
             if best[i] is not None and move > GROWTH * moved[i]:
                 continue
             x[i], best[i], moved[i], steps[i] = onp.clip(s.x, los[i], his[i]), s, move, steps[i] + 1
-            if move > tol * (1.0 + float(onp.max(onp.abs(x[i])))) and steps[i] < max_steps:
+            if not _small(move, x[i], tol) and steps[i] < max_steps:
                 going.append(i)
         active = going
     for i in range(L):  # after elastic steps only a settled point is a start (not one left mid-way)
-        if elastic[i] and best[i] is not None and moved[i] > SETTLED * (1.0 + float(onp.max(onp.abs(x[i])))):
+        if elastic[i] and best[i] is not None and not _small(moved[i], x[i], SETTLED):
             best[i] = None
     return [LdpStart(x=x[i] if best[i] is not None else onp.asarray(xs[i], float), step=best[i], steps=steps[i],
                      elastic=elastic[i]) for i in range(L)]
