@@ -103,7 +103,8 @@ def _plan(args) -> int:
     plan = plan_task(scene, robot, overrides=_parse_set(args.set), preset=args.preset,
                      bounce=args.bounce, collision=args.collision, refine=not args.no_refine,
                      screen=args.screen, start=args.start, known_optimum=not args.no_known_optimum,
-                     least_distance=not args.no_least_distance, solver=args.solver)
+                     least_distance=not args.no_least_distance, hand_start=not args.no_hand_start,
+                     solver=args.solver)
     print(paper_table(plan))
     print()
     print(verification_summary(plan.verification))
@@ -257,6 +258,8 @@ def main(argv=None) -> int:
                    help="solve every P#b with IPOPT, even when θ_b = θ_0 satisfies every row")
     p.add_argument("--no-least-distance", action="store_true",
                    help="start P#b's IPOPT from θ_0 (as HUMP), not from least-distance QP steps")
+    p.add_argument("--no-hand-start", action="store_true",
+                   help="start P#a's solver from the IK point, not from the KKT point of its hand rows alone")
     p.add_argument("--robot", default="aros")
     p.set_defaults(func=_plan)
     p = sub.add_parser("metrics", help="human-likeness metrics of a saved plan (jaxplan plan --out DIR)")

@@ -82,3 +82,112 @@ def multi_start_ik(robot, q_start, q_ref, goal_pos, goal_x, goal_z, d_ho, lo, hi
 
 hand_pose_ik_jit = jax.jit(hand_pose_ik, static_argnames=("steps",))
 multi_start_ik_jit = jax.jit(multi_start_ik, static_argnames=("num_random", "steps"))
+
+
+KKT_STEPS = 12  # Newton steps of `hand_kkt`
+KKT_TOL = 1e-9  # max |KKT residual| of `hand_kkt` below which its point counts as converged
+KKT_BACKTRACKS = 5  # step lengths 1, 1/2, …, 1/16 tried per Newton step (then it stops: far from a KKT point)
+
+
+def _arm_kkt(robot, side: int, q0, q_ref, lam, goal_pos, goal_x, goal_z, d_ho, beta, delta, lo, hi, steps):
+    """`hand_kkt` of one arm: q0, q_ref, lam, lo, hi (7,); goal_* (3,); d_ho, beta, delta scalars."""
+    def resid(q):
+        e, ex, ez = K.hand_pose_error(K.arm_points(robot, side, q), goal_pos, goal_x, goal_z, d_ho)
+        return jnp.concatenate([e, ex, ez])
+
+    def c(q):  # ‖e‖² − β, ‖o‖² − δ: P#a's hand rows, negated
+        r = resid(q)
+        return jnp.stack([r[:3] @ r[:3] - beta, r[3:] @ r[3:] - delta])
+
+    def lagr(q, z):
+        return jnp.sum(lam * (q - q_ref) ** 2) + z @ c(q)
+
+    def kkt(q, z):
+        """(F, fixed, ∇_q L): F the KKT residual (∇L on the free joints, c), fixed the joints at a
+        bound that ∇L pushes out of the box."""
+        gL = jax.grad(lagr)(q, z)
+        fixed = ((q <= lo) & (gL > 0)) | ((q >= hi) & (gL < 0))
+        return jnp.concatenate([jnp.where(fixed, 0.0, gL), c(q)]), fixed, gL
+
+    # predicted start: ν of ∇f = J_rᵀν at q0 (r = 0 there), then z_p = ‖ν_e‖/(2√β) and the point
+    # where r = −√β ν_e/‖ν_e‖, −√δ ν_o/‖ν_o‖ (to first order)
+    q = jnp.clip(q0, lo, hi)
+    r = resid(q)
+    Jr = jax.jacfwd(resid)(q)
+    nu = jnp.linalg.lstsq(Jr.T, 2.0 * lam * (q - q_ref))[0]
+    ne, no = jnp.linalg.norm(nu[:3]), jnp.linalg.norm(nu[3:])
+    sb, sd = jnp.sqrt(beta), jnp.sqrt(delta)
+    z = jnp.stack([ne / (2.0 * sb), no / (2.0 * sd)])
+    r_hat = jnp.concatenate([-sb * nu[:3] / jnp.maximum(ne, 1e-300), -sd * nu[3:] / jnp.maximum(no, 1e-300)])
+    q = jnp.clip(q + jnp.linalg.lstsq(Jr, r_hat - r)[0], lo, hi)
+    eye = jnp.eye(9, dtype=q.dtype)
+
+    def step(carry):
+        q, z, i, _ = carry
+        F, fixed, _ = kkt(q, z)
+        G = jax.jacfwd(c)(q)
+        A0 = jnp.block([[jax.hessian(lagr)(q, z), G.T], [G, jnp.zeros((2, 2), q.dtype)]])
+
+        def newton(fx, target):  # joints in fx move to q + target (a bound), the others by Newton
+            rows = jnp.concatenate([fx, jnp.zeros(2, bool)])
+            return jnp.linalg.solve(jnp.where(rows[:, None], eye, A0),
+                                    jnp.where(rows, jnp.concatenate([target, jnp.zeros(2, q.dtype)]), -F))
+
+        def bound_round(cr, _):  # a free joint that the step takes out of the box stops at its bound
+            fx, target = cr
+            qn = q + newton(fx, target)[:7]
+            below, above = ~fx & (qn < lo), ~fx & (qn > hi)
+            return (fx | below | above, jnp.where(below, lo - q, jnp.where(above, hi - q, target))), None
+
+        (fx, target), _ = jax.lax.scan(bound_round, (fixed, jnp.zeros_like(q)), None, length=3)
+        du = newton(fx, target)
+        n0 = jnp.linalg.norm(F)
+        trial = lambda a: (jnp.clip(q + a * du[:7], lo, hi), z + a * du[7:])  # noqa: E731
+
+        def worse(c_):  # backtracking while the trial's ‖F‖ has not decreased enough
+            a, k, _ = c_
+            return (k < KKT_BACKTRACKS) & ~(jnp.linalg.norm(kkt(*trial(a))[0]) < (1.0 - 1e-4 * a) * n0)
+
+        a, k, _ = jax.lax.while_loop(worse, lambda c_: (0.5 * c_[0], c_[1] + 1, c_[2]),
+                                     (jnp.asarray(1.0, q.dtype), 0, 0))
+        q2, z2 = trial(a)
+        good = k < KKT_BACKTRACKS
+        return jnp.where(good, q2, q), jnp.where(good, z2, z), i + 1, good
+
+    def running(carry):
+        q, z, i, moved = carry
+        return (i < steps) & moved & (jnp.max(jnp.abs(kkt(q, z)[0])) > 0.1 * KKT_TOL)
+
+    q, z, _, _ = jax.lax.while_loop(running, step, (q, z, 0, jnp.asarray(True)))
+    F, fixed, gL = kkt(q, z)
+    # second-order sufficiency: ∇²L positive definite on the free joints' null space of ∇c
+    free = (~fixed).astype(q.dtype)
+    G = jax.jacfwd(c)(q) * free
+    H = jax.hessian(lagr)(q, z) * free[:, None] * free[None, :] + jnp.diag(1.0 - free)
+    # left singular vectors (7, 7) of [∇c; fixed joints]ᵀ: those past its rank span its null space
+    u, sv, _ = jnp.linalg.svd(jnp.concatenate([G, jnp.diag(1.0 - free)]).T)
+    rank = jnp.sum(sv > 1e-10 * jnp.maximum(sv[0], 1e-300))
+    null = u * (jnp.arange(7) >= rank)[None, :]
+    reduced = null.T @ H @ null + jnp.diag((jnp.arange(7) < rank).astype(q.dtype))
+    sosc = jnp.all(jnp.linalg.eigvalsh(0.5 * (reduced + reduced.T)) > 0)
+    ok = jnp.all(jnp.isfinite(F)) & (jnp.max(jnp.abs(F)) <= KKT_TOL) & jnp.all(z >= 0) & sosc
+    return q, z, jnp.where(fixed & (gL > 0), gL, 0.0), jnp.where(fixed & (gL < 0), -gL, 0.0), ok
+
+
+def hand_kkt(robot, q, q_ref, lam, goal_pos, goal_x, goal_z, d_ho, beta, delta, lo, hi, steps: int = KKT_STEPS):
+    """The KKT point of P#a with its hand rows alone (β − ‖e‖² ≥ 0, δ − ‖x_H − x_t‖² − ‖z_H − z_t‖² ≥ 0
+    per arm, both taken active) and the joint bounds, near an IK point q: a primal–dual start for P#a,
+    whose other rows are inactive at its optimum where the hand has room.
+
+    At the IK point (e ≈ 0) the hand rows' gradients vanish; the multipliers ν of ∇f = J_rᵀν (the
+    rows r = 0 as equations) give z_p = ‖ν_e‖/(2√β), z_o = ‖ν_o‖/(2√δ) and the point on the rows'
+    boundary to first order; then `steps` Newton steps on the KKT system (∇f + Σ z ∇c = 0, c = 0;
+    joints at a bound that ∇L pushes out stay there), each backtracked on ‖F‖, until |F| ≤ KKT_TOL/10
+    or a step finds no decrease.
+    q, q_ref, lam, lo, hi (2, 7) rad (lam: P#a's λ); goal_* (2, 3); d_ho (2,) mm; beta (2,) mm²; delta (2,).
+    Returns (q (2, 7), z (2, 2) the rows' multipliers [position, orientation], z_l, z_u (2, 7) the
+    bounds', ok (2,): |KKT residual| ≤ KKT_TOL, z ≥ 0 and ∇²L positive definite on the null space).
+    """
+    outs = [_arm_kkt(robot, s, q[s], q_ref[s], lam[s], goal_pos[s], goal_x[s], goal_z[s], d_ho[s], beta[s],
+                     delta[s], lo[s], hi[s], steps) for s in range(q.shape[0])]
+    return tuple(jnp.stack(a) for a in zip(*outs))

@@ -217,18 +217,29 @@ def final_posture(x, d: FinalData):
     return jnp.concatenate([x[:7], d.q_hand[0], x[7:], d.q_hand[1]])
 
 
+def _final_objective(x, d: FinalData):
+    """P#a's f = Σλ(θ_ref − θ_f)² over the 14 arm joints."""
+    ref = jnp.concatenate([d.q_ref[arm_slice(0)], d.q_ref[arm_slice(1)]])
+    return jnp.sum(d.lam * (ref - x) ** 2)
+
+
+def _hand_rows(pts, d: FinalData):
+    """P#a's hand rows β − ‖e‖², δ − ‖x_H − x_t‖² − ‖z_H − z_t‖² (each (2,)) and the errors
+    (e, x_H − x_t, z_H − z_t), each (2, 3), at both arms' points."""
+    e, ex, ez = K.hand_pose_error(pts, d.goal_pos, d.goal_x, d.goal_z, d.d_ho)
+    pos = d.beta - jnp.sum(e * e, axis=1)
+    ori = d.delta - jnp.sum(ex * ex, axis=1) - jnp.sum(ez * ez, axis=1)
+    return pos, ori, (e, ex, ez)
+
+
 def _final_terms(x, d: FinalData):
     """P#a's objective, rows and hand pose errors (e, x_H − x_t, z_H − z_t), each (2, 3)."""
     q = final_posture(x, d)
     S, bp, br, pts = posture_geometry(d.robot, q, d.arms)
-    e, ex, ez = K.hand_pose_error(pts, d.goal_pos, d.goal_x, d.goal_z, d.d_ho)
-    pos = d.beta - jnp.sum(e * e, axis=1)
-    ori = d.delta - jnp.sum(ex * ex, axis=1) - jnp.sum(ez * ez, axis=1)
+    pos, ori, errors = _hand_rows(pts, d)
     (obs, tar, body, aa), _ = posture_rows(d.robot, q, d.arms, d.zeta_obs, d.zeta_tar, d.gamma, d.arm_arm,
                                            geometry=(S, bp, br))
-    ref = jnp.concatenate([d.q_ref[arm_slice(0)], d.q_ref[arm_slice(1)]])
-    f = jnp.sum(d.lam * (ref - x) ** 2)
-    return f, (pos, ori, obs, tar, body, aa), (e, ex, ez)
+    return _final_objective(x, d), (pos, ori, obs, tar, body, aa), errors
 
 
 def _final_fn(x, d: FinalData):
@@ -249,8 +260,18 @@ def _reach_fn(x, d: FinalData):
     return f, rows[2:]
 
 
+HAND_FAMILIES = ("hand_position", "hand_orientation")
+
+
+def _hand_fn(x, d: FinalData):
+    """P#a with its hand rows alone (the arms' forward kinematics, no spheres)."""
+    pos, ori, _ = _hand_rows(K.both_arm_points(d.robot, jnp.stack([x[:7], x[7:]])), d)
+    return _final_objective(x, d), (pos, ori)
+
+
 FINAL_GROUP = Group(tuple(range(14)), _final_fn, FINAL_FAMILIES)
 REACH_GROUP = Group(tuple(range(14)), _reach_fn, REACH_FAMILIES)
+HAND_GROUP = Group(tuple(range(14)), _hand_fn, HAND_FAMILIES)
 
 
 def final_program(d: FinalData, lo, hi, row_scaling: dict | None = None) -> Program:
@@ -276,6 +297,13 @@ def reach_program(p: Program) -> Program:
     scale = onp.asarray(p.row_scale)
     table = {name: float(scale[r[0][0]]) for name, r in p.layout.families if r and r[0][1] > r[0][0]}
     return _scaled(q, table)
+
+
+def hand_program(p: Program) -> Program:
+    """A posed P#a with its hand rows alone (P#a's first rows, their scale; same data, objective and
+    bounds): its KKT point is a primal–dual start of P#a where no other row is active."""
+    q = program(14, [HAND_GROUP], p.data, p.lower, p.upper, distance=p.distance)
+    return dataclasses.replace(q, row_scale=p.row_scale[:q.layout.m])
 
 
 def _scaled(p: Program, table: dict | None) -> Program:

@@ -24,7 +24,7 @@ import numpy as onp
 from . import ik, nlp
 from ._config import compile_seconds
 from .exported import Exported
-from .problems import reach_program
+from .problems import HAND_FAMILIES, hand_program, reach_program
 from .robot import arm_slice
 from .solution import NOT_SOLVED, Solution, SolveStats, max_violation
 
@@ -55,6 +55,9 @@ class SolvePolicy:
     """P#b: when x̄ (θ_b = θ_0) satisfies every row, return it without the solver."""
     least_distance: bool = True
     """P#b: the solver starts from least-distance QP steps (its objective is a distance to x̄)."""
+    hand_start: bool = True
+    """P#a: where the IK converged, the solver starts from the KKT point of the hand rows alone
+    (`hand_start_many`: primal–dual), where it is one and satisfies every row."""
     restrict_rows: bool = True
     """The solver gets a program that computes only the screened rows (`nlp.restrict`, where its
     groups can: P#b), not every row with the others off the mask."""
@@ -217,6 +220,70 @@ def ik_start(program, x0, seed: int = 0):
     return ik_start_many([program], [x0], seed)[0]
 
 
+_HAND_KKT = Exported("hand-kkt", jax.vmap(lambda a: ik.hand_kkt(*a)))
+HAND_ROW_TOL = 1e-7  # a start's hand rows may miss their bound by this, scaled (c·g ≥ −tol: the solvers' relaxation)
+
+
+def _primal_dual(program, x, hand_mult, zl, zu) -> Solution:
+    """A primal–dual start of a P#a (a Solution): x, the hand rows' multipliers (4,), 0 for the
+    other rows, the bounds' multipliers."""
+    mult = onp.zeros(program.layout.m)
+    mult[:len(hand_mult)] = hand_mult
+    return Solution(x=onp.asarray(x, float), f=0.0, g=onp.zeros(0), mult_g=mult, mult_lower=onp.asarray(zl, float),
+                    mult_upper=onp.asarray(zu, float), status=NOT_SOLVED, iterations=0, max_violation=0.0)
+
+
+def _holds(program, x) -> bool:
+    """Every masked row of a P#a holds at x, its hand rows to HAND_ROW_TOL scaled (a KKT point of
+    the hand rows lies on them)."""
+    g = onp.asarray(nlp.values(program, x)[1]) * onp.asarray(program.row_scale)
+    tol = onp.zeros_like(g)
+    for name in HAND_FAMILIES:
+        for a, b in program.layout.family_slices[name]:
+            tol[a:b] = HAND_ROW_TOL
+    mask = onp.asarray(program.row_mask, bool)
+    return bool(onp.all(g[mask] >= -tol[mask]))
+
+
+def hand_start_many(solver, programs, xs) -> list:
+    """Primal–dual starts of posed P#a from their converged IK points xs: the KKT point of the hand
+    rows alone (`ik.hand_kkt`, all lanes in one vmapped call), else where it did not converge the
+    solver's solution of the hand rows alone (`problems.hand_program`, from the IK point with its
+    warm options); a start only where every row of P#a holds there. [(Solution or None, info), ...],
+    info: {"method": "kkt" | "hand_program" | None, "time_s": seconds, ...}."""
+    args = []
+    for p, x in zip(programs, xs):
+        robot, _, qref, gp, gx, gz, dho, lo, hi = _ik_args(p, x)
+        lam = onp.reshape(onp.asarray(p.data.lam), (2, 7))
+        args.append((robot, onp.reshape(onp.asarray(x, float), (2, 7)), qref, lam, gp, gx, gz, dho, p.data.beta,
+                     p.data.delta, lo, hi))
+    outs, t, tc = nlp.map_lanes(_HAND_KKT, args)
+    res = [(None, {"method": None, "time_s": t / len(args), "compile_time_s": tc if i == 0 else 0.0})
+           for i in range(len(args))]
+    again = []
+    for i, (p, (q, z, zl, zu, ok)) in enumerate(zip(programs, outs)):
+        t0 = time.perf_counter()
+        if onp.all(ok) and _holds(p, q.ravel()):
+            res[i] = (_primal_dual(p, q.ravel(), onp.concatenate([z[:, 0], z[:, 1]]), zl.ravel(), zu.ravel()),
+                      {**res[i][1], "method": "kkt"})
+        else:
+            again.append(i)
+        res[i][1]["time_s"] += time.perf_counter() - t0
+    if again:
+        solved = solve_jobs(solver, [(hand_program(programs[i]), xs[i], None, solver.warm_options) for i in again])
+        for i, (sol, stats) in zip(again, solved):
+            info = res[i][1]
+            t0 = time.perf_counter()
+            info["hand_program"] = {"status": int(sol.status), "iterations": int(sol.iterations)}
+            if sol.success and _holds(programs[i], sol.x):
+                res[i] = (_primal_dual(programs[i], sol.x, sol.mult_g, sol.mult_lower, sol.mult_upper),
+                          {**info, "method": "hand_program"})
+            info = res[i][1]
+            info["time_s"] += stats.solve_time + time.perf_counter() - t0
+            info["compile_time_s"] += stats.compile_time
+    return res
+
+
 def first_start(solver, x_ik, info) -> tuple:
     """Where a P#a's first solve starts: its hand-pose IK point, with the solver's warm options where
     the IK converged, else with its defaults: (x, warm options or None). An IK point that missed
@@ -235,10 +302,11 @@ def solve_jobs(solver, jobs) -> list:
     return [solver.solve(p, x, start=s, warm=w) for p, x, s, w in jobs]
 
 
-def _solve_once_many(solver, programs, x0s, warms, least_distance, scales):
+def _solve_once_many(solver, programs, x0s, warms, least_distance, scales, starts=None):
     """One solve of each program on its rows: from least-distance steps when asked (and
-    consistent), else from x0 with its `warm` options."""
-    starts = [None] * len(programs)
+    consistent), else from the given primal–dual `starts` (Solutions, None: none), else from x0
+    with its `warm` options."""
+    starts = [None] * len(programs) if starts is None else list(starts)
     if least_distance:  # each lane's share of the steps' time; their compilation to the first lane
         t0 = time.perf_counter()
         ldps, tc = least_distance_start_many(programs, x0s, scales)
@@ -277,11 +345,13 @@ def screened_rows(program, x, threshold, scale) -> onp.ndarray:
     return mask & (onp.asarray(g) * scale < threshold)
 
 
-def screened_many(solver, programs, x0s, thresholds, scales, warms, least_distance=False, restrict=True) -> list:
+def screened_many(solver, programs, x0s, thresholds, scales, warms, least_distance=False, restrict=True,
+                  starts=None) -> list:
     """`screened` of several programs together: each round solves every lane that needs another
     one in one `solve_jobs` call. thresholds, scales, warms: one per lane. `restrict`: the solver
     gets the program restricted to the passed rows (`nlp.restrict`: groups that can evaluate a
-    subset of their rows compute only those), else all rows with the passed ones on the mask."""
+    subset of their rows compute only those), else all rows with the passed ones on the mask.
+    starts: primal–dual starts (Solutions of the full programs, or None) of the first round."""
     L = len(programs)
     masks = [onp.asarray(p.row_mask, bool) for p in programs]
     bounds = [(onp.asarray(p.lower, float), onp.asarray(p.upper, float)) for p in programs]
@@ -292,9 +362,12 @@ def screened_many(solver, programs, x0s, thresholds, scales, warms, least_distan
     while active:
         posed = [nlp.restrict(programs[i], passed[i]) if restrict else (with_mask(programs[i], passed[i]), None)
                  for i in active]
+        first_round = starts is not None and not runs[active[0]]
         outs = _solve_once_many(solver, [q for q, _ in posed], [x_start[i] for i in active],
                                 [warms[i] for i in active], least_distance,
-                                [scales[i] if r is None else scales[i][r] for i, (_, r) in zip(active, posed)])
+                                [scales[i] if r is None else scales[i][r] for i, (_, r) in zip(active, posed)],
+                                [starts[i] if r is None else None for i, (_, r) in zip(active, posed)]
+                                if first_round else None)
         outs = [out if r is None else _expanded(programs[i], r, *out) for i, (_, r), out in zip(active, posed, outs)]
         again = []
         for i, (sol, stats) in zip(active, outs):
@@ -427,16 +500,25 @@ def solve_final_many(policy: SolvePolicy, solver, posed: list) -> list:
     L = len(posed)
     scales = [_screen_vector(policy, p) for p in progs]
     x_start, warm, start = list(x0s), [{}] * L, [{"method": "previous"} for _ in range(L)]
+    pd_start = [None] * L
     if policy.start == "ik":
         for i, (x_ik, info) in enumerate(ik_start_many(progs, x0s)):
             start[i] = info
             x_start[i], warm[i] = first_start(solver, x_ik, info)
+        conv = [i for i in range(L) if start[i].get("converged")]
+        if policy.hand_start and conv:
+            hands = hand_start_many(solver, [progs[i] for i in conv], [x_start[i] for i in conv])
+            for i, (pd, info) in zip(conv, hands):
+                pd_start[i] = pd
+                start[i]["hand_start"] = info
+                start[i]["time_s"] += info["time_s"]
+                start[i]["compile_time_s"] += info["compile_time_s"]
     # Near the solution (a converged IK start), the solver carries only the rows within reach of
     # activity; not with the L-BFGS Hessian (hump), which then fails Task 1's P2a1 (3000
     # iterations with its 8 nearest rows, 43 with all 118; measured).
     exact = solver.exact_hessian
     screens = [policy.screen if s.get("converged") and exact else None for s in start]
-    first = screened_many(solver, progs, x_start, screens, scales, warm)
+    first = screened_many(solver, progs, x_start, screens, scales, warm, starts=pd_start)
     out, lanes = [None] * L, {}
     for i, (sol, stats) in enumerate(first):
         stats = stats.plus(extra_time=start[i].get("time_s", 0.0), extra_compile=start[i].get("compile_time_s", 0.0))

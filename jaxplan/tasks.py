@@ -62,7 +62,7 @@ class TaskPlanner:
     def __init__(self, scene, robot=None, overrides=None, preset="default", bounce="paper",
                  collision="box", refine=True, max_refinements=10, fine_factor=10,
                  ipopt_options=None, screen=10.0, row_scaling=True, dry=False, movements=None,
-                 start="ik", known_optimum=True, least_distance=True, retries=0, solver="ipopt"):
+                 start="ik", known_optimum=True, least_distance=True, retries=0, solver="ipopt", hand_start=True):
         self.scene = load_scene(scene) if isinstance(scene, str) else scene
         self.robot = load_robot("aros") if robot is None else robot
         check_options(preset=preset, bounce=bounce, collision=collision, start=start, solver=solver)
@@ -81,14 +81,14 @@ class TaskPlanner:
                                                          if exact else {})}
         self.refine, self.max_refinements, self.fine_factor = refine, max_refinements, fine_factor
         check_options(screen=screen, refine=refine, row_scaling=row_scaling, dry=dry,
-                      known_optimum=known_optimum, least_distance=least_distance,
+                      known_optimum=known_optimum, least_distance=least_distance, hand_start=hand_start,
                       max_refinements=max_refinements, fine_factor=fine_factor, retries=retries)
         self.solver = ipopt.IpoptSolver(preset, ipopt_options) if solver == "ipopt" else \
             ipm.IpmSolver(options=ipopt_options)
         """The solver of every problem (params.SOLVERS): IPOPT, or the pure-JAX IPM."""
         self.policy = S.SolvePolicy(start=start, known_optimum=known_optimum, least_distance=least_distance,
-                                    screen=screen, screen_scaling=tuple(self.screen_scaling_table.items()),
-                                    retries=retries, dry=dry)
+                                    hand_start=hand_start, screen=screen,
+                                    screen_scaling=tuple(self.screen_scaling_table.items()), retries=retries, dry=dry)
         """How problems are solved (strategies.SolvePolicy); `retries`: P#a after a failed solve and
         the reaching fallback, IPOPT again from the multi-start IK of up to this many further seed
         sets (each: the previous posture, θ_ref, 6 random draws); P#b IPOPT again from x0 with up to

@@ -100,3 +100,45 @@ def test_scaled_residuals_and_ik_with_scales():
                                  g.R_hand[:, :, 2], d_ho, jnp.asarray(lo), jnp.asarray(hi), steps=120,
                                  pos_scale=jnp.ones((2, 1)), ori_scale=jnp.full((2, 1), 0.00316))
     assert onp.all(onp.asarray(r) < 1e-3), r
+
+
+def test_hand_kkt_is_the_kkt_point_of_p_a_with_its_hand_rows_alone():
+    """problems.hand_program carries P#a's hand rows by P#a's formulas (Task 2's P1a1, posed by a dry
+    plan); ik.hand_kkt from near IPOPT's solution of it converges to that solution and its
+    multipliers, and reports no convergence where it takes no Newton step from the IK point."""
+    import jax
+
+    from jaxplan import nlp, problems
+    from jaxplan.tasks import TaskPlanner
+
+    planner = TaskPlanner("task2", movements=1, dry=True)
+    planner.plan()
+    posed = next(p for p in planner.posed if p.name == "P1a1")
+    p = posed.program
+    h = problems.hand_program(p)
+    rng = onp.random.default_rng(0)
+    for x in (onp.asarray(posed.x0), onp.clip(onp.asarray(posed.x0) + rng.normal(0, 0.3, 14), p.lower, p.upper)):
+        f, g = nlp.values(p, x)
+        fh, gh = nlp.values(h, x)
+        assert float(fh) == float(f) and onp.array_equal(onp.asarray(gh), onp.asarray(g)[:4])
+    assert onp.array_equal(onp.asarray(h.row_scale), onp.asarray(p.row_scale)[:4])
+    x_ik, info = strategies.ik_start(p, posed.x0)
+    assert info["converged"]
+    sol, _ = ipopt.IpoptSolver().solve(h, x_ik, warm=ipopt.WARM_START)
+    assert sol.status == 0
+    d = p.data
+    robot, _, qref, gp, gx, gz, dho, lo, hi = strategies._ik_args(p, x_ik)
+    lam = onp.reshape(onp.asarray(d.lam), (2, 7))
+    run = jax.jit(ik.hand_kkt, static_argnames=("steps",))
+
+    def kkt(x, steps=ik.KKT_STEPS):
+        return [onp.asarray(a) for a in run(robot, onp.reshape(x, (2, 7)), qref, lam, gp, gx, gz, dho, d.beta,
+                                            d.delta, lo, hi, steps=steps)]
+
+    q, z, zl, zu, ok = kkt(onp.clip(sol.x + rng.normal(0, 1e-3, 14), p.lower, p.upper))
+    assert ok.all()
+    # IPOPT's rows and bounds are relaxed by 1e-8 (scaled; the position row's scale is 1e-4): 1e-6 rad apart
+    onp.testing.assert_allclose(q.ravel(), sol.x, atol=1e-5)
+    onp.testing.assert_allclose(onp.concatenate([z[:, 0], z[:, 1]]), sol.mult_g, rtol=1e-3)
+    onp.testing.assert_allclose(zl.ravel(), sol.mult_lower, atol=1e-3 * max(1.0, sol.mult_lower.max()))
+    assert not kkt(x_ik, steps=0)[4].any()

@@ -153,7 +153,8 @@ def test_invalid_parameters_are_rejected(over, msg):
 
 
 def test_solver_failure_is_a_result_not_an_exception():
-    plan = plan_task("task1", ipopt_options={"max_iter": 2}, refine=False, movements=1)
+    # from the IK point (the hand rows' KKT start solves P1a1 within 2 iterations)
+    plan = plan_task("task1", ipopt_options={"max_iter": 2}, refine=False, movements=1, hand_start=False)
     r = plan.result("P1a1")
     assert r.status != 0 and not r.success
     assert r.min_slack["hand_position"] < 0  # which family is violated, and by how much
@@ -192,3 +193,18 @@ def test_least_distance_start_reaches_the_optimum_of_the_plain_start():
     assert fast.iterations < slow.iterations
     assert fast.min_slack["obstacles"] >= -1e-6 and fast.min_slack["arm_arm"] >= -1e-4
 
+
+
+def test_hand_start_reaches_the_optimum_of_the_ik_start():
+    """Task 2's P#a from the KKT point of their hand rows alone (the Newton refinement where it
+    converges, else the hand rows' program solved by IPOPT): every start taken, the optima of the
+    solve from the IK point in at most 2 iterations (from the IK point 14-57, measured)."""
+    fast = planned("task2")
+    slow = planned("task2", movements=1, hand_start=False)
+    for name in ("P1a1", "P1a2"):
+        a, b = fast.result(name), slow.result(name)
+        assert a.start["hand_start"]["method"] in ("kkt", "hand_program"), a.start
+        assert "hand_start" not in b.start
+        assert a.status == 0 and b.status == 0 and a.iterations <= 2 < b.iterations
+        assert abs(a.objective - b.objective) <= 1e-8 * abs(b.objective), (name, a.objective, b.objective)
+        assert onp.abs(onp.asarray(a.x) - onp.asarray(b.x)).max() < 1e-5
