@@ -220,7 +220,16 @@ def ik_start(program, x0, seed: int = 0):
     return ik_start_many([program], [x0], seed)[0]
 
 
-_HAND_KKT = Exported("hand-kkt", jax.vmap(lambda a: ik.hand_kkt(*a)))
+def _hand_kkt_lanes(args):
+    """`ik.hand_kkt` of stacked lanes: vmapped on an accelerator, one lane after another on the CPU
+    (lax.map). Vmapped on the CPU, 64 lanes never finished (12 minutes at 4 % CPU: waiting, not
+    computing; 1–32 lanes took 3–83 ms; not isolated further); one after another 64 take 0.18 s."""
+    if jax.default_backend() == "cpu":
+        return jax.lax.map(lambda a: ik.hand_kkt(*a), args)
+    return jax.vmap(lambda a: ik.hand_kkt(*a))(args)
+
+
+_HAND_KKT = Exported("hand-kkt", _hand_kkt_lanes)
 HAND_ROW_TOL = 1e-7  # a start's hand rows may miss their bound by this, scaled (c·g ≥ −tol: the solvers' relaxation)
 
 
@@ -519,6 +528,16 @@ def solve_final_many(policy: SolvePolicy, solver, posed: list) -> list:
     exact = solver.exact_hessian
     screens = [policy.screen if s.get("converged") and exact else None for s in start]
     first = screened_many(solver, progs, x_start, screens, scales, warm, starts=pd_start)
+    # a lane that fails from its hand start (a row it left out is active at the optimum: its
+    # multiplier is missing at μ_0 = 1e-9) is solved again from its IK point, as without the start
+    again = [i for i in range(L) if pd_start[i] is not None and not first[i][0].success]
+    if again:
+        redo = screened_many(solver, [progs[i] for i in again], [x_start[i] for i in again],
+                             [screens[i] for i in again], [scales[i] for i in again], [warm[i] for i in again])
+        for i, (sol, stats) in zip(again, redo):
+            start[i]["hand_start"]["solve_status"] = int(first[i][0].status)
+            first[i] = (dataclasses.replace(sol, iterations=int(first[i][0].iterations) + int(sol.iterations)),
+                        first[i][1].plus(stats))
     out, lanes = [None] * L, {}
     for i, (sol, stats) in enumerate(first):
         stats = stats.plus(extra_time=start[i].get("time_s", 0.0), extra_compile=start[i].get("compile_time_s", 0.0))
