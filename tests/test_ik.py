@@ -142,3 +142,30 @@ def test_hand_kkt_is_the_kkt_point_of_p_a_with_its_hand_rows_alone():
     onp.testing.assert_allclose(onp.concatenate([z[:, 0], z[:, 1]]), sol.mult_g, rtol=1e-3)
     onp.testing.assert_allclose(zl.ravel(), sol.mult_lower, atol=1e-3 * max(1.0, sol.mult_lower.max()))
     assert not kkt(x_ik, steps=0)[4].any()
+
+
+def test_a_lane_that_fails_from_its_hand_start_is_solved_from_its_ik_point():
+    """strategies.solve_final_many: where the solve from the hand rows' KKT start fails, the lane is
+    solved again from its IK point (as without the start), its first status recorded."""
+    import dataclasses
+
+    from jaxplan.tasks import TaskPlanner
+
+    planner = TaskPlanner("task2", movements=1, dry=True)
+    planner.plan()
+    posed = next(p for p in planner.posed if p.name == "P1a1")
+    solver = ipopt.IpoptSolver()
+
+    class FailsFromPrimalDual:
+        exact_hessian, warm_options, retry_options = solver.exact_hessian, solver.warm_options, solver.retry_options
+
+        def solve(self, program, x0, start=None, warm=None):
+            sol, stats = solver.solve(program, x0, start=start, warm=warm)
+            return (dataclasses.replace(sol, status=-1) if start is not None else sol), stats
+
+    policy = strategies.SolvePolicy(screen=10.0)
+    out = strategies.solve(policy, FailsFromPrimalDual(), posed)
+    ref = strategies.solve(dataclasses.replace(policy, hand_start=False), solver, posed)
+    assert out.start["hand_start"]["method"] in ("kkt", "hand_program") and out.start["hand_start"]["solve_status"] == -1
+    assert out.solution.status == 0 and out.fallback is None
+    assert abs(out.solution.f - ref.solution.f) <= 1e-8 * abs(ref.solution.f)
