@@ -51,6 +51,7 @@ import time
 
 import jax
 import jax.numpy as jnp
+import numpy as onp
 
 from . import nlp
 from .exported import Exported
@@ -386,12 +387,14 @@ class Start:
 def make_start(p, x0, cfg: IpmConfig, mu_init=None, z0=None, zl0=None, zu0=None) -> Start:
     """The Start of x0 (and, for a primal–dual start, row multipliers z0 and bound multipliers zl0,
     zu0, 0 where not given) with cfg's μ_0 (or mu_init) and pushes."""
-    f64 = jnp.float64
-    zeros = lambda k, v: jnp.zeros(k, f64) if v is None else jnp.asarray(v, f64)  # noqa: E731
-    return Start(x=jnp.asarray(x0, f64), z=zeros(p.layout.m, z0), zl=zeros(p.n, zl0), zu=zeros(p.n, zu0),
-                 dual=jnp.asarray(z0 is not None), mu=jnp.asarray(cfg.mu_init if mu_init is None else mu_init, f64),
-                 bound_push=jnp.asarray(cfg.bound_push, f64), bound_frac=jnp.asarray(cfg.bound_frac, f64),
-                 mult_push=jnp.asarray(cfg.mult_push, f64))
+    # numpy on the host (a batch stacks them there: no device op per leaf), jnp where traced
+    xp = jnp if any(isinstance(v, jax.core.Tracer) for v in (x0, z0, zl0, zu0, mu_init)) else onp
+    f64 = xp.float64
+    zeros = lambda k, v: xp.zeros(k, f64) if v is None else xp.asarray(v, f64)  # noqa: E731
+    return Start(x=xp.asarray(x0, f64), z=zeros(p.layout.m, z0), zl=zeros(p.n, zl0), zu=zeros(p.n, zu0),
+                 dual=xp.asarray(z0 is not None), mu=xp.asarray(cfg.mu_init if mu_init is None else mu_init, f64),
+                 bound_push=xp.asarray(cfg.bound_push, f64), bound_frac=xp.asarray(cfg.bound_frac, f64),
+                 mult_push=xp.asarray(cfg.mult_push, f64))
 
 
 def init_state(p, start: Start, cfg: IpmConfig) -> IpmState:
@@ -815,8 +818,6 @@ def solve_lanes(programs, starts, cfg: IpmConfig, segment: int = 40, width: int 
     to max_iter) does not keep the finished ones computing under vmap; with width 1 every lane runs
     to its end in one call (padding lanes take no iteration). Returns the stacked Solutions (numpy);
     every lane's result is the one of `solve_from` (up to the batched arithmetic's roundoff)."""
-    import numpy as onp
-
     _check_count("solve_lanes segment", segment)
     if width is not None:
         _check_count("solve_lanes width", width, " or None (every lane vectorized)")
@@ -825,7 +826,7 @@ def solve_lanes(programs, starts, cfg: IpmConfig, segment: int = 40, width: int 
     lanes = onp.arange(L)
     pad = onp.concatenate([lanes, onp.full(nlp.lanes_bucket(L) - L, L - 1)])
     states = init_batch(_take(P, pad), _take(nlp.host_stack(starts), pad), cfg)
-    states = jax.tree_util.tree_map(lambda a: onp.array(a[:L]), states)
+    states = jax.tree_util.tree_map(lambda a: onp.array(onp.asarray(a)[:L]), states)  # sliced on the host
     running = lanes[states.status == RUNNING]  # the others stopped at their start (init_state's test)
     while len(running):
         bucket = nlp.lanes_bucket(len(running))
@@ -918,8 +919,6 @@ class IpmSolver:
         layout and static options are solved together, `max_lanes` at a time (`solve_lanes`); each
         lane's solve_time is its share of the wall time without compilation (JAX's compile events),
         which goes to the first lane."""
-        import numpy as onp
-
         from .solution import SolveStats, status_name
 
         from ._config import compile_seconds
