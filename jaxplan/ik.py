@@ -123,8 +123,7 @@ def _arm_kkt(robot, side: int, q0, q_ref, lam, goal_pos, goal_x, goal_z, d_ho, b
     eye = jnp.eye(9, dtype=q.dtype)
 
     def step(carry):
-        q, z, i, _ = carry
-        F, fixed, _ = kkt(q, z)
+        q, z, i, _, F, fixed = carry
         G = jax.jacfwd(c)(q)
         A0 = jnp.block([[jax.hessian(lagr)(q, z), G.T], [G, jnp.zeros((2, 2), q.dtype)]])
 
@@ -150,15 +149,15 @@ def _arm_kkt(robot, side: int, q0, q_ref, lam, goal_pos, goal_x, goal_z, d_ho, b
 
         a, k, _ = jax.lax.while_loop(worse, lambda c_: (0.5 * c_[0], c_[1] + 1, c_[2]),
                                      (jnp.asarray(1.0, q.dtype), 0, 0))
-        q2, z2 = trial(a)
         good = k < KKT_BACKTRACKS
-        return jnp.where(good, q2, q), jnp.where(good, z2, z), i + 1, good
+        q, z = jnp.where(good, trial(a)[0], q), jnp.where(good, trial(a)[1], z)
+        return (q, z, i + 1, good) + kkt(q, z)[:2]
 
     def running(carry):
-        q, z, i, moved = carry
-        return (i < steps) & moved & (jnp.max(jnp.abs(kkt(q, z)[0])) > 0.1 * KKT_TOL)
+        _, _, i, moved, F, _ = carry
+        return (i < steps) & moved & (jnp.max(jnp.abs(F)) > 0.1 * KKT_TOL)
 
-    q, z, _, _ = jax.lax.while_loop(running, step, (q, z, 0, jnp.asarray(True)))
+    q, z, _, _, _, _ = jax.lax.while_loop(running, step, (q, z, 0, jnp.asarray(True)) + kkt(q, z)[:2])
     F, fixed, gL = kkt(q, z)
     # second-order sufficiency: ∇²L positive definite on the free joints' null space of ∇c
     free = (~fixed).astype(q.dtype)

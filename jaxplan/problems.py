@@ -217,10 +217,14 @@ def final_posture(x, d: FinalData):
     return jnp.concatenate([x[:7], d.q_hand[0], x[7:], d.q_hand[1]])
 
 
+def _final_ref(d: FinalData):
+    """θ_ref of P#a's 14 variables (both arms' joints of q_ref)."""
+    return jnp.concatenate([d.q_ref[arm_slice(0)], d.q_ref[arm_slice(1)]])
+
+
 def _final_objective(x, d: FinalData):
     """P#a's f = Σλ(θ_ref − θ_f)² over the 14 arm joints."""
-    ref = jnp.concatenate([d.q_ref[arm_slice(0)], d.q_ref[arm_slice(1)]])
-    return jnp.sum(d.lam * (ref - x) ** 2)
+    return jnp.sum(d.lam * (_final_ref(d) - x) ** 2)
 
 
 def _hand_rows(pts, d: FinalData):
@@ -277,8 +281,7 @@ HAND_GROUP = Group(tuple(range(14)), _hand_fn, HAND_FAMILIES)
 def final_program(d: FinalData, lo, hi, row_scaling: dict | None = None) -> Program:
     """P#a posed: f = Σλ(θ_ref − x)², its rows (the obstacle slots in use), bounds (lo, hi) and
     per-family row scale factors."""
-    ref = jnp.concatenate([d.q_ref[arm_slice(0)], d.q_ref[arm_slice(1)]])
-    p = program(14, [FINAL_GROUP], d, lo, hi, distance=(d.lam, ref))
+    p = program(14, [FINAL_GROUP], d, lo, hi, distance=(d.lam, _final_ref(d)))
     mask = onp.ones(p.m, bool)
     for a, b in p.layout.family_slices["obstacles"]:
         mask[a:b] = obstacle_row_on(d.arms)
@@ -598,8 +601,7 @@ def repose(p: Program, **values) -> Program:
     if final:
         d = _set(d, FINAL_FIELDS, v)
         lower, upper = p.lower, p.upper
-        ref = jnp.concatenate([d.q_ref[arm_slice(0)], d.q_ref[arm_slice(1)]])
-        distance = dataclasses.replace(p.distance, w=d.lam, x_bar=ref)
+        distance = dataclasses.replace(p.distance, w=d.lam, x_bar=_final_ref(d))
     else:
         d = _set(d, BOUNCE_FIELDS, v)
         d = dataclasses.replace(d, boundary=_set(d.boundary, {k: k for k in BOUNDARY_FIELDS}, v))

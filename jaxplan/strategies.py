@@ -130,6 +130,15 @@ def known_optimum(program, x) -> tuple | None:
                            rows_passed=0, solves=0)
 
 
+def primal_dual_start(program, x, rows, mult, zl, zu) -> Solution:
+    """A primal–dual start (a Solution-shaped estimate, status NOT_SOLVED): x, the multipliers `mult`
+    of the rows `rows` (indices into the program's m rows; 0 for the others), the bounds' zl, zu."""
+    mult_g = onp.zeros(program.layout.m)
+    mult_g[rows] = mult
+    return Solution(x=onp.asarray(x, float), f=0.0, g=onp.zeros(0), mult_g=mult_g, mult_lower=onp.asarray(zl, float),
+                    mult_upper=onp.asarray(zu, float), status=NOT_SOLVED, iterations=0, max_violation=0.0)
+
+
 def least_distance_start_many(programs, xs, row_scales) -> list:
     """Least-distance QP steps from each x on its program's masked rows (`least_distance.
     sequential_ldp_many`, rows scaled by the row_scales (m,)): at each step the lanes still stepping
@@ -166,11 +175,7 @@ def least_distance_start_many(programs, xs, row_scales) -> list:
         if st.step is None:
             out.append((st, None))
             continue
-        mult = onp.zeros(p.layout.m)
-        mult[r] = st.step.mult_g
-        out.append((st, Solution(x=st.x, f=0.0, g=onp.zeros(0), mult_g=mult, mult_lower=st.step.mult_lo,
-                                 mult_upper=st.step.mult_hi, status=NOT_SOLVED, iterations=0,
-                                 max_violation=0.0)))
+        out.append((st, primal_dual_start(p, st.x, r, st.step.mult_g, st.step.mult_lo, st.step.mult_hi)))
     return out, compile_seconds() - c0
 
 
@@ -233,15 +238,6 @@ _HAND_KKT = Exported("hand-kkt", _hand_kkt_lanes)
 HAND_ROW_TOL = 1e-7  # a start's hand rows may miss their bound by this, scaled (c·g ≥ −tol: the solvers' relaxation)
 
 
-def _primal_dual(program, x, hand_mult, zl, zu) -> Solution:
-    """A primal–dual start of a P#a (a Solution): x, the hand rows' multipliers (4,), 0 for the
-    other rows, the bounds' multipliers."""
-    mult = onp.zeros(program.layout.m)
-    mult[:len(hand_mult)] = hand_mult
-    return Solution(x=onp.asarray(x, float), f=0.0, g=onp.zeros(0), mult_g=mult, mult_lower=onp.asarray(zl, float),
-                    mult_upper=onp.asarray(zu, float), status=NOT_SOLVED, iterations=0, max_violation=0.0)
-
-
 def _holds(program, x) -> bool:
     """Every masked row of a P#a holds at x, its hand rows to HAND_ROW_TOL scaled (a KKT point of
     the hand rows lies on them)."""
@@ -256,41 +252,41 @@ def _holds(program, x) -> bool:
 
 def hand_start_many(solver, programs, xs) -> list:
     """Primal–dual starts of posed P#a from their converged IK points xs: the KKT point of the hand
-    rows alone (`ik.hand_kkt`, all lanes in one vmapped call), else where it did not converge the
+    rows alone (`ik.hand_kkt`, all lanes in one compiled call), else where it did not converge the
     solver's solution of the hand rows alone (`problems.hand_program`, from the IK point with its
     warm options); a start only where every row of P#a holds there. [(Solution or None, info), ...],
     info: {"method": "kkt" | "hand_program" | None, "time_s": seconds, ...}."""
     args = []
     for p, x in zip(programs, xs):
-        robot, _, qref, gp, gx, gz, dho, lo, hi = _ik_args(p, x)
+        robot, q, qref, gp, gx, gz, dho, lo, hi = _ik_args(p, x)
         lam = onp.reshape(onp.asarray(p.data.lam), (2, 7))
-        args.append((robot, onp.reshape(onp.asarray(x, float), (2, 7)), qref, lam, gp, gx, gz, dho, p.data.beta,
-                     p.data.delta, lo, hi))
+        args.append((robot, q, qref, lam, gp, gx, gz, dho, p.data.beta, p.data.delta, lo, hi))
     outs, t, tc = nlp.map_lanes(_HAND_KKT, args)
-    res = [(None, {"method": None, "time_s": t / len(args), "compile_time_s": tc if i == 0 else 0.0})
-           for i in range(len(args))]
+    hand = onp.arange(4)  # P#a's hand rows: position (2), orientation (2)
+    starts = [None] * len(args)
+    infos = [{"method": None, "time_s": t / len(args), "compile_time_s": tc if i == 0 else 0.0}
+             for i in range(len(args))]
     again = []
     for i, (p, (q, z, zl, zu, ok)) in enumerate(zip(programs, outs)):
         t0 = time.perf_counter()
         if onp.all(ok) and _holds(p, q.ravel()):
-            res[i] = (_primal_dual(p, q.ravel(), onp.concatenate([z[:, 0], z[:, 1]]), zl.ravel(), zu.ravel()),
-                      {**res[i][1], "method": "kkt"})
+            z_rows = onp.concatenate([z[:, 0], z[:, 1]])
+            starts[i] = primal_dual_start(p, q.ravel(), hand, z_rows, zl.ravel(), zu.ravel())
+            infos[i]["method"] = "kkt"
         else:
             again.append(i)
-        res[i][1]["time_s"] += time.perf_counter() - t0
+        infos[i]["time_s"] += time.perf_counter() - t0
     if again:
         solved = solve_jobs(solver, [(hand_program(programs[i]), xs[i], None, solver.warm_options) for i in again])
         for i, (sol, stats) in zip(again, solved):
-            info = res[i][1]
             t0 = time.perf_counter()
-            info["hand_program"] = {"status": int(sol.status), "iterations": int(sol.iterations)}
+            infos[i]["hand_program"] = {"status": int(sol.status), "iterations": int(sol.iterations)}
             if sol.success and _holds(programs[i], sol.x):
-                res[i] = (_primal_dual(programs[i], sol.x, sol.mult_g, sol.mult_lower, sol.mult_upper),
-                          {**info, "method": "hand_program"})
-            info = res[i][1]
-            info["time_s"] += stats.solve_time + time.perf_counter() - t0
-            info["compile_time_s"] += stats.compile_time
-    return res
+                starts[i] = primal_dual_start(programs[i], sol.x, hand, sol.mult_g, sol.mult_lower, sol.mult_upper)
+                infos[i]["method"] = "hand_program"
+            infos[i]["time_s"] += stats.solve_time + time.perf_counter() - t0
+            infos[i]["compile_time_s"] += stats.compile_time
+    return list(zip(starts, infos))
 
 
 def first_start(solver, x_ik, info) -> tuple:
@@ -371,12 +367,12 @@ def screened_many(solver, programs, x0s, thresholds, scales, warms, least_distan
     while active:
         posed = [nlp.restrict(programs[i], passed[i]) if restrict else (with_mask(programs[i], passed[i]), None)
                  for i in active]
-        first_round = starts is not None and not runs[active[0]]
         outs = _solve_once_many(solver, [q for q, _ in posed], [x_start[i] for i in active],
                                 [warms[i] for i in active], least_distance,
                                 [scales[i] if r is None else scales[i][r] for i, (_, r) in zip(active, posed)],
-                                [starts[i] if r is None else None for i, (_, r) in zip(active, posed)]
-                                if first_round else None)
+                                None if starts is None else
+                                [starts[i] if r is None else None for i, (_, r) in zip(active, posed)])
+        starts = None  # the first round's only
         outs = [out if r is None else _expanded(programs[i], r, *out) for i, (_, r), out in zip(active, posed, outs)]
         again = []
         for i, (sol, stats) in zip(active, outs):

@@ -166,6 +166,7 @@ def test_a_lane_that_fails_from_its_hand_start_is_solved_from_its_ik_point():
     policy = strategies.SolvePolicy(screen=10.0)
     out = strategies.solve(policy, FailsFromPrimalDual(), posed)
     ref = strategies.solve(dataclasses.replace(policy, hand_start=False), solver, posed)
-    assert out.start["hand_start"]["method"] in ("kkt", "hand_program") and out.start["hand_start"]["solve_status"] == -1
+    hs = out.start["hand_start"]
+    assert hs["method"] in ("kkt", "hand_program") and hs["solve_status"] == -1
     assert out.solution.status == 0 and out.fallback is None
     assert abs(out.solution.f - ref.solution.f) <= 1e-8 * abs(ref.solution.f)
