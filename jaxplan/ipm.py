@@ -754,6 +754,17 @@ def _finish_batch(programs, states) -> Solution:
     return jax.vmap(solution)(programs, _finished(states))
 
 
+def _solve_batch(programs, starts, limits, cfg: IpmConfig) -> Solution:
+    """Lanes one after another (unbatched), each from its Start to its end or `limits` iterations:
+    init, iterations and Solution in one call (vector width 1)."""
+    def one(a):
+        p, start, limit = a
+        st = init_state(relaxed(p, cfg.bound_relax_factor), start, cfg)
+        return solution(p, _finished(_run(p, st, limit, cfg)))
+
+    return jax.lax.map(one, (programs, starts, limits))
+
+
 @functools.cache
 def _init_program(cfg: IpmConfig) -> Exported:
     """The compiled initial-state step for cfg (exported.Exported: loaded by later processes)."""
@@ -767,6 +778,12 @@ def _advance_program(cfg: IpmConfig, width: int | None) -> Exported:
 
 
 _FINISH = Exported("ipm-finish", _finish_batch)
+
+
+@functools.cache
+def _solve_program(cfg: IpmConfig) -> Exported:
+    """The compiled whole solve of lanes one after another for cfg (exported.Exported)."""
+    return Exported("ipm-solve", functools.partial(_solve_batch, cfg=cfg), repr(cfg))
 
 
 def init_batch(programs, starts, cfg: IpmConfig) -> IpmState:
@@ -783,6 +800,12 @@ def advance_batch(programs, states, limits, cfg: IpmConfig, width: int | None = 
 def finish_batch(programs, states) -> Solution:
     """The Solutions of stacked final states (lanes still running: the iteration limit)."""
     return _FINISH(programs, states)
+
+
+def solve_batch(programs, starts, limits, cfg: IpmConfig) -> Solution:
+    """The Solutions of stacked programs from stacked Starts, each lane solved alone (one after
+    another) to its end or its iteration count `limits` (B,), in one compiled call."""
+    return _solve_program(cfg)(programs, starts, limits)
 
 
 TRACED = ("mu_init", "bound_push", "bound_frac", "mult_push")
@@ -815,8 +838,9 @@ def solve_lanes(programs, starts, cfg: IpmConfig, segment: int = 40, width: int 
     lanes (padded to `nlp.lanes_bucket`) advance per compiled call to `segment_limit` (2, 4, 8, …
     iterations, then `segment` more per call), then the lanes that stopped leave the batch (which
     shrinks to the bucket of the lanes still running), so a lane that takes many iterations (or runs
-    to max_iter) does not keep the finished ones computing under vmap; with width 1 every lane runs
-    to its end in one call (padding lanes take no iteration). Returns the stacked Solutions (numpy);
+    to max_iter) does not keep the finished ones computing under vmap; with width 1 every lane is
+    initialized, runs to its end and is finished in one compiled call (`solve_batch`; padding lanes
+    take no iteration). Returns the stacked Solutions (numpy);
     every lane's result is the one of `solve_from` (up to the batched arithmetic's roundoff)."""
     _check_count("solve_lanes segment", segment)
     if width is not None:
@@ -825,6 +849,10 @@ def solve_lanes(programs, starts, cfg: IpmConfig, segment: int = 40, width: int 
     P = nlp.host_stack(programs)
     lanes = onp.arange(L)
     pad = onp.concatenate([lanes, onp.full(nlp.lanes_bucket(L) - L, L - 1)])
+    if width == 1:  # every lane to its end in one call; the padding lanes take no iteration
+        limits = onp.where(onp.arange(len(pad)) < L, cfg.max_iter, 0).astype(onp.int64)
+        sols = solve_batch(_take(P, pad), _take(nlp.host_stack(starts), pad), limits, cfg)
+        return jax.tree_util.tree_map(lambda a: onp.asarray(a)[:L], sols)
     states = init_batch(_take(P, pad), _take(nlp.host_stack(starts), pad), cfg)
     states = jax.tree_util.tree_map(lambda a: onp.array(onp.asarray(a)[:L]), states)  # sliced on the host
     running = lanes[states.status == RUNNING]  # the others stopped at their start (init_state's test)

@@ -5,6 +5,8 @@ import os
 import subprocess
 import sys
 
+import numpy as onp
+
 from jaxplan import _config
 from jaxplan.cli import _cache
 
@@ -165,13 +167,16 @@ programs = [nlp.program(2, [nlp.Group((0, 1), discs_fn, ("a", "b"))], jnp.asarra
                         10 * jnp.ones(2)) for c in ([[1.0, 0.0], [1.2, 0.1]], [[4.0, 0.0], [4.5, -0.2]])]
 starts = [ipm.make_start(p, jnp.asarray(x), cfg) for p, x in zip(programs, ([1.1, 0.05], [3.0, 1.0]))]
 sols = ipm.solve_lanes(programs, starts, cfg)
-print(json.dumps({"traces": dict(nlp.TRACES), "x": sols.x.tolist(), "status": sols.status.tolist()}))
+one = ipm.solve_lanes(programs, starts, cfg, 40, 1)  # lanes one after another: one whole-solve call
+print(json.dumps({"traces": dict(nlp.TRACES), "x": sols.x.tolist(), "status": sols.status.tolist(),
+                  "x1": one.x.tolist(), "status1": one.status.tolist()}))
 """
 
 
 def test_the_batched_ipm_is_kept_across_processes(tmp_path):
-    """ipm.solve_lanes's compiled steps (init, advance, finish) are exported once and loaded by a new
-    process, which then traces nothing and solves the lanes to the same points."""
+    """ipm.solve_lanes's compiled steps (init, advance, finish; the whole solve of lanes one after
+    another) are exported once and loaded by a new process, which then traces nothing and solves the
+    lanes to the same points."""
     import json
 
     def run():
@@ -181,10 +186,12 @@ def test_the_batched_ipm_is_kept_across_processes(tmp_path):
 
     first = run()
     names = {e.name.rsplit("-", 1)[0] for e in (tmp_path / "c").glob("jax-*/exported/*.bin")}
-    assert {"ipm-init", "ipm-advance", "ipm-finish"} <= names
-    assert first["traces"] and first["status"] == [0, 0]
+    assert {"ipm-init", "ipm-advance", "ipm-finish", "ipm-solve"} <= names
+    assert first["traces"] and first["status"] == first["status1"] == [0, 0]
+    assert onp.allclose(first["x1"], first["x"], atol=1e-9)
     second = run()
     assert second["traces"] == {} and second["x"] == first["x"] and second["status"] == [0, 0]
+    assert second["x1"] == first["x1"]
 
 
 BUDGET = """

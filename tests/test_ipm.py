@@ -123,24 +123,27 @@ def test_compacted_lanes_with_short_segments_equal_single_solves():
 
 
 def test_lanes_one_after_another_run_to_their_end_in_one_call_and_padding_lanes_take_no_iteration(monkeypatch):
-    """With vector width 1 (the CPU default), solve_lanes advances every lane to max_iter in one
-    compiled call (lax.map: each lane unbatched), and the lanes that pad the batch to its bucket are
-    given no iteration; the results are the single solves'."""
+    """With vector width 1 (the CPU default), solve_lanes solves every lane (init, iterations to
+    max_iter, Solution) in one compiled call (solve_batch: lax.map, each lane unbatched), and the lanes
+    that pad the batch to its bucket are given no iteration; the results are the single solves'."""
     programs = [_shifted(v) for v in (-1.0, 0.5, 2.0)]  # 3 lanes, padded to 4
     cfg = ipm.IpmConfig(max_iter=60)
     starts = [ipm.make_start(p, jnp.zeros(1), cfg) for p in programs]
-    calls = []
-    advance = ipm.advance_batch
+    calls, other = [], []
+    whole = ipm.solve_batch
 
-    def spy(P, S, limits, cfg_, width):
-        calls.append((onp.array(S.it), onp.array(limits), width))
-        return advance(P, S, limits, cfg_, width)
+    def spy(P, S, limits, cfg_):
+        out = whole(P, S, limits, cfg_)
+        calls.append((onp.array(limits), onp.array(out.iterations)))
+        return out
 
-    monkeypatch.setattr(ipm, "advance_batch", spy)
+    monkeypatch.setattr(ipm, "solve_batch", spy)
+    for name in ("init_batch", "advance_batch", "finish_batch"):
+        monkeypatch.setattr(ipm, name, lambda *a, name=name: other.append(name))
     sols = ipm.solve_lanes(programs, starts, cfg, 2, 1)
-    assert len(calls) == 1
-    it, limits, width = calls[0]
-    assert width == 1 and limits.tolist() == [60, 60, 60, int(it[3])]
+    assert len(calls) == 1 and not other
+    limits, its = calls[0]
+    assert limits.tolist() == [60, 60, 60, 0] and int(its[3]) == 0
     for i, p in enumerate(programs):
         one = ipm.solve_jit(p, jnp.zeros(1), cfg)
         assert int(sols.status[i]) == int(one.status) == 0 and int(sols.iterations[i]) == int(one.iterations)
@@ -286,6 +289,8 @@ def test_a_start_that_passes_the_first_test_stops_in_init_state_and_solve_lanes_
     monkeypatch.setattr(ipm, "advance_batch", lambda *a: calls.append(1) or advance(*a))
     alone = ipm.solve_lanes([p], [at_kkt], cfg)
     assert not calls and int(alone.status[0]) == 0 and int(alone.iterations[0]) == 0
+    one = ipm.solve_lanes([p], [at_kkt], cfg, 40, 1)  # in one call: still no iteration
+    assert int(one.status[0]) == 0 and int(one.iterations[0]) == 0
     both = ipm.solve_lanes([p, p], [at_kkt, away], cfg)
     assert calls
     for k, start in enumerate((at_kkt, away)):
