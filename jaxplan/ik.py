@@ -15,6 +15,8 @@ from . import kinematics as K
 
 POSITION_SCALE = 10.0  # mm: a 1 mm position error weighs like a 0.1 axis error
 MULTI_START_RANDOM = 6  # random starts of `multi_start_ik` (besides the given start and θ_ref)
+STILL = 1e-12  # a `hand_pose_ik` phase ends where no step moves a joint by more than this (relative)
+BOUND_ROUNDS = 3  # re-solves of a `hand_pose_ik` step with the joints it took out of the box at their bounds
 CONVERGED = 1e-3  # residual norm (`hand_residuals` units) below which an IK solution counts as converged
 
 
@@ -32,7 +34,11 @@ def hand_pose_ik(robot, q_start, q_ref, goal_pos, goal_x, goal_z, d_ho, lo, hi, 
     q_start, q_ref, lo, hi: (2, 7) rad; goal_pos (2, 3) mm; goal_x, goal_z (2, 3); d_ho (2,) mm.
     The weight w on ‖θ − θ_ref‖² is `weight` for the first half of the steps and `final_weight` after
     (the hand error then shrinks to what the bounds allow). pos_scale, ori_scale: the residuals'
-    scales (hand_residuals). Returns (θ (2, 7), residual norms (2,)).
+    scales (hand_residuals). Each step is a damped Gauss–Newton step on the joints that are free: a
+    joint at a bound that the gradient pushes out stays there, and one that the step takes out of the
+    box stops at its bound while the others are solved again (BOUND_ROUNDS times); a step that only
+    clipped the Newton step at the box stalled at a bound (Task 2's P1a2 from the home posture: a
+    residual of 1.02 after 60 steps, 0.03 rad from P#a's optimum). Returns (θ (2, 7), residual norms (2,)).
     """
     def res(q):
         return hand_residuals(robot, q, goal_pos, goal_x, goal_z, d_ho, pos_scale, ori_scale)
@@ -43,21 +49,36 @@ def hand_pose_ik(robot, q_start, q_ref, goal_pos, goal_x, goal_z, d_ho, lo, hi, 
     eye = jnp.eye(q_start.shape[1], dtype=q_start.dtype)
     sides = jnp.arange(q_start.shape[0])
 
-    def step(i, carry):
-        q, damp = carry
+    def step(carry):
+        i, q, damp, _ = carry
         w = jnp.where(i < steps // 2, weight, final_weight)
         r = res(q)
         J = jax.jacfwd(res)(q)[sides, :, sides, :]  # (2, 9, 7): each hand on its own arm
         A = jnp.einsum("sri,srj->sij", J, J) + (w + damp)[:, None, None] * eye
         b = jnp.einsum("sri,sr->si", J, r) + w * (q - q_ref)
-        q_new = jnp.clip(q - jnp.linalg.solve(A, b[..., None])[..., 0], lo, hi)
+
+        def newton(fx, target):  # joints in fx move by target (to a bound), the others by the step
+            return jnp.linalg.solve(jnp.where(fx[:, :, None], eye, A), jnp.where(fx, target, -b)[..., None])[..., 0]
+
+        def bound_round(cr, _):
+            fx, target = cr
+            qn = q + newton(fx, target)
+            below, above = ~fx & (qn < lo), ~fx & (qn > hi)
+            return (fx | below | above, jnp.where(below, lo - q, jnp.where(above, hi - q, target))), None
+
+        fixed = ((q <= lo) & (b > 0)) | ((q >= hi) & (b < 0))
+        (fx, target), _ = jax.lax.scan(bound_round, (fixed, jnp.zeros_like(q)), None, length=BOUND_ROUNDS)
+        q_new = jnp.clip(q + newton(fx, target), lo, hi)
         better = cost(res(q_new), q_new, w) < cost(r, q, w)
+        still = jnp.all(jnp.abs(q_new - q) <= STILL * (1.0 + jnp.abs(q)))  # no arm moves any more
         q = jnp.where(better[:, None], q_new, q)
         damp = jnp.clip(jnp.where(better, damp * 0.3, damp * 10.0), 1e-9, 1e6)
-        return q, damp
+        half = steps // 2  # a phase whose steps no longer move the arms ends there
+        return jnp.where(still & (i < half), half, i + 1), q, damp, still & (i >= half)
 
     q0 = jnp.clip(q_start, lo, hi)
-    q, _ = jax.lax.fori_loop(0, steps, step, (q0, jnp.full(q_start.shape[0], 1e-2, q_start.dtype)))
+    _, q, _, _ = jax.lax.while_loop(lambda c_: (c_[0] < steps) & ~c_[3], step,
+                                    (0, q0, jnp.full(q_start.shape[0], 1e-2, q_start.dtype), False))
     return q, jnp.linalg.norm(res(q), axis=1)
 
 
@@ -122,15 +143,23 @@ def _arm_kkt(robot, side: int, q0, q_ref, lam, goal_pos, goal_x, goal_z, d_ho, b
     q = jnp.clip(q + jnp.linalg.lstsq(Jr, r_hat - r)[0], lo, hi)
     eye = jnp.eye(9, dtype=q.dtype)
 
+    def held_kkt(q, z, held):
+        """(F with the joints in `held` at their bounds, ∇_q L, held joints whose multiplier ∇_q L
+        has the wrong sign: lower bound ∇L < 0, upper ∇L > 0)."""
+        gL = jax.grad(lagr)(q, z)
+        wrong = held & (((q <= lo) & (gL < 0)) | ((q >= hi) & (gL > 0)))
+        return jnp.concatenate([jnp.where(held, 0.0, gL), c(q)]), wrong
+
     def step(carry):
-        q, z, i, _, F, fixed = carry
+        q, z, held, i, _, F, _ = carry
         G = jax.jacfwd(c)(q)
         A0 = jnp.block([[jax.hessian(lagr)(q, z), G.T], [G, jnp.zeros((2, 2), q.dtype)]])
+        rhs = -jnp.concatenate([jax.grad(lagr)(q, z), c(q)])
 
         def newton(fx, target):  # joints in fx move to q + target (a bound), the others by Newton
             rows = jnp.concatenate([fx, jnp.zeros(2, bool)])
             return jnp.linalg.solve(jnp.where(rows[:, None], eye, A0),
-                                    jnp.where(rows, jnp.concatenate([target, jnp.zeros(2, q.dtype)]), -F))
+                                    jnp.where(rows, jnp.concatenate([target, jnp.zeros(2, q.dtype)]), rhs))
 
         def bound_round(cr, _):  # a free joint that the step takes out of the box stops at its bound
             fx, target = cr
@@ -138,26 +167,35 @@ def _arm_kkt(robot, side: int, q0, q_ref, lam, goal_pos, goal_x, goal_z, d_ho, b
             below, above = ~fx & (qn < lo), ~fx & (qn > hi)
             return (fx | below | above, jnp.where(below, lo - q, jnp.where(above, hi - q, target))), None
 
-        (fx, target), _ = jax.lax.scan(bound_round, (fixed, jnp.zeros_like(q)), None, length=3)
+        (fx, target), _ = jax.lax.scan(bound_round, (held, jnp.zeros_like(q)), None, length=3)
         du = newton(fx, target)
-        n0 = jnp.linalg.norm(F)
+        n0 = jnp.linalg.norm(held_kkt(q, z, fx)[0])
         trial = lambda a: (jnp.clip(q + a * du[:7], lo, hi), z + a * du[7:])  # noqa: E731
 
         def worse(c_):  # backtracking while the trial's ‖F‖ has not decreased enough
             a, k, _ = c_
-            return (k < KKT_BACKTRACKS) & ~(jnp.linalg.norm(kkt(*trial(a))[0]) < (1.0 - 1e-4 * a) * n0)
+            return (k < KKT_BACKTRACKS) & ~(jnp.linalg.norm(held_kkt(*trial(a), fx)[0]) < (1.0 - 1e-4 * a) * n0)
 
         a, k, _ = jax.lax.while_loop(worse, lambda c_: (0.5 * c_[0], c_[1] + 1, c_[2]),
                                      (jnp.asarray(1.0, q.dtype), 0, 0))
         good = k < KKT_BACKTRACKS
         q, z = jnp.where(good, trial(a)[0], q), jnp.where(good, trial(a)[1], z)
-        return (q, z, i + 1, good) + kkt(q, z)[:2]
+        held = jnp.where(good, fx & ((q <= lo) | (q >= hi)), held)
+        F, wrong = held_kkt(q, z, held)
+        # solved with these joints held: let go of those whose bound pulls (then step again)
+        settled = jnp.max(jnp.abs(F)) <= 0.1 * KKT_TOL
+        held = jnp.where(settled, held & ~wrong, held)
+        F, wrong = held_kkt(q, z, held)
+        return q, z, held, i + 1, good, F, wrong
 
     def running(carry):
-        _, _, i, moved, F, _ = carry
-        return (i < steps) & moved & (jnp.max(jnp.abs(F)) > 0.1 * KKT_TOL)
+        _, _, _, i, moved, F, wrong = carry
+        return (i < steps) & moved & ((jnp.max(jnp.abs(F)) > 0.1 * KKT_TOL) | jnp.any(wrong))
 
-    q, z, _, _, _, _ = jax.lax.while_loop(running, step, (q, z, 0, jnp.asarray(True)) + kkt(q, z)[:2])
+    # every joint at a bound is held there first; one whose multiplier has the wrong sign at the
+    # solution of the held system is let go (an active-set Newton method on the bounds)
+    held = (q <= lo) | (q >= hi)
+    q, z, _, _, _, _, _ = jax.lax.while_loop(running, step, (q, z, held, 0, jnp.asarray(True)) + held_kkt(q, z, held))
     F, fixed, gL = kkt(q, z)
     # second-order sufficiency: ∇²L positive definite on the free joints' null space of ∇c
     free = (~fixed).astype(q.dtype)

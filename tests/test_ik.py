@@ -170,3 +170,41 @@ def test_a_lane_that_fails_from_its_hand_start_is_solved_from_its_ik_point():
     assert hs["method"] in ("kkt", "hand_program") and hs["solve_status"] == -1
     assert out.solution.status == 0 and out.fallback is None
     assert abs(out.solution.f - ref.solution.f) <= 1e-8 * abs(ref.solution.f)
+
+
+def test_ik_and_hand_kkt_hold_joints_at_their_bounds():
+    """Task 2's P1a2 (posed after P1a1 is solved): its optimum has a joint of each arm at a bound. The IK
+    from x0 (a joint that the Gauss–Newton step takes out of the box stops at its bound while the
+    others are solved again) reaches the hand goals in one start, and ik.hand_kkt from that point (a
+    joint at its bound held there until the held system is solved) converges to IPOPT's solution of
+    the hand rows alone, bound multipliers included; an unclipped step had stalled at a residual of
+    1.02, and a Newton step that let the bound go at once stopped 0.02 rad from the solution."""
+    import jax
+
+    from jaxplan import problems
+    from jaxplan.tasks import TaskPlanner
+
+    planner = TaskPlanner("task2", movements=1)
+    steps = planner.steps()
+    first = next(steps)
+    posed = steps.send(strategies.solve(planner.policy, planner.solver, first))
+    assert (first.name, posed.name) == ("P1a1", "P1a2")
+    p = posed.program
+    x_ik, info = strategies.ik_start(p, posed.x0)
+    assert info["converged"] and info["starts"] == 1
+    assert onp.all(x_ik >= onp.asarray(p.lower)) and onp.all(x_ik <= onp.asarray(p.upper))
+    sol, _ = ipopt.IpoptSolver().solve(problems.hand_program(p), x_ik, warm=ipopt.WARM_START)
+    assert sol.status == 0
+    at_bound = (sol.mult_lower > 1e-3) | (sol.mult_upper > 1e-3)
+    assert at_bound[:7].any() and at_bound[7:].any()
+    assert onp.abs(x_ik - sol.x).max() > 1e-2  # the IK point is not the solution already
+    d = p.data
+    robot, q, qref, gp, gx, gz, dho, lo, hi = strategies._ik_args(p, x_ik)
+    out = jax.jit(ik.hand_kkt)(robot, q, qref, onp.reshape(onp.asarray(d.lam), (2, 7)), gp, gx, gz, dho, d.beta,
+                               d.delta, lo, hi)
+    q, z, zl, zu, ok = (onp.asarray(a) for a in out)
+    assert ok.all()
+    onp.testing.assert_allclose(q.ravel(), sol.x, atol=1e-5)
+    onp.testing.assert_allclose(onp.concatenate([z[:, 0], z[:, 1]]), sol.mult_g, rtol=1e-3)
+    onp.testing.assert_allclose(zl.ravel(), sol.mult_lower, atol=1e-3 * max(1.0, sol.mult_lower.max()))
+    onp.testing.assert_allclose(zu.ravel(), sol.mult_upper, atol=1e-3 * max(1.0, sol.mult_upper.max()))
