@@ -15,16 +15,27 @@ from . import kinematics as K
 
 POSITION_SCALE = 10.0  # mm: a 1 mm position error weighs like a 0.1 axis error
 MULTI_START_RANDOM = 6  # random starts of `multi_start_ik` (besides the given start and θ_ref)
-STILL = 1e-12  # a `hand_pose_ik` phase ends where no step moves a joint by more than this (relative)
 BOUND_ROUNDS = 3  # re-solves of a `hand_pose_ik` step with the joints it took out of the box at their bounds
 CONVERGED = 1e-3  # residual norm (`hand_residuals` units) below which an IK solution counts as converged
+
+
+def _arm_residuals(robot, s, q_arm, goal_pos, goal_x, goal_z, d_ho, pos_scale, ori_scale):
+    """(9,) residuals of arm s (traced) at q_arm (7,); goal_* (2, 3), d_ho (2,), scales (2, 1)."""
+    e, ex, ez = K.hand_pose_error(K.arm_points(robot, s, q_arm), goal_pos[s], goal_x[s], goal_z[s], d_ho[s])
+    return jnp.concatenate([e / pos_scale[s], ex / ori_scale[s], ez / ori_scale[s]])
+
+
+def _per_arm(v, q_arms):
+    return jnp.broadcast_to(jnp.asarray(v, q_arms.dtype), (q_arms.shape[0], 1))
 
 
 def hand_residuals(robot, q_arms, goal_pos, goal_x, goal_z, d_ho, pos_scale=POSITION_SCALE, ori_scale=1.0):
     """(2, 9) residuals [e/s, (x_H − x_t)/o, (z_H − z_t)/o] of both hands; q_arms (2, 7) rad;
     s = pos_scale mm, o = ori_scale (scalars or (2, 1))."""
-    e, ex, ez = K.hand_pose_error(K.both_arm_points(robot, q_arms), goal_pos, goal_x, goal_z, d_ho)
-    return jnp.concatenate([e / pos_scale, ex / ori_scale, ez / ori_scale], axis=1)
+    q_arms = jnp.asarray(q_arms)
+    ps, os_ = _per_arm(pos_scale, q_arms), _per_arm(ori_scale, q_arms)
+    return jax.vmap(lambda s, q: _arm_residuals(robot, s, q, goal_pos, goal_x, goal_z, d_ho, ps, os_))(
+        jnp.arange(q_arms.shape[0]), q_arms)
 
 
 def hand_pose_ik(robot, q_start, q_ref, goal_pos, goal_x, goal_z, d_ho, lo, hi, steps: int = 60,
@@ -40,20 +51,25 @@ def hand_pose_ik(robot, q_start, q_ref, goal_pos, goal_x, goal_z, d_ho, lo, hi, 
     clipped the Newton step at the box stalled at a bound (Task 2's P1a2 from the home posture: a
     residual of 1.02 after 60 steps, 0.03 rad from P#a's optimum). Returns (θ (2, 7), residual norms (2,)).
     """
+    sides = jnp.arange(q_start.shape[0])
+    ps, os_ = _per_arm(pos_scale, q_start), _per_arm(ori_scale, q_start)
+
+    def arm_res(s, q_arm):
+        return _arm_residuals(robot, s, q_arm, goal_pos, goal_x, goal_z, d_ho, ps, os_)
+
     def res(q):
-        return hand_residuals(robot, q, goal_pos, goal_x, goal_z, d_ho, pos_scale, ori_scale)
+        return hand_residuals(robot, q, goal_pos, goal_x, goal_z, d_ho, ps, os_)
 
     def cost(r, q, w):
         return jnp.sum(r * r, axis=1) + w * jnp.sum((q - q_ref) ** 2, axis=1)
 
     eye = jnp.eye(q_start.shape[1], dtype=q_start.dtype)
-    sides = jnp.arange(q_start.shape[0])
 
-    def step(carry):
-        i, q, damp, _ = carry
+    def step(i, carry):
+        q, damp = carry
         w = jnp.where(i < steps // 2, weight, final_weight)
         r = res(q)
-        J = jax.jacfwd(res)(q)[sides, :, sides, :]  # (2, 9, 7): each hand on its own arm
+        J = jax.vmap(jax.jacfwd(arm_res, argnums=1))(sides, q)  # (2, 9, 7): each hand on its own arm
         A = jnp.einsum("sri,srj->sij", J, J) + (w + damp)[:, None, None] * eye
         b = jnp.einsum("sri,sr->si", J, r) + w * (q - q_ref)
 
@@ -70,15 +86,12 @@ def hand_pose_ik(robot, q_start, q_ref, goal_pos, goal_x, goal_z, d_ho, lo, hi, 
         (fx, target), _ = jax.lax.scan(bound_round, (fixed, jnp.zeros_like(q)), None, length=BOUND_ROUNDS)
         q_new = jnp.clip(q + newton(fx, target), lo, hi)
         better = cost(res(q_new), q_new, w) < cost(r, q, w)
-        still = jnp.all(jnp.abs(q_new - q) <= STILL * (1.0 + jnp.abs(q)))  # no arm moves any more
         q = jnp.where(better[:, None], q_new, q)
         damp = jnp.clip(jnp.where(better, damp * 0.3, damp * 10.0), 1e-9, 1e6)
-        half = steps // 2  # a phase whose steps no longer move the arms ends there
-        return jnp.where(still & (i < half), half, i + 1), q, damp, still & (i >= half)
+        return q, damp
 
     q0 = jnp.clip(q_start, lo, hi)
-    _, q, _, _ = jax.lax.while_loop(lambda c_: (c_[0] < steps) & ~c_[3], step,
-                                    (0, q0, jnp.full(q_start.shape[0], 1e-2, q_start.dtype), False))
+    q, _ = jax.lax.fori_loop(0, steps, step, (q0, jnp.full(q_start.shape[0], 1e-2, q_start.dtype)))
     return q, jnp.linalg.norm(res(q), axis=1)
 
 
