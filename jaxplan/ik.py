@@ -38,6 +38,28 @@ def hand_residuals(robot, q_arms, goal_pos, goal_x, goal_z, d_ho, pos_scale=POSI
         jnp.arange(q_arms.shape[0]), q_arms)
 
 
+def _box_newton(A, rhs, q, lo, hi, held):
+    """A Newton step du of A du = rhs whose first len(q) unknowns are joints q in [lo, hi]: a joint
+    in `held` stays where it is, one that the step takes out of the box stops at its bound while the
+    other unknowns are solved again (BOUND_ROUNDS times). Returns (du, the joints held or stopped)."""
+    n, k = q.shape[0], A.shape[0]
+    eye, pad = jnp.eye(k, dtype=A.dtype), jnp.zeros(k - n, bool)
+
+    def solve(fx, target):  # joints in fx move by target (to a bound), the rest by Newton
+        rows = jnp.concatenate([fx, pad])
+        return jnp.linalg.solve(jnp.where(rows[:, None], eye, A),
+                                jnp.where(rows, jnp.concatenate([target, jnp.zeros(k - n, A.dtype)]), rhs))
+
+    def bound_round(cr, _):
+        fx, target = cr
+        qn = q + solve(fx, target)[:n]
+        below, above = ~fx & (qn < lo), ~fx & (qn > hi)
+        return (fx | below | above, jnp.where(below, lo - q, jnp.where(above, hi - q, target))), None
+
+    (fx, target), _ = jax.lax.scan(bound_round, (held, jnp.zeros_like(q)), None, length=BOUND_ROUNDS)
+    return solve(fx, target), fx
+
+
 def hand_pose_ik(robot, q_start, q_ref, goal_pos, goal_x, goal_z, d_ho, lo, hi, steps: int = 60,
                  weight=1e-3, final_weight=1e-7, pos_scale=POSITION_SCALE, ori_scale=1.0):
     """Both arms' postures (2, 7) that put each hand on its goal, near q_ref.
@@ -47,7 +69,7 @@ def hand_pose_ik(robot, q_start, q_ref, goal_pos, goal_x, goal_z, d_ho, lo, hi, 
     (the hand error then shrinks to what the bounds allow). pos_scale, ori_scale: the residuals'
     scales (hand_residuals). Each step is a damped Gauss–Newton step on the joints that are free: a
     joint at a bound that the gradient pushes out stays there, and one that the step takes out of the
-    box stops at its bound while the others are solved again (BOUND_ROUNDS times); a step that only
+    box stops at its bound while the others are solved again (`_box_newton`); a step that only
     clipped the Newton step at the box stalled at a bound (Task 2's P1a2 from the home posture: a
     residual of 1.02 after 60 steps, 0.03 rad from P#a's optimum). Returns (θ (2, 7), residual norms (2,)).
     """
@@ -72,19 +94,9 @@ def hand_pose_ik(robot, q_start, q_ref, goal_pos, goal_x, goal_z, d_ho, lo, hi, 
         J = jax.vmap(jax.jacfwd(arm_res, argnums=1))(sides, q)  # (2, 9, 7): each hand on its own arm
         A = jnp.einsum("sri,srj->sij", J, J) + (w + damp)[:, None, None] * eye
         b = jnp.einsum("sri,sr->si", J, r) + w * (q - q_ref)
-
-        def newton(fx, target):  # joints in fx move by target (to a bound), the others by the step
-            return jnp.linalg.solve(jnp.where(fx[:, :, None], eye, A), jnp.where(fx, target, -b)[..., None])[..., 0]
-
-        def bound_round(cr, _):
-            fx, target = cr
-            qn = q + newton(fx, target)
-            below, above = ~fx & (qn < lo), ~fx & (qn > hi)
-            return (fx | below | above, jnp.where(below, lo - q, jnp.where(above, hi - q, target))), None
-
         fixed = ((q <= lo) & (b > 0)) | ((q >= hi) & (b < 0))
-        (fx, target), _ = jax.lax.scan(bound_round, (fixed, jnp.zeros_like(q)), None, length=BOUND_ROUNDS)
-        q_new = jnp.clip(q + newton(fx, target), lo, hi)
+        dq, _ = jax.vmap(_box_newton)(A, -b, q, lo, hi, fixed)
+        q_new = jnp.clip(q + dq, lo, hi)
         better = cost(res(q_new), q_new, w) < cost(r, q, w)
         q = jnp.where(better[:, None], q_new, q)
         damp = jnp.clip(jnp.where(better, damp * 0.3, damp * 10.0), 1e-9, 1e6)
@@ -154,34 +166,18 @@ def _arm_kkt(robot, side: int, q0, q_ref, lam, goal_pos, goal_x, goal_z, d_ho, b
     z = jnp.stack([ne / (2.0 * sb), no / (2.0 * sd)])
     r_hat = jnp.concatenate([-sb * nu[:3] / jnp.maximum(ne, 1e-300), -sd * nu[3:] / jnp.maximum(no, 1e-300)])
     q = jnp.clip(q + jnp.linalg.lstsq(Jr, r_hat - r)[0], lo, hi)
-    eye = jnp.eye(9, dtype=q.dtype)
-
     def held_kkt(q, z, held):
-        """(F with the joints in `held` at their bounds, ∇_q L, held joints whose multiplier ∇_q L
-        has the wrong sign: lower bound ∇L < 0, upper ∇L > 0)."""
+        """(F with the joints in `held` at their bounds, held joints whose multiplier ∇_q L has the
+        wrong sign: lower bound ∇L < 0, upper ∇L > 0, ∇_q L)."""
         gL = jax.grad(lagr)(q, z)
         wrong = held & (((q <= lo) & (gL < 0)) | ((q >= hi) & (gL > 0)))
-        return jnp.concatenate([jnp.where(held, 0.0, gL), c(q)]), wrong
+        return jnp.concatenate([jnp.where(held, 0.0, gL), c(q)]), wrong, gL
 
     def step(carry):
         q, z, held, i, _, F, _ = carry
         G = jax.jacfwd(c)(q)
         A0 = jnp.block([[jax.hessian(lagr)(q, z), G.T], [G, jnp.zeros((2, 2), q.dtype)]])
-        rhs = -jnp.concatenate([jax.grad(lagr)(q, z), c(q)])
-
-        def newton(fx, target):  # joints in fx move to q + target (a bound), the others by Newton
-            rows = jnp.concatenate([fx, jnp.zeros(2, bool)])
-            return jnp.linalg.solve(jnp.where(rows[:, None], eye, A0),
-                                    jnp.where(rows, jnp.concatenate([target, jnp.zeros(2, q.dtype)]), rhs))
-
-        def bound_round(cr, _):  # a free joint that the step takes out of the box stops at its bound
-            fx, target = cr
-            qn = q + newton(fx, target)[:7]
-            below, above = ~fx & (qn < lo), ~fx & (qn > hi)
-            return (fx | below | above, jnp.where(below, lo - q, jnp.where(above, hi - q, target))), None
-
-        (fx, target), _ = jax.lax.scan(bound_round, (held, jnp.zeros_like(q)), None, length=3)
-        du = newton(fx, target)
+        du, fx = _box_newton(A0, -jnp.concatenate([jax.grad(lagr)(q, z), c(q)]), q, lo, hi, held)
         n0 = jnp.linalg.norm(held_kkt(q, z, fx)[0])
         trial = lambda a: (jnp.clip(q + a * du[:7], lo, hi), z + a * du[7:])  # noqa: E731
 
@@ -191,15 +187,15 @@ def _arm_kkt(robot, side: int, q0, q_ref, lam, goal_pos, goal_x, goal_z, d_ho, b
 
         a, k, _ = jax.lax.while_loop(worse, lambda c_: (0.5 * c_[0], c_[1] + 1, c_[2]),
                                      (jnp.asarray(1.0, q.dtype), 0, 0))
+        q2, z2 = trial(a)
         good = k < KKT_BACKTRACKS
-        q, z = jnp.where(good, trial(a)[0], q), jnp.where(good, trial(a)[1], z)
+        q, z = jnp.where(good, q2, q), jnp.where(good, z2, z)
         held = jnp.where(good, fx & ((q <= lo) | (q >= hi)), held)
-        F, wrong = held_kkt(q, z, held)
+        F, wrong, gL = held_kkt(q, z, held)
         # solved with these joints held: let go of those whose bound pulls (then step again)
-        settled = jnp.max(jnp.abs(F)) <= 0.1 * KKT_TOL
-        held = jnp.where(settled, held & ~wrong, held)
-        F, wrong = held_kkt(q, z, held)
-        return q, z, held, i + 1, good, F, wrong
+        let_go = wrong & (jnp.max(jnp.abs(F)) <= 0.1 * KKT_TOL)
+        F = jnp.where(jnp.concatenate([let_go, jnp.zeros(2, bool)]), jnp.concatenate([gL, F[7:]]), F)
+        return q, z, held & ~let_go, i + 1, good, F, wrong & ~let_go
 
     def running(carry):
         _, _, _, i, moved, F, wrong = carry
@@ -208,7 +204,8 @@ def _arm_kkt(robot, side: int, q0, q_ref, lam, goal_pos, goal_x, goal_z, d_ho, b
     # every joint at a bound is held there first; one whose multiplier has the wrong sign at the
     # solution of the held system is let go (an active-set Newton method on the bounds)
     held = (q <= lo) | (q >= hi)
-    q, z, _, _, _, _, _ = jax.lax.while_loop(running, step, (q, z, held, 0, jnp.asarray(True)) + held_kkt(q, z, held))
+    start = (q, z, held, 0, jnp.asarray(True)) + held_kkt(q, z, held)[:2]
+    q, z, _, _, _, _, _ = jax.lax.while_loop(running, step, start)
     F, fixed, gL = kkt(q, z)
     # second-order sufficiency: ∇²L positive definite on the free joints' null space of ∇c
     free = (~fixed).astype(q.dtype)

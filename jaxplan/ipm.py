@@ -849,11 +849,11 @@ def solve_lanes(programs, starts, cfg: IpmConfig, segment: int = 40, width: int 
     P = nlp.host_stack(programs)
     lanes = onp.arange(L)
     pad = onp.concatenate([lanes, onp.full(nlp.lanes_bucket(L) - L, L - 1)])
+    P_pad, S_pad = _take(P, pad), _take(nlp.host_stack(starts), pad)
     if width == 1:  # every lane to its end in one call; the padding lanes take no iteration
         limits = onp.where(onp.arange(len(pad)) < L, cfg.max_iter, 0).astype(onp.int64)
-        sols = solve_batch(_take(P, pad), _take(nlp.host_stack(starts), pad), limits, cfg)
-        return jax.tree_util.tree_map(lambda a: onp.asarray(a)[:L], sols)
-    states = init_batch(_take(P, pad), _take(nlp.host_stack(starts), pad), cfg)
+        return jax.tree_util.tree_map(lambda a: onp.asarray(a)[:L], solve_batch(P_pad, S_pad, limits, cfg))
+    states = init_batch(P_pad, S_pad, cfg)
     states = jax.tree_util.tree_map(lambda a: onp.array(onp.asarray(a)[:L]), states)  # sliced on the host
     running = lanes[states.status == RUNNING]  # the others stopped at their start (init_state's test)
     while len(running):
