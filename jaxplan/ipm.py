@@ -872,15 +872,6 @@ def solve_lanes(programs, starts, cfg: IpmConfig, segment: int = 40, width: int 
     return jax.tree_util.tree_map(onp.asarray, finish_batch(P, states))
 
 
-def default_vector_lanes() -> int | None:
-    """How many lanes of a batch are vectorized together by default: 1 on the CPU (each lane
-    unbatched, one after another inside one compiled call: under vmap a lane computes both branches of
-    every lax.cond and every loop runs the batch's longest trip count; benchmarks/vector_lanes.py on a
-    2-core CPU, 2026-12-17: Task 2's P1b 17.1 ms per lane-iteration against vmap's 26.9, P1a1 0.61
-    against 0.89), None (all of them, one vmapped program) on an accelerator."""
-    return 1 if jax.default_backend() == "cpu" else None
-
-
 class IpmSolver:
     """The interior-point method behind the solver interface of `strategies` (as ipopt.IpoptSolver):
     `solve(program, x0, start=None, warm=None) -> (Solution, SolveStats)` and the batched
@@ -918,11 +909,11 @@ class IpmSolver:
         self.max_lanes = _check_count("IpmSolver max_lanes", max_lanes)
         self.segment = _check_count("IpmSolver segment", segment)
         if isinstance(vector_lanes, str) and vector_lanes == "auto":
-            vector_lanes = default_vector_lanes()
+            vector_lanes = nlp.default_vector_lanes()
         self.vector_lanes = None if vector_lanes is None else _check_count(
             "IpmSolver vector_lanes", vector_lanes, ", None (every lane of a batch vectorized) or 'auto'")
         """Lanes vectorized together in a compiled call (None: all of them, one vmapped program; 1: one
-        lane after another; default_vector_lanes())."""
+        lane after another; nlp.default_vector_lanes())."""
 
     def run_config(self, extra=None) -> IpmConfig:
         names = {f.name for f in dataclasses.fields(IpmConfig)}

@@ -2,153 +2,35 @@
 
 Sequential linearization (Gauss–Newton SQP): at x_k solve the least-distance QP
   min Σ w (x − x̄)²  s.t.  g(x_k) + J(x_k)(x − x_k) ≥ 0,  lo ≤ x ≤ hi
-exactly, by Lawson & Hanson's LDP reduction to non-negative least squares (scipy.optimize.nnls),
-which also gives the QP's multipliers; from the second step on, first on the previous step's active
-set (an equality-constrained QP, taken where its multipliers are ≥ 0 and every other row holds: then
-it is the QP's solution; else NNLS). Near a solution whose rows are nearly linear (P#b: θ_b close
-to θ_0) a few steps land next to the optimum with its active set and multipliers, from which an
-interior-point solver needs few iterations. Where the first linearization is inconsistent (no x
-meets the linearized rows and bounds, e.g. rows violated where x has little effect on them),
-elastic steps come first: the same QP with every violated row relaxed by an elastic e ≥ 0 priced
-ρ Σ e² and the step kept within a box of half-width Δ (a trust region), so it is always feasible
-and mostly reduces the violation; the least-distance steps begin at the first point where the
-linearized QP is consistent and its step stays within Δ (a longer one leaps across the rows'
-curvature: an elastic step is taken instead), and their point is a start only where they settle.
-Host side (numpy); knows nothing about robots.
+exactly, by Lawson & Hanson's LDP reduction to non-negative least squares (their NNLS active-set
+method, here in JAX with a passive set of fixed capacity), which also gives the QP's multipliers;
+from the second step on the NNLS starts on the previous step's active set. Near a solution whose
+rows are nearly linear (P#b: θ_b close to θ_0) a few steps land next to the optimum with its active
+set and multipliers, from which an interior-point solver needs few iterations. Where the first
+linearization is inconsistent (no x meets the linearized rows and bounds, e.g. rows violated where
+x has little effect on them), elastic steps come first: the same QP with every violated row relaxed
+by an elastic e ≥ 0 priced ρ Σ e² and the step kept within a box of half-width Δ (a trust region),
+so it is always feasible and mostly reduces the violation; the least-distance steps begin at the
+first point where the linearized QP is consistent and its step stays within Δ (a longer one leaps
+across the rows' curvature: an elastic step is taken instead), and their point is a start only
+where they settle.
+
+Pure JAX: `steps` runs the whole sequence (linearizations, QPs, stopping rules) in one
+`lax.while_loop`, `program_steps_lanes` does it for stacked programs in one compiled call. Knows
+nothing about robots.
 """
 
 import dataclasses
+import functools
 
+import jax
+import jax.numpy as jnp
 import numpy as onp
-from scipy.linalg import solve_triangular
-from scipy.optimize import nnls
+from jax.scipy.linalg import solve_triangular
 
-
-@dataclasses.dataclass
-class LdpStep:
-    """Solution of one linearized least-distance QP."""
-
-    x: onp.ndarray
-    mult_g: onp.ndarray
-    """(m,) ≥ 0: multipliers of the rows g + J dx ≥ 0 for the objective Σ w (x − x̄)²."""
-    mult_lo: onp.ndarray
-    mult_hi: onp.ndarray
-    active: onp.ndarray | None = None
-    """Indices of the rows with a positive multiplier among [rows, finite lower bounds, finite upper
-    bounds] (the warm start of the next step)."""
-    warm: bool = False
-    """Solved on the given active set (no NNLS)."""
-
-
-def _on_active_set(G, h, active):
-    """min ‖y‖² s.t. G y ≥ h by the equality-constrained problem of the rows `active` (G_a y = h_a,
-    by the QR factors of G_aᵀ): (y, u ≥ 0 the multipliers of ½‖y‖² on those rows) where it is the
-    solution (G_a of full rank, u ≥ 0, every row holding to 1e-12 of its size), else None."""
-    if not 0 < len(active) <= G.shape[1]:
-        return None
-    Q, R = onp.linalg.qr(G[active].T)  # G_aᵀ = Q R, y = Q R⁻ᵀ h_a, u = R⁻¹ R⁻ᵀ h_a
-    d = onp.abs(onp.diag(R))
-    if d.min() <= 1e-10 * d.max():
-        return None
-    v = solve_triangular(R, h[active], trans="T")
-    y, u = Q @ v, solve_triangular(R, v)
-    tol = 1e-12 * (1.0 + onp.abs(h) + onp.abs(G) @ onp.abs(y))
-    if not (onp.isfinite(u).all() and u.min() >= 0.0 and onp.all(G @ y >= h - tol)):
-        return None
-    return y, u
-
-
-def ldp_step(g, J, x, w, xbar, lo, hi, row_scale=None, active=None):
-    """The linearized least-distance QP at x (see the module docstring); None when infeasible.
-
-    g (m,), J (m, n) dense, x, w > 0, xbar, lo, hi (n,); row_scale (m,) > 0 rescales the rows for
-    conditioning (the solution and the returned multipliers are those of the unscaled rows);
-    active: a guess of the active rows (LdpStep.active of the step before), tried first.
-    """
-    g, J = onp.asarray(g, float), onp.asarray(J, float)
-    lo, hi = onp.asarray(lo, float), onp.asarray(hi, float)
-    m, n = J.shape
-    c = onp.ones(m) if row_scale is None else onp.asarray(row_scale, float)
-    eye = onp.eye(n)
-    has_lo, has_hi = onp.isfinite(lo), onp.isfinite(hi)
-    # rows A x' >= b: c(g + J(x' − x)) >= 0, x' >= lo, −x' >= −hi (finite bounds only)
-    A = onp.vstack([c[:, None] * J, eye[has_lo], -eye[has_hi]])
-    b = onp.concatenate([c * (J @ x - g), lo[has_lo], -hi[has_hi]])
-    if A.shape[0] == 0:  # nothing constrains x: the minimum is x̄ (nnls aborts on an empty matrix)
-        return LdpStep(x=onp.asarray(xbar, float).copy(), mult_g=onp.zeros(m), mult_lo=onp.zeros(n),
-                       mult_hi=onp.zeros(n))
-    s = 1.0 / onp.sqrt(w)  # x' = x̄ + s·y: min ‖y‖² s.t. G y >= h
-    G = A * s[None, :]
-    h = b - A @ xbar
-    active = None if active is None else onp.asarray(active, int)
-    found = None if active is None else _on_active_set(G, h, active)
-    if found is not None:
-        y, ua = found
-        mu = onp.zeros(A.shape[0])
-        mu[active] = 2.0 * ua  # for Σ w (x − x̄)² = ‖y‖² (the multipliers above are for ½‖y‖²)
-    else:
-        E = onp.vstack([G.T, h[None, :]])
-        f = onp.zeros(n + 1)
-        f[n] = 1.0
-        u, _ = nnls(E, f, maxiter=50 * (m + 2 * n))
-        r = E @ u - f
-        if not onp.isfinite(r).all() or -r[n] < 1e-12:
-            return None  # the linearized rows are inconsistent
-        y = -r[:n] / r[n]
-        mu = 2.0 * u / (-r[n])  # for Σ w (x − x̄)² = ‖y‖² (LDP's own multipliers are for ½‖y‖²)
-    mult_lo, mult_hi = onp.zeros(n), onp.zeros(n)
-    k = m + int(has_lo.sum())
-    mult_lo[has_lo], mult_hi[has_hi] = mu[m:k], mu[k:]
-    return LdpStep(x=xbar + s * y, mult_g=c * mu[:m], mult_lo=mult_lo, mult_hi=mult_hi,
-                   active=onp.nonzero(mu > 0.0)[0], warm=found is not None)
-
-
-MAX_ELASTIC = 20
-ELASTIC_RADIUS = 0.02
-ELASTIC_RHO = 1e4
-SETTLED = 1e-6
-"""Elastic steps: at most MAX_ELASTIC, each within ±ELASTIC_RADIUS of the point (x's units: 0.02
-rad for joint angles), ELASTIC_RHO the price of the squared scaled violation; the least-distance
-steps after them give a start where their last move is under SETTLED·(1 + max|x|). Chosen on Task
-2's P2b (first sample set: 12 elastic steps to IPOPT's minimum) and the perturbed cases of
-benchmarks/throughput.py (README, "The planner")."""
-
-
-def elastic_step(g, J, x, w, xbar, lo, hi, row_scale=None, radius: float = ELASTIC_RADIUS,
-                 rho: float = ELASTIC_RHO) -> LdpStep:
-    """The elastic QP at x: min Σ w (x' − x̄)² + ρ Σ_v e_v² s.t. c(g + J(x' − x)) + e ≥ 0 (e only on
-    the violated rows v, g_v < 0; c = row_scale, so ρ prices the scaled violation), lo ≤ x' ≤ hi,
-    |x' − x| ≤ radius, for x within [lo, hi]. Always feasible there (x' = x, e = −c g_v); its
-    multipliers are the relaxed QP's."""
-    g, J = onp.asarray(g, float), onp.asarray(J, float)
-    m, n = J.shape
-    c = onp.ones(m) if row_scale is None else onp.asarray(row_scale, float)
-    v = onp.nonzero(g < 0.0)[0]
-    E = onp.zeros((m, len(v)))
-    E[v, onp.arange(len(v))] = 1.0 / c[v]  # e enters the unscaled row as e / c
-    lo_t = onp.concatenate([onp.maximum(lo, x - radius), onp.full(len(v), -onp.inf)])
-    hi_t = onp.concatenate([onp.minimum(hi, x + radius), onp.full(len(v), onp.inf)])
-    s = ldp_step(g, onp.hstack([J, E]), onp.concatenate([x, onp.zeros(len(v))]),
-                 onp.concatenate([w, onp.full(len(v), rho)]), onp.concatenate([xbar, onp.zeros(len(v))]),
-                 lo_t, hi_t, c)
-    return LdpStep(x=onp.clip(s.x[:n], lo_t[:n], hi_t[:n]), mult_g=s.mult_g, mult_lo=s.mult_lo[:n],
-                   mult_hi=s.mult_hi[:n])
-
-
-@dataclasses.dataclass
-class LdpStart:
-    """Outcome of `sequential_ldp`: the last iterate and its QP multipliers; step None (and x the
-    given point): no start, no consistent least-distance step was reached (or, after elastic steps,
-    none settled)."""
-
-    x: onp.ndarray
-    step: LdpStep | None
-    steps: int
-    """Least-distance steps taken."""
-    elastic: int = 0
-    """Elastic steps taken before them (then `step` is None unless the least-distance steps settled:
-    their last move under SETTLED·(1 + max|x|))."""
-
+from . import nlp
+from ._pytree import pytree_dataclass
+from .exported import Exported
 
 MAX_STEPS = 20
 GROWTH = 2.0
@@ -161,58 +43,315 @@ On 96 P1b solves of 16 perturbed Task 2 cases (`benchmarks/throughput.py`'s firs
 iterations 438 → 306 (0 iterations on 79 against 63), steps 570 → 754, every status 0, the same
 optima (within 1.7e-6 relative) except two (0.02054 → 0.01140, 0.006706 → 0.007929)."""
 
+MAX_ELASTIC = 20
+ELASTIC_RADIUS = 0.02
+ELASTIC_RHO = 1e4
+SETTLED = 1e-6
+"""Elastic steps: at most MAX_ELASTIC, each within ±ELASTIC_RADIUS of the point (x's units: 0.02
+rad for joint angles), ELASTIC_RHO the price of the squared scaled violation; the least-distance
+steps after them give a start where their last move is under SETTLED·(1 + max|x|). Chosen on Task
+2's P2b (first sample set: 12 elastic steps to IPOPT's minimum) and the perturbed cases of
+benchmarks/throughput.py (README, "The planner")."""
 
-def _small(move: float, x, tol: float) -> bool:
+ELASTIC_SLOTS = 32
+"""Relaxed rows an elastic QP's active set may hold beyond the n + 1 of a least-distance QP (its
+NNLS passive set has n + 1 + ELASTIC_SLOTS places; Task 2's P2b needs at most 20 in all, n = 14)."""
+
+INCONSISTENT = 1e-12
+"""The LDP's rows are inconsistent where the NNLS residual's last entry is below this (Lawson & Hanson)."""
+
+
+@dataclasses.dataclass(frozen=True)
+class LdpConfig:
+    """Options of the steps (static: part of the compiled loop)."""
+
+    max_steps: int = MAX_STEPS
+    tol: float = 1e-9
+    """The steps stop when one moves x by less than tol·(1 + max|x|)."""
+    max_elastic: int = MAX_ELASTIC
+    radius: float = ELASTIC_RADIUS
+    rho: float = ELASTIC_RHO
+    growth: float = GROWTH
+    settled: float = SETTLED
+    elastic_slots: int = ELASTIC_SLOTS
+
+
+# --------------------------------------------------------------------------- NNLS (Lawson & Hanson)
+
+
+def _passive_lsq(E, f, d, idx, valid):
+    """min ‖E_P z − f‖² + Σ_P d z² over the passive slots (idx (K,), valid (K,)); 0 on empty slots.
+    By QR of [E_P; diag(√d)] (empty slots: a unit row, so z = 0 there)."""
+    A = E[:, idx] * valid[None, :]
+    reg = jnp.where(valid, jnp.sqrt(d[idx]), 1.0)
+    q, r = jnp.linalg.qr(jnp.concatenate([A, jnp.diag(reg)], axis=0))
+    z = solve_triangular(r, q[: E.shape[0]].T @ f)
+    return jnp.where(valid, z, 0.0)
+
+
+@pytree_dataclass
+class Nnls:
+    """An NNLS solution: u on the passive slots idx (K,) where valid; converged (optimal within its
+    capacity, finite); warm: the given passive set was the solution's (no slot changed)."""
+
+    idx: jnp.ndarray
+    valid: jnp.ndarray
+    u: jnp.ndarray
+    converged: jnp.ndarray
+    warm: jnp.ndarray
+
+
+def nnls(E, f, free, d, idx0, valid0) -> Nnls:
+    """Lawson & Hanson's active-set method for min ‖E u − f‖² + Σ d u² s.t. u ≥ 0, u_j = 0 where
+    ~free: E (k, M), f (k,), free (M,) bool, d (M,) ≥ 0 (0: a plain column). The passive set holds at
+    most K = len(idx0) columns; it starts on the slots idx0 where valid0 (a guess, taken where its
+    least-squares solution is positive, else the method starts from u = 0)."""
+    k, M = E.shape
+    K = idx0.shape[0]
+    tol = 10.0 * jnp.finfo(E.dtype).eps * max(k, M) * jnp.maximum(1.0, jnp.max(jnp.abs(E)))
+    z0 = _passive_lsq(E, f, d, idx0, valid0)
+    warm = jnp.any(valid0) & jnp.all(jnp.where(valid0, z0 > 0.0, True))
+    valid = valid0 & warm
+    u = jnp.where(valid, z0, 0.0)
+    idx = jnp.where(valid, idx0, 0)
+
+    def dual(idx, valid, u):  # −∇ of ½‖E u − f‖² + ½ Σ d u², on the free columns outside the passive set
+        w = E.T @ (f - E[:, idx] @ (u * valid))
+        inside = jnp.zeros(M, bool).at[idx].max(valid)
+        return jnp.where(free & ~inside, w, -jnp.inf)
+
+    def inner(c):  # back onto u ≥ 0: move towards z until a passive u reaches 0, drop it
+        idx, valid, u, z, it = c
+        bad = valid & (z <= 0.0)
+        ratio = jnp.where(bad, u / jnp.maximum(u - z, jnp.finfo(u.dtype).tiny), jnp.inf)
+        j = jnp.argmin(ratio)
+        alpha = jnp.clip(ratio[j], 0.0, 1.0)
+        u = u + alpha * (z - u)
+        drop = valid & ((u <= 0.0) | (jnp.arange(K) == j))
+        valid = valid & ~drop
+        u = jnp.where(valid, u, 0.0)
+        return idx, valid, u, _passive_lsq(E, f, d, idx, valid), it + 1
+
+    def outer(c):
+        idx, valid, u, it, done, ok, changed, excluded = c
+        w = jnp.where(excluded, -jnp.inf, dual(idx, valid, u))
+        t = jnp.argmax(w)
+        optimal = w[t] <= tol
+        full = jnp.all(valid)
+        slot = jnp.argmin(valid)
+        idx_n = idx.at[slot].set(t)
+        valid_n = valid.at[slot].set(True)
+        u_n = u.at[slot].set(0.0)
+        z = _passive_lsq(E, f, d, idx_n, valid_n)
+        idx_n, valid_n, u_n, z, _ = jax.lax.while_loop(
+            lambda c: jnp.any(c[1] & (c[3] <= 0.0)) & (c[4] < K), inner, (idx_n, valid_n, u_n, z, 0))
+        # the column just added dropped at once (its w was roundoff): never try it again
+        stuck = ~valid_n[slot] | (idx_n[slot] != t)
+        step = ~(optimal | full)
+        return (jnp.where(step, idx_n, idx), jnp.where(step, valid_n, valid),
+                jnp.where(step, jnp.where(valid_n, z, 0.0), u), it + 1, ~step, optimal, changed | step,
+                excluded.at[t].set(excluded[t] | (step & stuck)))
+
+    idx, valid, u, it, done, ok, changed, _ = jax.lax.while_loop(
+        lambda c: ~c[4] & (c[3] < 3 * K + 10), outer,
+        (idx, valid, u, 0, False, False, ~warm, jnp.zeros(M, bool)))
+    return Nnls(idx=idx, valid=valid, u=u, converged=ok & jnp.all(jnp.isfinite(u) & (u >= 0.0)), warm=~changed)
+
+
+# --------------------------------------------------------------------------- one QP
+
+
+@pytree_dataclass
+class LdpStep:
+    """Solution of one linearized least-distance QP (of the rows g + J dx ≥ 0 and the bounds)."""
+
+    x: jnp.ndarray
+    mult_g: jnp.ndarray
+    """(m,) ≥ 0: multipliers of the rows g + J dx ≥ 0 for the objective Σ w (x − x̄)²."""
+    mult_lo: jnp.ndarray
+    mult_hi: jnp.ndarray
+    ok: jnp.ndarray
+    """The QP was solved (false: its rows are inconsistent, or the NNLS found no solution)."""
+    idx: jnp.ndarray
+    valid: jnp.ndarray
+    """Its active set: NNLS passive slots (indices into [rows, lower bounds, upper bounds])."""
+    warm: jnp.ndarray
+    """Solved on the given active set (no slot changed)."""
+
+
+def ldp_step(g, J, x, w, xbar, lo, hi, row_scale=None, row_ok=None, warm=None, relax=None) -> LdpStep:
+    """The linearized least-distance QP at x (see the module docstring). g (m,), J (m, n), x, w > 0,
+    x̄, lo, hi (n,; ±inf: no bound); row_scale (m,) > 0 rescales the rows for conditioning (the
+    solution and its multipliers are those of the unscaled rows); row_ok (m,) bool: the rows that
+    count (default all); warm: (idx, valid) of a previous step's active set, tried first (its
+    capacity K; default n + 1); relax (m,) ≥ 0: a row with relax > 0 is elastic, its violation
+    priced 1/relax per squared scaled unit (an elastic QP)."""
+    g, J, x, w = jnp.asarray(g), jnp.asarray(J), jnp.asarray(x), jnp.asarray(w)
+    xbar, lo, hi = jnp.asarray(xbar), jnp.asarray(lo), jnp.asarray(hi)
+    m, n = J.shape
+    c = jnp.ones(m) if row_scale is None else jnp.asarray(row_scale)
+    has_lo, has_hi = jnp.isfinite(lo), jnp.isfinite(hi)
+    free = jnp.concatenate([jnp.ones(m, bool) if row_ok is None else jnp.asarray(row_ok, bool), has_lo, has_hi])
+    eye = jnp.eye(n)
+    # rows A x' >= b: c(g + J(x' − x)) >= 0, x' >= lo, −x' >= −hi (only the finite bounds are free)
+    A = jnp.concatenate([c[:, None] * J, eye, -eye])
+    b = jnp.concatenate([c * (J @ x - g), jnp.where(has_lo, lo, 0.0), jnp.where(has_hi, -hi, 0.0)])
+    A, b = jnp.where(free[:, None], A, 0.0), jnp.where(free, b, 0.0)
+    s = 1.0 / jnp.sqrt(w)  # x' = x̄ + s·y: min ‖y‖² s.t. G y >= h; its dual: NNLS of E = [Gᵀ; hᵀ], f = e_n
+    G = A * s[None, :]
+    h = b - A @ xbar
+    E = jnp.concatenate([G.T, h[None, :]])
+    f = jnp.zeros(n + 1).at[n].set(1.0)
+    d = jnp.zeros(A.shape[0]) if relax is None else jnp.concatenate([jnp.asarray(relax), jnp.zeros(2 * n)])
+    idx0, valid0 = (jnp.zeros(n + 1, int), jnp.zeros(n + 1, bool)) if warm is None else warm
+    sol = nnls(E, f, free, d, idx0, valid0)
+    r = E[:, sol.idx] @ (sol.u * sol.valid) - f
+    gap = -r[n]
+    ok = sol.converged & (gap >= INCONSISTENT) & jnp.all(jnp.isfinite(r))
+    gap = jnp.where(ok, gap, 1.0)
+    y = r[:n] / gap  # Lawson & Hanson: y = −r[:n] / r[n]
+    # multipliers for Σ w (x − x̄)² = ‖y‖² (LDP's own are for ½‖y‖²)
+    mu = jnp.zeros(A.shape[0]).at[sol.idx].add(jnp.where(sol.valid, 2.0 * sol.u / gap, 0.0))
+    mu = jnp.where(ok, mu, 0.0)
+    return LdpStep(x=xbar + s * y, mult_g=c * mu[:m], mult_lo=mu[m:m + n], mult_hi=mu[m + n:], ok=ok,
+                   idx=sol.idx, valid=sol.valid & ok, warm=sol.warm & ok)
+
+
+def elastic_step(g, J, x, w, xbar, lo, hi, row_scale=None, row_ok=None, radius: float = ELASTIC_RADIUS,
+                 rho: float = ELASTIC_RHO, warm=None, slots: int = ELASTIC_SLOTS) -> LdpStep:
+    """The elastic QP at x: min Σ w (x' − x̄)² + ρ Σ_v e_v² s.t. c(g + J(x' − x)) + e ≥ 0 (e only on
+    the violated rows v, g_v < 0; c = row_scale, so ρ prices the scaled violation), lo ≤ x' ≤ hi,
+    |x' − x| ≤ radius, for x within [lo, hi]. Always feasible there (x' = x, e = −c g_v); its
+    multipliers are the relaxed QP's. Solved as `ldp_step` with relax 1/ρ on the violated rows
+    (eliminating e: in the NNLS dual each such column gains the term u_v²/ρ), its active set within
+    n + 1 + `slots` places (ok false beyond)."""
+    g, x = jnp.asarray(g), jnp.asarray(x)
+    m, n = g.shape[0], x.shape[0]
+    ok_rows = jnp.ones(m, bool) if row_ok is None else jnp.asarray(row_ok, bool)
+    relax = jnp.where(ok_rows & (g < 0.0), 1.0 / rho, 0.0)
+    lo_t, hi_t = jnp.maximum(lo, x - radius), jnp.minimum(hi, x + radius)
+    K = n + 1 + slots
+    warm = (jnp.zeros(K, int), jnp.zeros(K, bool)) if warm is None else warm
+    s = ldp_step(g, J, x, w, xbar, lo_t, hi_t, row_scale, ok_rows, warm, relax)
+    return dataclasses.replace(s, x=jnp.clip(s.x, lo_t, hi_t))
+
+
+# --------------------------------------------------------------------------- the steps
+
+
+@pytree_dataclass
+class LdpStart:
+    """Outcome of `steps`: the last iterate and its QP multipliers where `started` (else x the
+    given point: no consistent least-distance step was reached, or, after elastic steps, none
+    settled)."""
+
+    x: jnp.ndarray
+    mult_g: jnp.ndarray
+    mult_lo: jnp.ndarray
+    mult_hi: jnp.ndarray
+    started: jnp.ndarray
+    steps: jnp.ndarray
+    """Least-distance steps taken."""
+    elastic: jnp.ndarray
+    """Elastic steps taken before them."""
+    failed: jnp.ndarray
+    """An elastic QP could not be solved (its active set beyond its capacity): the steps stopped."""
+
+
+def _small(move, x, tol):
     """A step's move (max-norm) at most tol·(1 + max|x|)."""
-    return move <= tol * (1.0 + float(onp.max(onp.abs(x))))
+    return move <= tol * (1.0 + jnp.max(jnp.abs(x)))
 
 
-def sequential_ldp(linearize, x, w, xbar, lo, hi, row_scale=None, max_steps: int = MAX_STEPS,
-                   tol: float = 1e-9, max_elastic: int = MAX_ELASTIC, radius: float = ELASTIC_RADIUS,
-                   rho: float = ELASTIC_RHO) -> LdpStart:
-    """Least-distance QP steps from x until a step moves x by less than tol·(1 + max|x|) or
-    `max_steps` were taken. `linearize(x)` -> (g (m,), J (m, n) dense). A step that moves more
-    than GROWTH times as far as the one before it is not taken (and the steps stop). While the
+def steps(linearize, x0, w, xbar, lo, hi, row_scale=None, row_ok=None, cfg: LdpConfig = LdpConfig()) -> LdpStart:
+    """Least-distance QP steps from x0 until a step moves x by less than tol·(1 + max|x|) or
+    `max_steps` were taken; `linearize(x)` -> (g (m,), J (m, n)), traceable. A step that moves more
+    than `growth` times as far as the one before it is not taken (and the steps stop). While the
     linearization is inconsistent and no least-distance step was taken, up to `max_elastic`
-    `elastic_step`s (radius Δ, ρ) are taken instead (0 turns them off), until a least-distance step
-    stays within Δ; the least-distance steps after them give a start only where they settle
-    (LdpStart.elastic)."""
-    return sequential_ldp_many(lambda lanes, xs: [linearize(xs[0])], [x], [w], [xbar], [lo], [hi], [row_scale],
-                               max_steps, tol, max_elastic, radius, rho)[0]
+    `elastic_step`s are taken instead (0 turns them off), until a least-distance step stays within
+    the radius; the least-distance steps after them give a start only where they settle. Pure (one
+    lax.while_loop; jit and vmap apply)."""
+    x0 = jnp.asarray(x0, jnp.float64)
+    n = x0.shape[0]
+    known = row_scale if row_scale is not None else row_ok  # the row count without tracing linearize
+    m = jnp.shape(known)[0] if known is not None else jax.eval_shape(linearize, x0)[0].shape[0]
+    K, Ke = n + 1, n + 1 + cfg.elastic_slots
+    zero = jnp.zeros((), int)
+    init = dict(x=x0, mult_g=jnp.zeros(m), mult_lo=jnp.zeros(n), mult_hi=jnp.zeros(n), idx=jnp.zeros(K, int),
+                valid=jnp.zeros(K, bool), eidx=jnp.zeros(Ke, int), evalid=jnp.zeros(Ke, bool), moved=jnp.inf,
+                steps=zero, elastic=zero, best=False, done=False, failed=False)
+
+    def body(st):
+        x = st["x"]
+        g, J = linearize(x)
+        s = ldp_step(g, J, x, w, xbar, lo, hi, row_scale, row_ok, (st["idx"], st["valid"] & st["best"]))
+        move = jnp.where(s.ok, jnp.max(jnp.abs(s.x - x)), jnp.inf)
+        want_elastic = ~st["best"] & (~s.ok | ((st["elastic"] > 0) & (move > cfg.radius)))
+        do_elastic = want_elastic & (st["elastic"] < cfg.max_elastic)
+
+        def elastic(_):
+            return elastic_step(g, J, x, w, xbar, lo, hi, row_scale, row_ok, cfg.radius, cfg.rho,
+                                (st["eidx"], st["evalid"] & (st["elastic"] > 0)), cfg.elastic_slots)
+
+        def none(_):
+            return LdpStep(x=x, mult_g=jnp.zeros(m), mult_lo=jnp.zeros(n), mult_hi=jnp.zeros(n), ok=jnp.asarray(True),
+                           idx=st["eidx"], valid=st["evalid"], warm=jnp.asarray(False))
+
+        e = jax.lax.cond(do_elastic, elastic, none, None)
+        grew = st["best"] & (move > cfg.growth * st["moved"])
+        take = ~want_elastic & ~grew
+        x_take = jnp.clip(s.x, lo, hi)
+        steps_n = st["steps"] + take
+        new = dict(st)
+        new["x"] = jnp.where(take, x_take, jnp.where(do_elastic & e.ok, e.x, x))
+        for k in ("mult_g", "mult_lo", "mult_hi"):
+            new[k] = jnp.where(take, getattr(s, k), st[k])
+        new["idx"], new["valid"] = jnp.where(take, s.idx, st["idx"]), jnp.where(take, s.valid, st["valid"])
+        new["eidx"], new["evalid"] = e.idx, e.valid
+        new["moved"] = jnp.where(take, move, st["moved"])
+        new["steps"], new["elastic"] = steps_n, st["elastic"] + (do_elastic & e.ok)
+        new["best"] = st["best"] | take
+        new["failed"] = do_elastic & ~e.ok
+        new["done"] = ((want_elastic & ~do_elastic) | new["failed"] | grew
+                       | (take & (_small(move, x_take, cfg.tol) | (steps_n >= cfg.max_steps))))
+        return new
+
+    st = jax.lax.while_loop(lambda st: ~st["done"], body, init)
+    # after elastic steps only a settled point is a start (not one left mid-way)
+    started = st["best"] & ~((st["elastic"] > 0) & ~_small(st["moved"], st["x"], cfg.settled))
+    return LdpStart(x=jnp.where(started, st["x"], x0), mult_g=st["mult_g"], mult_lo=st["mult_lo"],
+                    mult_hi=st["mult_hi"], started=started, steps=st["steps"], elastic=st["elastic"],
+                    failed=st["failed"])
 
 
-def sequential_ldp_many(linearize, xs, ws, xbars, los, his, row_scales=None, max_steps: int = MAX_STEPS,
-                        tol: float = 1e-9, max_elastic: int = MAX_ELASTIC, radius: float = ELASTIC_RADIUS,
-                        rho: float = ELASTIC_RHO) -> list:
-    """`sequential_ldp` of several programs, the lanes that still step linearized together:
-    `linearize(lanes, points)` -> [(g, J), ...] of those lane indices at those points (a batched
-    evaluation). The other arguments are per lane; returns [LdpStart, ...] in order."""
-    L = len(xs)
-    row_scales = [None] * L if row_scales is None else row_scales
-    x = [onp.asarray(v, float) for v in xs]
-    best, moved, steps, elastic = [None] * L, [onp.inf] * L, [0] * L, [0] * L
-    active = list(range(L))
-    while active:
-        going = []
-        for i, (g, J) in zip(active, linearize(active, [x[i] for i in active])):
-            s = ldp_step(g, J, x[i], ws[i], xbars[i], los[i], his[i], row_scales[i],
-                         None if best[i] is None else best[i].active)
-            move = onp.inf if s is None else float(onp.max(onp.abs(s.x - x[i])))
-            # inconsistent, or (after elastic steps) a step beyond the trust region: an elastic step
-            if best[i] is None and (s is None or (elastic[i] and move > radius)):
-                if elastic[i] < max_elastic:
-                    e = elastic_step(g, J, x[i], ws[i], xbars[i], los[i], his[i], row_scales[i], radius, rho)
-                    x[i], elastic[i] = e.x, elastic[i] + 1  # e.x is within the bounds
-                    going.append(i)
-                continue
-            if best[i] is not None and move > GROWTH * moved[i]:
-                continue
-            x[i], best[i], moved[i], steps[i] = onp.clip(s.x, los[i], his[i]), s, move, steps[i] + 1
-            if not _small(move, x[i], tol) and steps[i] < max_steps:
-                going.append(i)
-        active = going
-    for i in range(L):  # after elastic steps only a settled point is a start (not one left mid-way)
-        if elastic[i] and best[i] is not None and not _small(moved[i], x[i], SETTLED):
-            best[i] = None
-    return [LdpStart(x=x[i] if best[i] is not None else onp.asarray(xs[i], float), step=best[i], steps=steps[i],
-                     elastic=elastic[i]) for i in range(L)]
+def program_steps(p, x0, row_scale, cfg: LdpConfig = LdpConfig()) -> LdpStart:
+    """`steps` on a program with a distance objective (`nlp.Program.distance`): its masked rows
+    linearized by `nlp.first_order`, scaled by row_scale (m,) > 0, from x0 (clipped to the bounds)."""
+    lo, hi = p.lower, p.upper
+    return steps(lambda x: nlp.first_order(p, x)[2:], jnp.clip(x0, lo, hi), p.distance.w, p.distance.x_bar,
+                 lo, hi, row_scale, p.row_mask, cfg)
+
+
+def _lanes(programs, x0s, row_scales, cfg: LdpConfig, vectorized: bool) -> LdpStart:
+    fn = lambda a: program_steps(*a, cfg)  # noqa: E731
+    if vectorized:
+        return jax.vmap(fn)((programs, x0s, row_scales))
+    return jax.lax.map(fn, (programs, x0s, row_scales))
+
+
+@functools.cache
+def _lanes_program(cfg: LdpConfig, vectorized: bool) -> Exported:
+    """The compiled steps of stacked lanes for cfg (exported.Exported: loaded by later processes)."""
+    return Exported("least-distance", functools.partial(_lanes, cfg=cfg, vectorized=vectorized),
+                    f"{cfg!r}|vectorized={vectorized}")
+
+
+def program_steps_lanes(programs, x0s, row_scales, cfg: LdpConfig = LdpConfig(), vectorized=None) -> LdpStart:
+    """`program_steps` of stacked programs of one layout (numpy stacks, host) in one compiled call:
+    lanes one after another (each lane's loop runs its own trip count and its elastic QPs only
+    where taken) or vectorized (one vmapped loop); None: `nlp.default_vector_lanes`' choice.
+    Returns the stacked LdpStarts (numpy)."""
+    if vectorized is None:
+        vectorized = nlp.default_vector_lanes() != 1
+    out = _lanes_program(cfg, bool(vectorized))(programs, x0s, row_scales)
+    return jax.tree_util.tree_map(onp.asarray, out)

@@ -445,6 +445,15 @@ def lanes_bucket(k: int) -> int:
     return 1 << max(0, int(k) - 1).bit_length()
 
 
+def default_vector_lanes() -> int | None:
+    """How many lanes of a batch are vectorized together by default: 1 on the CPU (each lane
+    unbatched, one after another inside one compiled call: under vmap a lane computes both branches of
+    every lax.cond and every loop runs the batch's longest trip count; benchmarks/vector_lanes.py on a
+    2-core CPU, 2026-12-17: Task 2's P1b 17.1 ms per lane-iteration against vmap's 26.9, P1a1 0.61
+    against 0.89), None (all of them, one vmapped program) on an accelerator."""
+    return 1 if jax.default_backend() == "cpu" else None
+
+
 def map_lanes(fn, lanes, *extra):
     """fn(stacked lanes, *extra) on the lanes (pytrees of one shape_key) padded to lanes_bucket:
     (outputs per lane, seconds, compile seconds)."""

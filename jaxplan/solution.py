@@ -83,6 +83,9 @@ class SolveStats:
     elastic_steps: int = 0
     """Elastic QP steps taken before those (`least_distance.elastic_step`: the first linearization
     was inconsistent)."""
+    elastic_failed: bool = False
+    """An elastic QP's active set outgrew its capacity (`least_distance.ELASTIC_SLOTS`): the steps
+    stopped there without a start."""
     options: dict = dataclasses.field(default_factory=dict)
     """Solver options of the last run."""
 
@@ -96,4 +99,4 @@ class SolveStats:
             eval_time=sum(r.eval_time for r in runs),
             compile_time=sum(r.compile_time for r in runs) + extra_compile,
             solves=sum(r.solves for r in runs), ldp_steps=sum(r.ldp_steps for r in runs),
-            elastic_steps=sum(r.elastic_steps for r in runs))
+            elastic_steps=sum(r.elastic_steps for r in runs), elastic_failed=any(r.elastic_failed for r in runs))

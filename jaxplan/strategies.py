@@ -140,42 +140,29 @@ def primal_dual_start(program, x, rows, mult, zl, zu) -> Solution:
 
 
 def least_distance_start_many(programs, xs, row_scales) -> list:
-    """Least-distance QP steps from each x on its program's masked rows (`least_distance.
-    sequential_ldp_many`, rows scaled by the row_scales (m,)): at each step the lanes still stepping
-    are linearized together, one vmapped (f, ∇f, g, J) per layout (`nlp.first_order_lanes`, padded
-    to `nlp.lanes_bucket` of the lanes still stepping), the QPs solved per lane on the host.
-    ([(LdpStart, a Solution-shaped primal–dual start or None), ...], compile seconds)."""
-    from .least_distance import sequential_ldp_many
+    """Least-distance QP steps from each x on its program's masked rows, rows scaled by the
+    row_scales (m,) (`least_distance.program_steps_lanes`: each layout's lanes, stacked and padded
+    to `nlp.lanes_bucket`, in one compiled call). ([(LdpStart of the lane (numpy), a Solution-shaped
+    primal–dual start or None), ...], compile seconds)."""
+    from .least_distance import program_steps_lanes
 
-    rows = [onp.nonzero(onp.asarray(p.row_mask, bool))[0] for p in programs]
     c0 = compile_seconds()
-
-    def linearize(lanes, points):
-        out, groups = [None] * len(lanes), {}
-        for k, i in enumerate(lanes):
-            groups.setdefault(nlp.shape_key(programs[i]), []).append(k)
-        for ks in groups.values():
-            if len(ks) == 1:  # one lane: the one-program evaluator (no batch of 1 to compile)
-                res = [nlp.first(programs[lanes[k]], points[k]) for k in ks]
-            else:
-                lanes_in = [(programs[lanes[k]], onp.asarray(points[k], dtype=onp.float64)) for k in ks]
-                res = nlp.map_lanes(nlp.first_order_lanes, lanes_in)[0]
-            for k, (_, _, g, J) in zip(ks, res):
-                r = rows[lanes[k]]
-                out[k] = (onp.asarray(g)[r], onp.asarray(J)[r])
-        return out
-
-    los = [onp.asarray(p.lower, float) for p in programs]
-    his = [onp.asarray(p.upper, float) for p in programs]
-    starts = sequential_ldp_many(linearize, xs, [onp.asarray(p.distance.w, float) for p in programs],
-                                 [onp.asarray(p.distance.x_bar, float) for p in programs], los, his,
-                                 [onp.asarray(c)[r] for c, r in zip(row_scales, rows)])
-    out = []
-    for p, r, st in zip(programs, rows, starts):
-        if st.step is None:
-            out.append((st, None))
-            continue
-        out.append((st, primal_dual_start(p, st.x, r, st.step.mult_g, st.step.mult_lo, st.step.mult_hi)))
+    groups = {}
+    for i, p in enumerate(programs):
+        groups.setdefault(nlp.shape_key(p), []).append(i)
+    out = [None] * len(programs)
+    for idx in groups.values():
+        pad = idx + [idx[-1]] * (nlp.lanes_bucket(len(idx)) - len(idx))
+        starts = program_steps_lanes(nlp.host_stack([programs[i] for i in pad]),
+                                     onp.stack([onp.asarray(xs[i], dtype=onp.float64) for i in pad]),
+                                     onp.stack([onp.asarray(row_scales[i], dtype=onp.float64) for i in pad]))
+        for k, i in enumerate(idx):
+            st = jax.tree_util.tree_map(lambda a: a[k], starts)
+            sol = None
+            if st.started:
+                sol = Solution(x=st.x, f=0.0, g=onp.zeros(0), mult_g=st.mult_g, mult_lower=st.mult_lo,
+                               mult_upper=st.mult_hi, status=NOT_SOLVED, iterations=0, max_violation=0.0)
+            out[i] = (st, sol)
     return out, compile_seconds() - c0
 
 
@@ -322,8 +309,8 @@ def _solve_once_many(solver, programs, x0s, warms, least_distance, scales, start
         return outs
     return [(sol, dataclasses.replace(stats, solve_time=stats.solve_time + share, eval_time=stats.eval_time + share,
                                       compile_time=stats.compile_time + (tc if i == 0 else 0.0),
-                                      ldp_steps=ldp.steps if start is not None else 0,
-                                      elastic_steps=ldp.elastic))
+                                      ldp_steps=int(ldp.steps) if start is not None else 0,
+                                      elastic_steps=int(ldp.elastic), elastic_failed=bool(ldp.failed)))
             for i, ((sol, stats), (ldp, start)) in enumerate(zip(outs, ldps))]
 
 
@@ -468,7 +455,10 @@ def solve_bounce_many(policy: SolvePolicy, solver, posed: list) -> list:
             start = {"method": "previous"}
             if policy.least_distance:
                 start["least_distance"] = "the linearized rows are inconsistent"
-                if stats.elastic_steps:
+                if stats.elastic_failed:
+                    start["least_distance"] += (f"; elastic step {stats.elastic_steps + 1}'s active set outgrew its "
+                                                f"capacity (least_distance.ELASTIC_SLOTS)")
+                elif stats.elastic_steps:
                     start["least_distance"] += f"; {stats.elastic_steps} elastic steps found no settled start"
         if sol.success or not policy.retries:
             out[i] = Solved(sol, stats, start)

@@ -194,6 +194,43 @@ def test_the_batched_ipm_is_kept_across_processes(tmp_path):
     assert second["x1"] == first["x1"]
 
 
+LDP_BATCH = """
+import json
+import jax.numpy as jnp
+import numpy as onp
+import jaxplan
+from jaxplan import least_distance, nlp
+
+def circle_fn(x, xb):
+    return jnp.sum((x - xb) ** 2), (jnp.atleast_1d(jnp.dot(x, x) - 1.0),)
+
+xbars = onp.array([[0.5, 0.2], [0.1, -0.3]])
+programs = [nlp.program(2, [nlp.Group((0, 1), circle_fn, ("c",))], jnp.asarray(xb), -3 * jnp.ones(2), 3 * jnp.ones(2),
+                        distance=(onp.ones(2), xb)) for xb in xbars]
+st = least_distance.program_steps_lanes(nlp.host_stack(programs), xbars, onp.ones((2, 1)))
+print(json.dumps({"traces": dict(nlp.TRACES), "x": st.x.tolist(), "steps": st.steps.tolist()}))
+"""
+
+
+def test_the_least_distance_steps_are_kept_across_processes(tmp_path):
+    """least_distance.program_steps_lanes's compiled loop is exported once and loaded by a new
+    process, which traces nothing and ends the lanes at the same points (x̄/‖x̄‖)."""
+    import json
+
+    def run():
+        out = subprocess.run([sys.executable, "-c", LDP_BATCH], env=_env(JAXPLAN_CACHE=str(tmp_path / "c")),
+                             capture_output=True, text=True, timeout=300, check=True)
+        return json.loads(out.stdout.strip().splitlines()[-1])
+
+    first = run()
+    names = {e.name.rsplit("-", 1)[0] for e in (tmp_path / "c").glob("jax-*/exported/*.bin")}
+    assert "least-distance" in names and first["traces"] == {"first": 1}
+    xb = onp.array([[0.5, 0.2], [0.1, -0.3]])
+    assert onp.allclose(first["x"], xb / onp.linalg.norm(xb, axis=1, keepdims=True), atol=1e-6)
+    second = run()
+    assert second["traces"] == {} and second["x"] == first["x"] and second["steps"] == first["steps"]
+
+
 BUDGET = """
 import jaxplan
 from jaxplan._config import compiled_programs

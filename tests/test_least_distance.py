@@ -1,13 +1,48 @@
 """Least-distance QP steps: the QP's KKT conditions, infeasibility, convergence on a curved row,
 and IPOPT started from their primal–dual point."""
 
+import jax
 import jax.numpy as jnp
 import numpy as onp
 import pytest
 
-from jaxplan import ipopt, nlp, strategies
-from jaxplan.least_distance import MAX_ELASTIC, elastic_step, ldp_step, sequential_ldp
+from jaxplan import ipopt, least_distance, nlp, strategies
+from jaxplan.least_distance import MAX_ELASTIC, LdpConfig
 from jaxplan.nlp import Group, program
+
+ldp_step = jax.jit(least_distance.ldp_step)
+elastic_step = jax.jit(least_distance.elastic_step, static_argnames=("radius", "rho", "slots"))
+
+
+def sequential_ldp(linearize, x, w, xbar, lo, hi, row_scale=None, **cfg):
+    """`least_distance.steps` with a host-side linearize(x) -> (g, J) (numpy; called in order through
+    an io_callback, so a test may count and script its calls)."""
+    x = onp.asarray(x, float)
+    g0, J0 = linearize(x.copy())
+    calls = iter([(g0, J0)])  # the shape probe's answer serves the first call
+
+    def host(z):
+        out = next(calls, None)
+        g, J = out if out is not None else linearize(onp.asarray(z).copy())
+        return onp.asarray(g, float), onp.asarray(J, float)
+
+    shapes = (jax.ShapeDtypeStruct(onp.shape(g0), jnp.float64), jax.ShapeDtypeStruct(onp.shape(J0), jnp.float64))
+    lin = lambda z: jax.experimental.io_callback(host, shapes, z, ordered=True)  # noqa: E731
+    out = least_distance.steps(lin, x, jnp.asarray(w, float), jnp.asarray(xbar, float), jnp.asarray(lo, float),
+                               jnp.asarray(hi, float), None if row_scale is None else jnp.asarray(row_scale, float),
+                               None, LdpConfig(**cfg))
+    return jax.tree_util.tree_map(onp.asarray, out)
+
+
+def _guess(active, n):
+    """An active-set guess (idx, valid) of capacity n + 1 from row indices."""
+    idx, valid = onp.zeros(n + 1, int), onp.zeros(n + 1, bool)
+    idx[:len(active)], valid[:len(active)] = active, True
+    return idx, valid
+
+
+def _active(s):
+    return onp.sort(onp.asarray(s.idx)[onp.asarray(s.valid)])
 
 
 @pytest.mark.parametrize("seed", range(6))
@@ -24,8 +59,8 @@ def test_ldp_step_satisfies_the_kkt_conditions_of_its_qp(seed):
     lo, hi = -2.0 * onp.ones(n), 2.0 * onp.ones(n)
     if seed % 2:  # some variables without a lower or an upper bound
         lo[0], hi[1] = -onp.inf, onp.inf
-    s = ldp_step(g, J, x, w, xbar, lo, hi, row_scale=rng.uniform(0.1, 10.0, m))
-    assert s is not None
+    s = jax.tree_util.tree_map(onp.asarray, ldp_step(g, J, x, w, xbar, lo, hi, row_scale=rng.uniform(0.1, 10.0, m)))
+    assert s.ok
     rows = g + J @ (s.x - x)
     assert rows.min() >= -1e-9 and onp.all(s.x >= lo - 1e-12) and onp.all(s.x <= hi + 1e-12)
     assert s.mult_g.min() >= 0 and s.mult_lo.min() >= 0 and s.mult_hi.min() >= 0
@@ -50,14 +85,15 @@ def test_ldp_step_on_the_previous_active_set_is_the_qps_solution(seed):
     w, xbar, c = rng.uniform(0.5, 3.0, n), rng.normal(size=n), rng.uniform(0.1, 10.0, m)
     lo, hi = -2.0 * onp.ones(n), 2.0 * onp.ones(n)
     first = ldp_step(g, J, x, w, xbar, lo, hi, c)
-    assert first is not None and not first.warm and len(first.active) > 0
+    assert first.ok and not first.warm and len(_active(first)) > 0
     g2, J2 = g + 1e-4 * rng.normal(size=m), J + 1e-4 * rng.normal(size=(m, n))
     cold = ldp_step(g2, J2, x, w, xbar, lo, hi, c)
-    inactive = onp.setdiff1d(onp.arange(m), cold.active)[:1]
-    for guess, warm in ((first.active, True), (onp.arange(n + 1), False),
-                        (onp.union1d(first.active, inactive), False)):
-        s = ldp_step(g2, J2, x, w, xbar, lo, hi, c, guess)
-        assert s.warm == warm
+    assert onp.array_equal(_active(cold), _active(first))
+    inactive = onp.setdiff1d(onp.arange(m), _active(cold))[:1]
+    for guess, warm in ((_active(first), True), (onp.arange(n + 1), False),
+                        (onp.union1d(_active(first), inactive), False)):
+        s = ldp_step(g2, J2, x, w, xbar, lo, hi, c, warm=_guess(guess, n))
+        assert bool(s.warm) == warm and s.ok
         assert onp.abs(s.x - cold.x).max() < 1e-10
         for a, b in ((s.mult_g, cold.mult_g), (s.mult_lo, cold.mult_lo), (s.mult_hi, cold.mult_hi)):
             assert onp.abs(a - b).max() < 1e-9 * max(1.0, onp.abs(b).max())
@@ -66,8 +102,8 @@ def test_ldp_step_on_the_previous_active_set_is_the_qps_solution(seed):
 def test_ldp_step_reports_inconsistent_rows():
     # x >= 1 and x <= 0
     J = onp.array([[1.0], [-1.0]])
-    assert ldp_step(onp.array([-1.0, 0.0]), J, onp.zeros(1), onp.ones(1), onp.zeros(1),
-                    onp.array([-5.0]), onp.array([5.0])) is None
+    assert not ldp_step(onp.array([-1.0, 0.0]), J, onp.zeros(1), onp.ones(1), onp.zeros(1),
+                        onp.array([-5.0]), onp.array([5.0])).ok
 
 
 def _circle_fn(x, xb):
@@ -96,8 +132,8 @@ def test_sequential_ldp_converges_on_a_curved_row_and_ipopt_starts_there():
 
     start = sequential_ldp(linearize, xbar, onp.ones(2), xbar, lo, hi)
     exact = xbar / onp.linalg.norm(xbar)
-    assert 1 < start.steps < 10 and onp.abs(start.x - exact).max() < 1e-5
-    assert abs(start.step.mult_g[0] - (1.0 - onp.linalg.norm(xbar))) < 1e-4  # 2(x − x̄) = μ·2x
+    assert start.started and 1 < start.steps < 10 and onp.abs(start.x - exact).max() < 1e-5
+    assert abs(start.mult_g[0] - (1.0 - onp.linalg.norm(xbar))) < 1e-4  # 2(x − x̄) = μ·2x
     solver, ones = ipopt.IpoptSolver(), onp.ones(1)
     plain, _ = strategies.screened(solver, p, xbar, None, ones)
     fast, stats = strategies.screened(solver, p, xbar, None, ones, least_distance=True)
@@ -105,7 +141,7 @@ def test_sequential_ldp_converges_on_a_curved_row_and_ipopt_starts_there():
     assert onp.abs(fast.x - exact).max() < 1e-7 and onp.abs(plain.x - exact).max() < 1e-7
     assert fast.iterations <= 2 < plain.iterations
     assert stats.options["warm_start_init_point"] == "yes"
-    assert abs(fast.mult_g[0] - start.step.mult_g[0]) < 1e-6  # one multiplier convention (λ ≥ 0)
+    assert abs(fast.mult_g[0] - start.mult_g[0]) < 1e-6  # one multiplier convention (λ ≥ 0)
 
 
 def test_sequential_ldp_takes_a_step_that_grows_less_than_growth_and_stops_at_one_that_grows_more():
@@ -121,11 +157,11 @@ def test_sequential_ldp_takes_a_step_that_grows_less_than_growth_and_stops_at_on
     assert 0.9 < GROWTH * 0.5 and 2.1 > GROWTH * 0.9
     start = sequential_ldp(linearize, onp.zeros(1), onp.ones(1), onp.zeros(1), -10 * onp.ones(1), 10 * onp.ones(1))
     assert start.steps == 3 and abs(start.x[0] - 2.4) < 1e-12
-    assert abs(start.step.mult_g[0] - 2 * 2.4) < 1e-9  # 2 w (x − x̄) = μ
+    assert abs(start.mult_g[0] - 2 * 2.4) < 1e-9  # 2 w (x − x̄) = μ
 
 
-def test_least_distance_steps_of_lanes_together_equal_each_alone():
-    """strategies.least_distance_start_many linearizes the stepping lanes in one vmapped call;
+def test_least_distance_steps_of_lanes_together_equal_each_alone(monkeypatch):
+    """strategies.least_distance_start_many steps the lanes of each layout in one compiled call;
     lanes of other step counts, a lane that takes elastic steps first (the circle's centre), one
     whose rows no point within its bounds meets, and lanes of two layouts (other row counts) each
     end where the one-lane steps end."""
@@ -139,12 +175,20 @@ def test_least_distance_steps_of_lanes_together_equal_each_alone():
     x0s = [xb + 1e-3 for xb in xbars]
     x0s[2] = onp.array([0.72, 0.0])  # |x| ≤ 1.05: inconsistent below |x| = 1.05 − √(1.05² − 1) ≈ 0.73
     scales = [onp.ones(p.layout.m) for p in programs[:4]] + [onp.array([3.0, 0.5])] * 2
-    calls = nlp.first_order_lanes._cache_size()
+    calls = []
+    real = least_distance.program_steps_lanes
+
+    def spy(*args, **kwargs):
+        calls.append(args[1].shape[0])
+        return real(*args, **kwargs)
+
+    monkeypatch.setattr(least_distance, "program_steps_lanes", spy)
     both, _ = strategies.least_distance_start_many(programs, x0s, scales)
-    assert nlp.first_order_lanes._cache_size() > calls  # linearized by the batched evaluator
+    assert sorted(calls) == [2, 4]  # one compiled call per layout: 4 lanes, and 2 of the other
     assert len({st.steps for st, _ in both}) >= 3
     assert both[2][0].elastic > 0 and both[2][1] is not None and abs(onp.linalg.norm(both[2][0].x) - 1.0) < 1e-6
     assert both[3][1] is None and both[3][0].steps == 0 and both[3][0].elastic == MAX_ELASTIC
+    assert not any(st.failed for st, _ in both)
     assert both[5][1].mult_g[1] == 0.0 and both[4][1].mult_g[1] > 0.0  # the masked row has none
     for p, x0, c, (st, sol) in zip(programs, x0s, scales, both):
         lo, hi = onp.asarray(p.lower), onp.asarray(p.upper)
@@ -157,8 +201,9 @@ def test_least_distance_steps_of_lanes_together_equal_each_alone():
         alone = sequential_ldp(linearize, x0, onp.ones(2), onp.asarray(p.distance.x_bar), lo, hi, c[rows])
         assert (st.steps, st.elastic) == (alone.steps, alone.elastic)
         onp.testing.assert_allclose(st.x, alone.x, atol=1e-12)
-        if alone.step is not None:
-            onp.testing.assert_allclose(sol.mult_g[rows], alone.step.mult_g, atol=1e-12)
+        assert bool(st.started) == bool(alone.started) == (sol is not None)
+        if alone.started:
+            onp.testing.assert_allclose(sol.mult_g[rows], alone.mult_g, atol=1e-12)
 
 
 def test_elastic_steps_lead_out_of_an_inconsistent_linearization_and_the_solver_starts_there():
@@ -174,14 +219,14 @@ def test_elastic_steps_lead_out_of_an_inconsistent_linearization_and_the_solver_
         seen.append(z.copy())
         return onp.array([z @ z - 1.0]), 2.0 * z[None, :]
 
-    assert ldp_step(*linearize(x0), x0, onp.ones(2), xbar, lo, hi) is None
+    assert not ldp_step(*linearize(x0), x0, onp.ones(2), xbar, lo, hi).ok
     seen.clear()
     start = sequential_ldp(linearize, x0, onp.ones(2), xbar, lo, hi)
     moves = onp.abs(onp.diff(onp.array(seen[:start.elastic + 1]), axis=0)).max(axis=1)
     assert start.elastic >= 2 and moves.max() <= ELASTIC_RADIUS + 1e-12
     assert start.steps >= 1 and onp.abs(start.x - [1.0, 0.0]).max() < 1e-6
     off = sequential_ldp(linearize, x0, onp.ones(2), xbar, lo, hi, max_elastic=0)
-    assert off.step is None and off.elastic == 0 and off.steps == 0
+    assert not off.started and off.elastic == 0 and off.steps == 0
     solver = ipopt.IpoptSolver()
     res, stats = strategies.screened(solver, _outside_circle(xbar, bound=1.05), x0, None, onp.ones(1),
                                      warm=solver.warm_options, least_distance=True)
@@ -202,13 +247,13 @@ def test_least_distance_steps_after_elastic_ones_give_a_start_only_where_they_se
         calls.append(z.copy())
         if len(calls) == 1:
             return onp.array([-1.0, -1.0]), onp.array([[1.0], [-1.0]])
-        return onp.array([z[0] - next(targets)]), onp.ones((1, 1))
+        return onp.array([z[0] - next(targets), 100.0]), onp.array([[1.0], [0.0]])  # a second row, never near
 
     assert 2.5 > GROWTH * 1.0
     start = sequential_ldp(linearize, onp.zeros(1), onp.ones(1), onp.zeros(1), -10 * onp.ones(1), 10 * onp.ones(1),
                            radius=2.0)
     assert start.elastic == 1 and start.steps == 1 and len(calls) == 3
-    assert start.step is None and start.x[0] == 0.0  # no start: x is the given one
+    assert not start.started and start.x[0] == 0.0  # no start: x is the given one
 
 
 def test_after_elastic_steps_a_least_distance_step_beyond_the_radius_is_an_elastic_step_instead():
@@ -221,17 +266,17 @@ def test_after_elastic_steps_a_least_distance_step_beyond_the_radius_is_an_elast
         calls.append(z.copy())
         if len(calls) == 1:
             return onp.array([-1.0, -1.0]), onp.array([[1.0], [-1.0]])
-        return onp.array([z[0] - 1.0]), onp.ones((1, 1))
+        return onp.array([z[0] - 1.0, 100.0]), onp.array([[1.0], [0.0]])  # a second row, never near
 
     start = sequential_ldp(linearize, onp.zeros(1), onp.ones(1), onp.zeros(1), -10 * onp.ones(1), 10 * onp.ones(1),
                            radius=0.1)
     moves = onp.abs(onp.diff(onp.array(calls)[:, 0]))
     assert 9 <= start.elastic <= 11 and moves[:start.elastic].max() <= 0.1 + 1e-12
-    assert start.step is not None and abs(start.x[0] - 1.0) < 1e-12 and start.steps >= 1
+    assert start.started and abs(start.x[0] - 1.0) < 1e-12 and start.steps >= 1
     calls.clear()
     short = sequential_ldp(linearize, onp.zeros(1), onp.ones(1), onp.zeros(1), -10 * onp.ones(1), 10 * onp.ones(1),
                            radius=0.1, max_elastic=5)
-    assert short.elastic == 5 and short.step is None and short.steps == 0  # the radius never reached: no start
+    assert short.elastic == 5 and not short.started and short.steps == 0  # the radius never reached: no start
 
 
 @pytest.mark.parametrize("seed", range(4))
@@ -247,8 +292,9 @@ def test_elastic_step_is_the_relaxed_qps_solution_within_its_radius(seed):
     J[1] = -J[0]  # rows 0 and 1 want opposite moves: inconsistent
     w, xbar, c = rng.uniform(0.5, 2.0, n), rng.normal(size=n), rng.uniform(0.5, 2.0, m)
     lo, hi, radius, rho = -onp.ones(n), onp.ones(n), 0.1, 1e3
-    assert ldp_step(g, J, x, w, xbar, lo, hi, c) is None
-    s = elastic_step(g, J, x, w, xbar, lo, hi, c, radius, rho)
+    assert not ldp_step(g, J, x, w, xbar, lo, hi, c).ok
+    s = jax.tree_util.tree_map(onp.asarray, elastic_step(g, J, x, w, xbar, lo, hi, c, radius=radius, rho=rho))
+    assert s.ok
     assert onp.abs(s.x - x).max() <= radius + 1e-12 and onp.all(s.x >= lo - 1e-12) and onp.all(s.x <= hi + 1e-12)
     lin = g + J @ (s.x - x)
     assert lin[g >= 0].min() >= -1e-9
@@ -274,3 +320,20 @@ def test_a_linearization_inconsistent_everywhere_falls_back_to_the_plain_start()
     assert res.status != 0 and stats.ldp_steps == 0 and stats.elastic_steps == MAX_ELASTIC
     assert stats.options["mu_init"] == ipopt.WARM_START["mu_init"]
     assert "warm_start_init_point" not in stats.options
+
+
+def test_an_elastic_qp_beyond_its_capacity_is_reported_and_not_taken():
+    """Many violated rows, most active in the elastic QP: within n + 1 + slots places its NNLS has
+    no room (ok false; the steps stop, failed, no start at x0), with enough places it is solved."""
+    rng = onp.random.default_rng(12)
+    n, m = 3, 40
+    J, x = rng.normal(size=(m, n)), rng.uniform(-0.2, 0.2, n)
+    g = -onp.abs(rng.normal(size=m))  # every row violated
+    J[1] = -J[0]  # and two of them inconsistent: elastic steps first
+    w, xbar, lo, hi = onp.ones(n), onp.zeros(n), -onp.ones(n), onp.ones(n)
+    small = elastic_step(g, J, x, w, xbar, lo, hi, slots=2)
+    large = elastic_step(g, J, x, w, xbar, lo, hi, slots=m)
+    assert not small.ok and large.ok and int(large.valid.sum()) > n + 1 + 2
+    start = sequential_ldp(lambda z: (g + J @ (z - x), J), x, w, xbar, lo, hi, elastic_slots=2)
+    assert start.failed and not start.started and start.elastic == 0 and onp.array_equal(start.x, x)
+    assert not sequential_ldp(lambda z: (g + J @ (z - x), J), x, w, xbar, lo, hi, elastic_slots=m).failed

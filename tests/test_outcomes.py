@@ -78,12 +78,13 @@ def test_metrics_and_sweep_errors_are_one_line_naming_the_file(tmp_path, capsys)
 
 
 def test_ldp_step_without_any_row_or_finite_bound_returns_the_target():
-    """The case that aborted scipy's nnls (an empty matrix) is answered without calling it."""
+    """The case that aborted scipy's nnls (an empty matrix; the steps used it until session 22) is
+    answered: x̄, no multiplier."""
     n = 18
     xbar = onp.linspace(-1.0, 1.0, n)
     s = ldp_step(onp.zeros(0), onp.zeros((0, n)), onp.zeros(n), onp.ones(n), xbar,
                  onp.full(n, -onp.inf), onp.full(n, onp.inf))
-    assert onp.array_equal(s.x, xbar) and s.mult_g.shape == (0,) and not s.mult_lo.any()
+    assert s.ok and onp.array_equal(onp.asarray(s.x), xbar) and s.mult_g.shape == (0,) and not onp.any(s.mult_lo)
 
 
 def test_violated_rows_make_a_status_0_result_a_failure():
