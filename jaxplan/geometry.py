@@ -7,6 +7,7 @@ import math
 
 import jax
 import jax.numpy as jnp
+import numpy as onp
 
 from ._jvp import variable_rule
 from ._pytree import pytree_dataclass
@@ -31,14 +32,16 @@ def rpy_matrix(rpy):
 
     rpy (..., 3) rad = (roll about z, pitch about y, yaw about x).
     """
-    rpy = jnp.asarray(rpy)
+    # numpy for host data (a scene's boxes and targets: no device op per call), jnp where traced
+    xp = jnp if isinstance(rpy, jax.Array) else onp
+    rpy = xp.asarray(rpy, dtype=float)
     r, p, y = rpy[..., 0], rpy[..., 1], rpy[..., 2]
-    cr, sr, cp, sp, cy, sy = jnp.cos(r), jnp.sin(r), jnp.cos(p), jnp.sin(p), jnp.cos(y), jnp.sin(y)
-    return jnp.stack(
+    cr, sr, cp, sp, cy, sy = xp.cos(r), xp.sin(r), xp.cos(p), xp.sin(p), xp.cos(y), xp.sin(y)
+    return xp.stack(
         [
-            jnp.stack([cr * cp, cr * sp * sy - sr * cy, cr * sp * cy + sr * sy], -1),
-            jnp.stack([sr * cp, sr * sp * sy + cr * cy, sr * sp * cy - cr * sy], -1),
-            jnp.stack([-sp, cp * sy, cp * cy], -1),
+            xp.stack([cr * cp, cr * sp * sy - sr * cy, cr * sp * cy + sr * sy], -1),
+            xp.stack([sr * cp, sr * sp * sy + cr * cy, sr * sp * cy - cr * sy], -1),
+            xp.stack([-sp, cp * sy, cp * cy], -1),
         ],
         -2,
     )
@@ -47,8 +50,6 @@ def rpy_matrix(rpy):
 def rpy_from_matrix(R):
     """(roll, pitch, yaw) rad of a rotation (3, 3) in the convention of `rpy_matrix` (host side;
     pitch in [−π/2, π/2])."""
-    import numpy as onp
-
     R = onp.asarray(R, dtype=float)
     pitch = math.asin(max(-1.0, min(1.0, -R[2, 0])))
     return onp.array([math.atan2(R[1, 0], R[0, 0]), pitch, math.atan2(R[2, 1], R[2, 2])])

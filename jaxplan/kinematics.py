@@ -311,6 +311,13 @@ def grasp_closure(hand: BarrettHand, r_obj, grip: str, k=None, tol_grip=0.0, ite
     if grip not in ("precision", "full"):
         raise ValueError(f"grip: expected 'precision' or 'full', got {grip!r}")
     k = 1.0 + hand.distal_ratio if k is None else k
+    return _grasp_closure(hand, r_obj, grip, k, tol_grip, iterations)
+
+
+@functools.partial(jax.jit, static_argnames=("grip", "iterations"))
+def _grasp_closure(hand: BarrettHand, r_obj, grip: str, k, tol_grip, iterations):
+    """grasp_closure's Newton solve, compiled once (a planner per sweep case called it eagerly: a
+    fori_loop traced and lowered on every call)."""
     off = hand.phi2 + hand.phi3
     if grip == "precision":
         d_obj = 2.0 * r_obj + tol_grip

@@ -105,7 +105,10 @@ def box_clearances(spheres, boxes) -> onp.ndarray:
     `scene.Box`), in JAX: (len(boxes), k)."""
     b = G.make_boxes(onp.stack([x.position for x in boxes]), onp.stack([x.rotation for x in boxes]),
                      onp.stack([x.size for x in boxes]))
-    return onp.asarray(_box_clearances(jnp.asarray(onp.asarray(spheres, float).reshape(-1, 4)), b))
+    s = onp.asarray(spheres, float).reshape(-1, 4)
+    k = len(s)  # padded to a power of two (repeating the first sphere): one program serves many sample counts
+    s = onp.concatenate([s, onp.repeat(s[:1], (1 << max(0, k - 1).bit_length()) - k, axis=0)])
+    return onp.asarray(_box_clearances(jnp.asarray(s), b))[:, :k]
 
 
 def true_distances(S, ctx, method: str = "trimesh"):
