@@ -263,14 +263,15 @@ def _small(move, x, tol):
     return move <= tol * (1.0 + jnp.max(jnp.abs(x)))
 
 
-def steps(linearize, x0, w, xbar, lo, hi, row_scale=None, row_ok=None, cfg: LdpConfig = LdpConfig()) -> LdpStart:
+def steps(linearize, x0, w, xbar, lo, hi, row_scale=None, row_ok=None, cfg: LdpConfig = LdpConfig(),
+          live=True) -> LdpStart:
     """Least-distance QP steps from x0 until a step moves x by less than tol·(1 + max|x|) or
     `max_steps` were taken; `linearize(x)` -> (g (m,), J (m, n)), traceable. A step that moves more
     than `growth` times as far as the one before it is not taken (and the steps stop). While the
     linearization is inconsistent and no least-distance step was taken, up to `max_elastic`
     `elastic_step`s are taken instead (0 turns them off), until a least-distance step stays within
-    the radius; the least-distance steps after them give a start only where they settle. Pure (one
-    lax.while_loop; jit and vmap apply)."""
+    the radius; the least-distance steps after them give a start only where they settle. live
+    false: no step (a padding lane). Pure (one lax.while_loop; jit and vmap apply)."""
     x0 = jnp.asarray(x0, jnp.float64)
     n = x0.shape[0]
     known = row_scale if row_scale is not None else row_ok  # the row count without tracing linearize
@@ -279,7 +280,7 @@ def steps(linearize, x0, w, xbar, lo, hi, row_scale=None, row_ok=None, cfg: LdpC
     zero = jnp.zeros((), int)
     init = dict(x=x0, mult_g=jnp.zeros(m), mult_lo=jnp.zeros(n), mult_hi=jnp.zeros(n), idx=jnp.zeros(K, int),
                 valid=jnp.zeros(K, bool), eidx=jnp.zeros(Ke, int), evalid=jnp.zeros(Ke, bool), moved=jnp.inf,
-                steps=zero, elastic=zero, best=False, done=False, failed=False)
+                steps=zero, elastic=zero, best=False, done=~jnp.asarray(live, bool), failed=False)
 
     def body(st):
         x = st["x"]
@@ -324,19 +325,19 @@ def steps(linearize, x0, w, xbar, lo, hi, row_scale=None, row_ok=None, cfg: LdpC
                     failed=st["failed"])
 
 
-def program_steps(p, x0, row_scale, cfg: LdpConfig = LdpConfig()) -> LdpStart:
+def program_steps(p, x0, row_scale, cfg: LdpConfig = LdpConfig(), live=True) -> LdpStart:
     """`steps` on a program with a distance objective (`nlp.Program.distance`): its masked rows
     linearized by `nlp.first_order`, scaled by row_scale (m,) > 0, from x0 (clipped to the bounds)."""
     lo, hi = p.lower, p.upper
     return steps(lambda x: nlp.first_order(p, x)[2:], jnp.clip(x0, lo, hi), p.distance.w, p.distance.x_bar,
-                 lo, hi, row_scale, p.row_mask, cfg)
+                 lo, hi, row_scale, p.row_mask, cfg, live)
 
 
-def _lanes(programs, x0s, row_scales, cfg: LdpConfig, vectorized: bool) -> LdpStart:
-    fn = lambda a: program_steps(*a, cfg)  # noqa: E731
+def _lanes(programs, x0s, row_scales, live, cfg: LdpConfig, vectorized: bool) -> LdpStart:
+    fn = lambda a: program_steps(*a[:3], cfg, a[3])  # noqa: E731
     if vectorized:
-        return jax.vmap(fn)((programs, x0s, row_scales))
-    return jax.lax.map(fn, (programs, x0s, row_scales))
+        return jax.vmap(fn)((programs, x0s, row_scales, live))
+    return jax.lax.map(fn, (programs, x0s, row_scales, live))
 
 
 @functools.cache
@@ -346,12 +347,15 @@ def _lanes_program(cfg: LdpConfig, vectorized: bool) -> Exported:
                     f"{cfg!r}|vectorized={vectorized}")
 
 
-def program_steps_lanes(programs, x0s, row_scales, cfg: LdpConfig = LdpConfig(), vectorized=None) -> LdpStart:
+def program_steps_lanes(programs, x0s, row_scales, live=None, cfg: LdpConfig = LdpConfig(),
+                        vectorized=None) -> LdpStart:
     """`program_steps` of stacked programs of one layout (numpy stacks, host) in one compiled call:
     lanes one after another (each lane's loop runs its own trip count and its elastic QPs only
-    where taken) or vectorized (one vmapped loop); None: `nlp.default_vector_lanes`' choice.
-    Returns the stacked LdpStarts (numpy)."""
+    where taken) or vectorized (one vmapped loop); None: `nlp.default_vector_lanes`' choice. live
+    (B,) bool: the lanes that step (None: all; a padding lane takes none). Returns the stacked
+    LdpStarts (numpy)."""
     if vectorized is None:
         vectorized = nlp.default_vector_lanes() != 1
-    out = _lanes_program(cfg, bool(vectorized))(programs, x0s, row_scales)
+    live = onp.ones(len(x0s), bool) if live is None else onp.asarray(live, bool)
+    out = _lanes_program(cfg, bool(vectorized))(programs, x0s, row_scales, live)
     return jax.tree_util.tree_map(onp.asarray, out)

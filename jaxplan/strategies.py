@@ -155,7 +155,8 @@ def least_distance_start_many(programs, xs, row_scales) -> list:
         pad = idx + [idx[-1]] * (nlp.lanes_bucket(len(idx)) - len(idx))
         starts = program_steps_lanes(nlp.host_stack([programs[i] for i in pad]),
                                      onp.stack([onp.asarray(xs[i], dtype=onp.float64) for i in pad]),
-                                     onp.stack([onp.asarray(row_scales[i], dtype=onp.float64) for i in pad]))
+                                     onp.stack([onp.asarray(row_scales[i], dtype=onp.float64) for i in pad]),
+                                     onp.arange(len(pad)) < len(idx))  # the padding lanes take no step
         for k, i in enumerate(idx):
             st = jax.tree_util.tree_map(lambda a: a[k], starts)
             sol = None

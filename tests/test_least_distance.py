@@ -179,12 +179,19 @@ def test_least_distance_steps_of_lanes_together_equal_each_alone(monkeypatch):
     real = least_distance.program_steps_lanes
 
     def spy(*args, **kwargs):
-        calls.append(args[1].shape[0])
-        return real(*args, **kwargs)
+        out = real(*args, **kwargs)
+        calls.append((args[1].shape[0], onp.asarray(args[3]).tolist(), out.steps.tolist()))
+        return out
 
     monkeypatch.setattr(least_distance, "program_steps_lanes", spy)
     both, _ = strategies.least_distance_start_many(programs, x0s, scales)
-    assert sorted(calls) == [2, 4]  # one compiled call per layout: 4 lanes, and 2 of the other
+    assert sorted(c[0] for c in calls) == [2, 4]  # one compiled call per layout: 4 lanes, and 2 of the other
+    calls.clear()
+    three, _ = strategies.least_distance_start_many(programs[:3], x0s[:3], scales[:3])
+    (B, live, taken), = calls  # 3 lanes padded to 4: the padding lane takes no step
+    assert B == 4 and live == [True, True, True, False] and taken[3] == 0
+    assert taken[:3] == [st.steps for st, _ in both[:3]]
+    assert len(three) == 3
     assert len({st.steps for st, _ in both}) >= 3
     assert both[2][0].elastic > 0 and both[2][1] is not None and abs(onp.linalg.norm(both[2][0].x) - 1.0) < 1e-6
     assert both[3][1] is None and both[3][0].steps == 0 and both[3][0].elastic == MAX_ELASTIC
