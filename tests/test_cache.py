@@ -173,23 +173,29 @@ print(json.dumps({"traces": dict(nlp.TRACES), "x": sols.x.tolist(), "status": so
 """
 
 
+def _run_json(script, tmp_path):
+    """The last line of `script`'s output (JSON), run in a new process with the cache at tmp_path/c."""
+    import json
+
+    out = subprocess.run([sys.executable, "-c", script], env=_env(JAXPLAN_CACHE=str(tmp_path / "c")),
+                         capture_output=True, text=True, timeout=300, check=True)
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def _exported_names(tmp_path) -> set:
+    return {e.name.rsplit("-", 1)[0] for e in (tmp_path / "c").glob("jax-*/exported/*.bin")}
+
+
 def test_the_batched_ipm_is_kept_across_processes(tmp_path):
     """ipm.solve_lanes's compiled steps (init, advance, finish; the whole solve of lanes one after
     another) are exported once and loaded by a new process, which then traces nothing and solves the
     lanes to the same points."""
-    import json
-
-    def run():
-        out = subprocess.run([sys.executable, "-c", IPM_BATCH], env=_env(JAXPLAN_CACHE=str(tmp_path / "c")),
-                             capture_output=True, text=True, timeout=300, check=True)
-        return json.loads(out.stdout.strip().splitlines()[-1])
-
-    first = run()
-    names = {e.name.rsplit("-", 1)[0] for e in (tmp_path / "c").glob("jax-*/exported/*.bin")}
+    first = _run_json(IPM_BATCH, tmp_path)
+    names = _exported_names(tmp_path)
     assert {"ipm-init", "ipm-advance", "ipm-finish", "ipm-solve"} <= names
     assert first["traces"] and first["status"] == first["status1"] == [0, 0]
     assert onp.allclose(first["x1"], first["x"], atol=1e-9)
-    second = run()
+    second = _run_json(IPM_BATCH, tmp_path)
     assert second["traces"] == {} and second["x"] == first["x"] and second["status"] == [0, 0]
     assert second["x1"] == first["x1"]
 
@@ -215,19 +221,12 @@ print(json.dumps({"traces": dict(nlp.TRACES), "x": st.x.tolist(), "steps": st.st
 def test_the_least_distance_steps_are_kept_across_processes(tmp_path):
     """least_distance.program_steps_lanes's compiled loop is exported once and loaded by a new
     process, which traces nothing and ends the lanes at the same points (x̄/‖x̄‖)."""
-    import json
-
-    def run():
-        out = subprocess.run([sys.executable, "-c", LDP_BATCH], env=_env(JAXPLAN_CACHE=str(tmp_path / "c")),
-                             capture_output=True, text=True, timeout=300, check=True)
-        return json.loads(out.stdout.strip().splitlines()[-1])
-
-    first = run()
-    names = {e.name.rsplit("-", 1)[0] for e in (tmp_path / "c").glob("jax-*/exported/*.bin")}
+    first = _run_json(LDP_BATCH, tmp_path)
+    names = _exported_names(tmp_path)
     assert "least-distance" in names and first["traces"] == {"first": 1}
     xb = onp.array([[0.5, 0.2], [0.1, -0.3]])
     assert onp.allclose(first["x"], xb / onp.linalg.norm(xb, axis=1, keepdims=True), atol=1e-6)
-    second = run()
+    second = _run_json(LDP_BATCH, tmp_path)
     assert second["traces"] == {} and second["x"] == first["x"] and second["steps"] == first["steps"]
 
 
