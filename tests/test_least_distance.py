@@ -344,3 +344,21 @@ def test_an_elastic_qp_beyond_its_capacity_is_reported_and_not_taken():
     start = sequential_ldp(lambda z: (g + J @ (z - x), J), x, w, xbar, lo, hi, elastic_slots=2)
     assert start.failed and not start.started and start.elastic == 0 and onp.array_equal(start.x, x)
     assert not sequential_ldp(lambda z: (g + J @ (z - x), J), x, w, xbar, lo, hi, elastic_slots=m).failed
+
+
+def test_vectorized_lanes_equal_lanes_one_after_another():
+    """The accelerators' path (one vmapped loop: every lane's loops to the longest trip count, the
+    elastic QP computed under select) ends each lane where the CPU's lax.map path ends it: lanes of
+    other step counts, one with elastic steps, one with no start, a padding lane."""
+    xbars = [onp.array([0.5, 0.2]), onp.array([0.1, -0.3]), onp.zeros(2), onp.array([0.3, 0.0])]
+    programs = [_outside_circle(xbars[0]), _outside_circle(xbars[1]), _outside_circle(xbars[2], bound=1.05),
+                _outside_circle(xbars[3], bound=0.5), _outside_circle(xbars[0])]
+    x0s = onp.stack([xbars[0] + 1e-3, xbars[1] + 1e-3, [0.72, 0.0], xbars[3] + 1e-3, xbars[0] + 1e-3])
+    P, c, live = nlp.host_stack(programs), onp.ones((5, 1)), onp.array([True, True, True, True, False])
+    one = least_distance.program_steps_lanes(P, x0s, c, live, vectorized=False)
+    vec = least_distance.program_steps_lanes(P, x0s, c, live, vectorized=True)
+    assert one.started.tolist() == vec.started.tolist() == [True, True, True, False, False]
+    assert one.steps.tolist() == vec.steps.tolist() and one.elastic.tolist() == vec.elastic.tolist()
+    assert one.elastic[2] > 0 and one.elastic[3] == MAX_ELASTIC and one.steps[4] == one.elastic[4] == 0
+    onp.testing.assert_allclose(vec.x, one.x, atol=1e-12)
+    onp.testing.assert_allclose(vec.mult_g, one.mult_g, atol=1e-10)
