@@ -849,7 +849,8 @@ def solve_lanes(programs, starts, cfg: IpmConfig, segment: int = 40, width: int 
     P = nlp.host_stack(programs)
     lanes = onp.arange(L)
     pad = onp.concatenate([lanes, onp.full(nlp.lanes_bucket(L) - L, L - 1)])
-    P_pad, S_pad = _take(P, pad), _take(nlp.host_stack(starts), pad)
+    st0 = nlp.host_stack(starts)
+    P_pad, S_pad = (P, st0) if len(pad) == L else (_take(P, pad), _take(st0, pad))  # padded only where needed
     if width == 1:  # every lane to its end in one call; the padding lanes take no iteration
         limits = onp.where(onp.arange(len(pad)) < L, cfg.max_iter, 0).astype(onp.int64)
         return jax.tree_util.tree_map(lambda a: onp.asarray(a)[:L], solve_batch(P_pad, S_pad, limits, cfg))

@@ -467,6 +467,8 @@ def host_stack(trees):
     """Pytrees of one structure stacked leaf by leaf on the host (numpy): one transfer per leaf when
     a compiled function takes them, where jnp.stack dispatched a device op per leaf and lane (16
     lanes of a P#b program, 63 leaves: 4.5 ms against 43 ms, as long as evaluating them)."""
+    if len(trees) == 1:  # a new leading axis of one (a view): no stack of one
+        return jax.tree_util.tree_map(lambda a: onp.asarray(a)[None], trees[0])
     return jax.tree_util.tree_map(lambda *a: onp.stack([onp.asarray(v) for v in a]), *trees)
 
 
