@@ -11,7 +11,8 @@
 # carried wheels). The IPOPT backend's rate is measured where cyipopt imports, on this machine's CPU;
 # where it does not (the GPU image has no IPOPT), compare with the IPOPT backend's rate in the README.
 # Dry run here on 2026-12-17 with this IPM (GPU_INSTALL=0 GPU_BATCHES="1 2" CPU_CASES=1, CPU, 56 s): exit 0, the two row
-# sets agree (same optimum, P1b objectives 1.9e-14 apart; 1.4e-14 on 2026-12-16 with the previous IPM).
+# sets agree (same optimum, P1b objectives 1.9e-14 apart; 1.4e-14 on 2026-12-16 with the previous IPM); again on
+# 2026-12-18 with the least-distance steps in JAX (session 22): exit 0, same optimum, 2.1e-15 apart.
 set -uo pipefail
 cd "$(dirname "$0")/.."
 PY=${PYTHON:-python3}
