@@ -195,8 +195,8 @@ def ldp_step(g, J, x, w, xbar, lo, hi, row_scale=None, row_ok=None, warm=None, r
     eye = jnp.eye(n)
     # rows A x' >= b: c(g + J(x' − x)) >= 0, x' >= lo, −x' >= −hi (only the finite bounds are free)
     A = jnp.concatenate([c[:, None] * J, eye, -eye])
-    b = jnp.concatenate([c * (J @ x - g), jnp.where(has_lo, lo, 0.0), jnp.where(has_hi, -hi, 0.0)])
-    A, b = jnp.where(free[:, None], A, 0.0), jnp.where(free, b, 0.0)
+    b = jnp.concatenate([c * (J @ x - g), lo, -hi])
+    A, b = jnp.where(free[:, None], A, 0.0), jnp.where(free, b, 0.0)  # an infinite bound's row: 0 ≥ 0
     s = 1.0 / jnp.sqrt(w)  # x' = x̄ + s·y: min ‖y‖² s.t. G y >= h; its dual: NNLS of E = [Gᵀ; hᵀ], f = e_n
     G = A * s[None, :]
     h = b - A @ xbar

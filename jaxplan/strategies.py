@@ -132,7 +132,7 @@ def known_optimum(program, x) -> tuple | None:
 
 def primal_dual_start(program, x, rows, mult, zl, zu) -> Solution:
     """A primal–dual start (a Solution-shaped estimate, status NOT_SOLVED): x, the multipliers `mult`
-    of the rows `rows` (indices into the program's m rows; 0 for the others), the bounds' zl, zu."""
+    of the rows `rows` (indices into the program's m rows, or a slice; 0 for the others), the bounds' zl, zu."""
     mult_g = onp.zeros(program.layout.m)
     mult_g[rows] = mult
     return Solution(x=onp.asarray(x, float), f=0.0, g=onp.zeros(0), mult_g=mult_g, mult_lower=onp.asarray(zl, float),
@@ -159,11 +159,8 @@ def least_distance_start_many(programs, xs, row_scales) -> list:
                                      onp.arange(len(pad)) < len(idx))  # the padding lanes take no step
         for k, i in enumerate(idx):
             st = jax.tree_util.tree_map(lambda a: a[k], starts)
-            sol = None
-            if st.started:
-                sol = Solution(x=st.x, f=0.0, g=onp.zeros(0), mult_g=st.mult_g, mult_lower=st.mult_lo,
-                               mult_upper=st.mult_hi, status=NOT_SOLVED, iterations=0, max_violation=0.0)
-            out[i] = (st, sol)
+            out[i] = (st, primal_dual_start(programs[i], st.x, slice(None), st.mult_g, st.mult_lo, st.mult_hi)
+                      if st.started else None)
     return out, compile_seconds() - c0
 
 

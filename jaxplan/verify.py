@@ -16,6 +16,7 @@ from . import geometry as G
 from . import problems as P
 from .solution import STATUS_OK
 from .exported import Exported
+from .nlp import lanes_bucket
 from .trajectory import evaluate
 
 
@@ -107,7 +108,7 @@ def box_clearances(spheres, boxes) -> onp.ndarray:
                      onp.stack([x.size for x in boxes]))
     s = onp.asarray(spheres, float).reshape(-1, 4)
     k = len(s)  # padded to a power of two (repeating the first sphere): one program serves many sample counts
-    s = onp.concatenate([s, onp.repeat(s[:1], (1 << max(0, k - 1).bit_length()) - k, axis=0)])
+    s = onp.concatenate([s, onp.repeat(s[:1], lanes_bucket(k) - k, axis=0)])
     return onp.asarray(_box_clearances(jnp.asarray(s), b))[:, :k]
 
 
