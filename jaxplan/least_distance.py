@@ -1,10 +1,13 @@
 """A primal–dual start for least-distance programs, min Σ w (x − x̄)² s.t. g(x) ≥ 0, lo ≤ x ≤ hi.
 
-Sequential linearization (Gauss–Newton SQP): at x_k solve the least-distance QP
+Sequential linearization (SQP): at x_k solve the least-distance QP
   min Σ w (x − x̄)²  s.t.  g(x_k) + J(x_k)(x − x_k) ≥ 0,  lo ≤ x ≤ hi
 exactly, by Lawson & Hanson's LDP reduction to non-negative least squares (their NNLS active-set
 method, here in JAX with a passive set of fixed capacity), which also gives the QP's multipliers;
-from the second step on the NNLS starts on the previous step's active set. Near a solution whose
+from the second step on the NNLS starts on the previous step's active set. The QP's quadratic term
+is the objective's (Gauss–Newton) until a step keeps its active set; from then on a damped BFGS
+model of the Lagrangian's curvature (the rows' included), which the objective alone leaves out and
+which made the Gauss–Newton steps converge only linearly (`LdpConfig.quasi_newton`). Near a solution whose
 rows are nearly linear (P#b: θ_b close to θ_0) a few steps land next to the optimum with its active
 set and multipliers, from which an interior-point solver needs few iterations. Where the first
 linearization is inconsistent (no x meets the linearized rows and bounds, e.g. rows violated where
@@ -74,6 +77,9 @@ class LdpConfig:
     growth: float = GROWTH
     settled: float = SETTLED
     elastic_slots: int = ELASTIC_SLOTS
+    quasi_newton: bool = True
+    """The least-distance QPs model the Lagrangian's curvature by damped BFGS (`steps`), not by the
+    objective's alone (Gauss–Newton)."""
 
 
 # --------------------------------------------------------------------------- NNLS (Lawson & Hanson)
@@ -179,13 +185,15 @@ class LdpStep:
     """Solved on the given active set (no slot changed)."""
 
 
-def ldp_step(g, J, x, w, xbar, lo, hi, row_scale=None, row_ok=None, warm=None, relax=None) -> LdpStep:
+def ldp_step(g, J, x, w, xbar, lo, hi, row_scale=None, row_ok=None, warm=None, relax=None, metric=None) -> LdpStep:
     """The linearized least-distance QP at x (see the module docstring). g (m,), J (m, n), x, w > 0,
     x̄, lo, hi (n,; ±inf: no bound); row_scale (m,) > 0 rescales the rows for conditioning (the
     solution and its multipliers are those of the unscaled rows); row_ok (m,) bool: the rows that
     count (default all); warm: (idx, valid) of a previous step's active set, tried first (its
     capacity K; default n + 1); relax (m,) ≥ 0: a row with relax > 0 is elastic, its violation
-    priced 1/relax per squared scaled unit (an elastic QP)."""
+    priced 1/relax per squared scaled unit (an elastic QP); metric (n, n) symmetric positive
+    definite M: the QP's model f(x) + ∇f(x)·d + dᵀ M d of the objective, d = x' − x (a quasi-Newton
+    model of the Lagrangian's curvature; None: M = diag(w), the objective itself)."""
     g, J, x, w = jnp.asarray(g), jnp.asarray(J), jnp.asarray(x), jnp.asarray(w)
     xbar, lo, hi = jnp.asarray(xbar), jnp.asarray(lo), jnp.asarray(hi)
     m, n = J.shape
@@ -197,9 +205,16 @@ def ldp_step(g, J, x, w, xbar, lo, hi, row_scale=None, row_ok=None, warm=None, r
     A = jnp.concatenate([c[:, None] * J, eye, -eye])
     b = jnp.concatenate([c * (J @ x - g), lo, -hi])
     A, b = jnp.where(free[:, None], A, 0.0), jnp.where(free, b, 0.0)  # an infinite bound's row: 0 ≥ 0
-    s = 1.0 / jnp.sqrt(w)  # x' = x̄ + s·y: min ‖y‖² s.t. G y >= h; its dual: NNLS of E = [Gᵀ; hᵀ], f = e_n
-    G = A * s[None, :]
-    h = b - A @ xbar
+    if metric is None:  # x' = x̄ + s·y: min ‖y‖² s.t. G y >= h; its dual: NNLS of E = [Gᵀ; hᵀ], f = e_n
+        s = 1.0 / jnp.sqrt(w)
+        center, G = xbar, A * s[None, :]
+        x_of = lambda y: center + s * y  # noqa: E731
+    else:  # M = L Lᵀ: the model is (x' − x_c)ᵀ M (x' − x_c) + const, x_c = x − M⁻¹ w (x − x̄); x' = x_c + L⁻ᵀ y
+        S = solve_triangular(jnp.linalg.cholesky(metric), eye, lower=True).T
+        center = x - S @ (S.T @ (w * (x - xbar)))
+        G = A @ S
+        x_of = lambda y: center + S @ y  # noqa: E731
+    h = b - A @ center
     E = jnp.concatenate([G.T, h[None, :]])
     f = jnp.zeros(n + 1).at[n].set(1.0)
     d = jnp.zeros(A.shape[0]) if relax is None else jnp.concatenate([jnp.asarray(relax), jnp.zeros(2 * n)])
@@ -210,10 +225,10 @@ def ldp_step(g, J, x, w, xbar, lo, hi, row_scale=None, row_ok=None, warm=None, r
     ok = sol.converged & (gap >= INCONSISTENT) & jnp.all(jnp.isfinite(r))
     gap = jnp.where(ok, gap, 1.0)
     y = r[:n] / gap  # Lawson & Hanson: y = −r[:n] / r[n]
-    # multipliers for Σ w (x − x̄)² = ‖y‖² (LDP's own are for ½‖y‖²)
+    # multipliers for the model ‖y‖² (Σ w (x − x̄)² without a metric; LDP's own are for ½‖y‖²)
     mu = jnp.zeros(A.shape[0]).at[sol.idx].add(jnp.where(sol.valid, 2.0 * sol.u / gap, 0.0))
     mu = jnp.where(ok, mu, 0.0)
-    return LdpStep(x=xbar + s * y, mult_g=c * mu[:m], mult_lo=mu[m:m + n], mult_hi=mu[m + n:], ok=ok,
+    return LdpStep(x=x_of(y), mult_g=c * mu[:m], mult_lo=mu[m:m + n], mult_hi=mu[m + n:], ok=ok,
                    idx=sol.idx, valid=sol.valid & ok, warm=sol.warm & ok)
 
 
@@ -263,6 +278,25 @@ def _small(move, x, tol):
     return move <= tol * (1.0 + jnp.max(jnp.abs(x)))
 
 
+def _bfgs(st, J, w):
+    """The QP's metric M ≈ ∇²L/2 at x = st["x"]: st["metric"] updated by Powell's damped BFGS with
+    the step s = x − x_prev and y = 2w∘s − (J − J_prev)ᵀμ (μ: the multipliers of the QP at x_prev,
+    whose solution x is), where that QP kept the active set of the one before it (`stable`: the
+    curvature then is the active rows'); else unchanged."""
+    M, sv = st["metric"], st["x"] - st["x_prev"]
+    yv = 2.0 * w * sv - (J.T @ st["mult_g"] - st["jtmu_prev"])
+    B = 2.0 * M
+    Bs = B @ sv
+    sBs, sy = sv @ Bs, sv @ yv
+    theta = jnp.where(sy >= 0.2 * sBs, 1.0, 0.8 * sBs / jnp.where(sBs > sy, sBs - sy, 1.0))
+    r = theta * yv + (1.0 - theta) * Bs
+    sr = sv @ r
+    use = st["stable"] & (sBs > 0.0) & (sr > 0.0)
+    B = B - jnp.outer(Bs, Bs) / jnp.where(use, sBs, 1.0) + jnp.outer(r, r) / jnp.where(use, sr, 1.0)
+    M_new = 0.25 * (B + B.T)
+    return jnp.where(use & jnp.all(jnp.isfinite(M_new)), M_new, M)
+
+
 def steps(linearize, x0, w, xbar, lo, hi, row_scale=None, row_ok=None, cfg: LdpConfig = LdpConfig(),
           live=True) -> LdpStart:
     """Least-distance QP steps from x0 until a step moves x by less than tol·(1 + max|x|) or
@@ -280,12 +314,14 @@ def steps(linearize, x0, w, xbar, lo, hi, row_scale=None, row_ok=None, cfg: LdpC
     zero = jnp.zeros((), int)
     init = dict(x=x0, mult_g=jnp.zeros(m), mult_lo=jnp.zeros(n), mult_hi=jnp.zeros(n), idx=jnp.zeros(K, int),
                 valid=jnp.zeros(K, bool), eidx=jnp.zeros(Ke, int), evalid=jnp.zeros(Ke, bool), moved=jnp.inf,
-                steps=zero, elastic=zero, best=False, done=~jnp.asarray(live, bool), failed=False)
+                steps=zero, elastic=zero, best=False, done=~jnp.asarray(live, bool), failed=False,
+                metric=jnp.diag(jnp.asarray(w, jnp.float64)), x_prev=x0, jtmu_prev=jnp.zeros(n), stable=False)
 
     def body(st):
         x = st["x"]
         g, J = linearize(x)
-        s = ldp_step(g, J, x, w, xbar, lo, hi, row_scale, row_ok, (st["idx"], st["valid"] & st["best"]))
+        metric = _bfgs(st, J, w) if cfg.quasi_newton else None
+        s = ldp_step(g, J, x, w, xbar, lo, hi, row_scale, row_ok, (st["idx"], st["valid"] & st["best"]), metric=metric)
         move = jnp.where(s.ok, jnp.max(jnp.abs(s.x - x)), jnp.inf)
         want_elastic = ~st["best"] & (~s.ok | ((st["elastic"] > 0) & (move > cfg.radius)))
         do_elastic = want_elastic & (st["elastic"] < cfg.max_elastic)
@@ -312,6 +348,11 @@ def steps(linearize, x0, w, xbar, lo, hi, row_scale=None, row_ok=None, cfg: LdpC
         new["moved"] = jnp.where(take, move, st["moved"])
         new["steps"], new["elastic"] = steps_n, st["elastic"] + (do_elastic & e.ok)
         new["best"] = st["best"] | take
+        if cfg.quasi_newton:  # for the next update: this step's x, Jᵀμ, and whether it kept its active set
+            new["metric"] = metric
+            new["x_prev"] = jnp.where(take, x, st["x_prev"])
+            new["jtmu_prev"] = jnp.where(take, J.T @ s.mult_g, st["jtmu_prev"])
+            new["stable"] = take & s.warm & st["best"]
         new["failed"] = do_elastic & ~e.ok
         new["done"] = ((want_elastic & ~do_elastic) | new["failed"] | grew
                        | (take & (_small(move, x_take, cfg.tol) | (steps_n >= cfg.max_steps))))

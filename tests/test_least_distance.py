@@ -362,3 +362,48 @@ def test_vectorized_lanes_equal_lanes_one_after_another():
     assert one.elastic[2] > 0 and one.elastic[3] == MAX_ELASTIC and one.steps[4] == one.elastic[4] == 0
     onp.testing.assert_allclose(vec.x, one.x, atol=1e-12)
     onp.testing.assert_allclose(vec.mult_g, one.mult_g, atol=1e-10)
+
+
+@pytest.mark.parametrize("seed", range(4))
+def test_ldp_step_with_a_metric_solves_the_qp_of_that_model(seed):
+    """metric M: the QP min ∇f·d + dᵀ M d (f = Σ w (x − x̄)², d = x' − x) on the linearized rows and
+    bounds; M = diag(w) is the objective itself (the step without a metric)."""
+    rng = onp.random.default_rng(10 + seed)
+    n, m = 5, 12
+    J, x, x_f = rng.normal(size=(m, n)), rng.normal(size=n), rng.uniform(-1.0, 1.0, n)
+    g = onp.abs(rng.normal(size=m)) - J @ (x_f - x)
+    w, xbar, c = rng.uniform(0.5, 3.0, n), rng.normal(size=n), rng.uniform(0.1, 10.0, m)
+    lo, hi = -2.0 * onp.ones(n), 2.0 * onp.ones(n)
+    R = rng.normal(size=(n, n))
+    M = R @ R.T + 0.5 * onp.eye(n)
+    s = jax.tree_util.tree_map(onp.asarray, ldp_step(g, J, x, w, xbar, lo, hi, c, metric=M))
+    assert s.ok
+    rows = g + J @ (s.x - x)
+    assert rows.min() >= -1e-9 and onp.all(s.x >= lo - 1e-12) and onp.all(s.x <= hi + 1e-12)
+    assert s.mult_g.min() >= 0 and s.mult_lo.min() >= 0 and s.mult_hi.min() >= 0
+    grad = 2.0 * w * (x - xbar) + 2.0 * M @ (s.x - x) - J.T @ s.mult_g - s.mult_lo + s.mult_hi
+    assert onp.abs(grad).max() < 1e-8
+    assert onp.abs(s.mult_g * rows).max() < 1e-8
+    assert onp.abs(s.mult_lo * (s.x - lo)).max() < 1e-8 and onp.abs(s.mult_hi * (hi - s.x)).max() < 1e-8
+    plain = ldp_step(g, J, x, w, xbar, lo, hi, c)
+    diag = ldp_step(g, J, x, w, xbar, lo, hi, c, metric=onp.diag(w))
+    assert onp.abs(diag.x - plain.x).max() < 1e-10 and onp.abs(diag.mult_g - plain.mult_g).max() < 1e-8
+
+
+def test_quasi_newton_steps_reach_the_gauss_newton_point_in_fewer_steps():
+    """Outside the unit sphere with anisotropic weights (x̄ inside): the row's curvature, which the
+    objective does not model, makes the Gauss–Newton steps converge linearly; the BFGS model of the
+    Lagrangian's curvature reaches the same KKT point (multiplier included) in fewer steps."""
+    w, xbar = onp.array([3.0, 1.0, 0.5]), onp.array([0.3, 0.2, 0.1])
+    lo, hi = -3.0 * onp.ones(3), 3.0 * onp.ones(3)
+
+    def linearize(z):
+        return onp.array([z @ z - 1.0]), 2.0 * z[None, :]
+
+    gn = sequential_ldp(linearize, xbar, w, xbar, lo, hi, quasi_newton=False, max_steps=60)
+    qn = sequential_ldp(linearize, xbar, w, xbar, lo, hi, quasi_newton=True, max_steps=60)
+    assert gn.started and qn.started
+    assert onp.abs(qn.x - gn.x).max() < 1e-7 and abs(qn.mult_g[0] - gn.mult_g[0]) < 1e-6
+    assert abs(qn.x @ qn.x - 1.0) < 1e-9
+    assert onp.abs(2.0 * w * (qn.x - xbar) - qn.mult_g[0] * 2.0 * qn.x).max() < 1e-6  # KKT
+    assert qn.steps < 0.5 * gn.steps  # measured: 11 against 28
