@@ -37,8 +37,9 @@ from .exported import Exported
 
 MAX_STEPS = 20
 GROWTH = 2.0
-"""The steps stop after MAX_STEPS, or when a step would move x more than GROWTH times as far as the
-step before it (the linearization is not contracting; that step is not taken). Until 2026-12-17
+"""The steps stop after MAX_STEPS, or when a Gauss–Newton step would move x more than GROWTH times as
+far as the step before it (the linearization is not contracting; that step is not taken; a
+quasi-Newton step is not held to it). Until 2026-12-17
 they stopped at any growth and after 10: Task 2's P1b moves 7.8e-3 and then 1.3e-2 rad before it
 converges quadratically, and two of its refinements stopped one step in, 9–11 IPM iterations (about
 0.2 s each) from the optimum; its P2b refined once (the arms' rows nearly tangent) converges in 19.
@@ -282,7 +283,7 @@ def _bfgs(st, J, w):
     """The QP's metric M ≈ ∇²L/2 at x = st["x"]: st["metric"] updated by Powell's damped BFGS with
     the step s = x − x_prev and y = 2w∘s − (J − J_prev)ᵀμ (μ: the multipliers of the QP at x_prev,
     whose solution x is), where that QP kept the active set of the one before it (`stable`: the
-    curvature then is the active rows'); else unchanged."""
+    curvature then is the active rows'); else unchanged. Also whether a model is in use (modeled)."""
     M, sv = st["metric"], st["x"] - st["x_prev"]
     yv = 2.0 * w * sv - (J.T @ st["mult_g"] - st["jtmu_prev"])
     B = 2.0 * M
@@ -294,14 +295,16 @@ def _bfgs(st, J, w):
     use = st["stable"] & (sBs > 0.0) & (sr > 0.0)
     B = B - jnp.outer(Bs, Bs) / jnp.where(use, sBs, 1.0) + jnp.outer(r, r) / jnp.where(use, sr, 1.0)
     M_new = 0.25 * (B + B.T)
-    return jnp.where(use & jnp.all(jnp.isfinite(M_new)), M_new, M)
+    use = use & jnp.all(jnp.isfinite(M_new))
+    return jnp.where(use, M_new, M), st["modeled"] | use
 
 
 def steps(linearize, x0, w, xbar, lo, hi, row_scale=None, row_ok=None, cfg: LdpConfig = LdpConfig(),
           live=True) -> LdpStart:
     """Least-distance QP steps from x0 until a step moves x by less than tol·(1 + max|x|) or
     `max_steps` were taken; `linearize(x)` -> (g (m,), J (m, n)), traceable. A step that moves more
-    than `growth` times as far as the one before it is not taken (and the steps stop). While the
+    than `growth` times as far as the one before it is not taken (and the steps stop), unless the QP
+    has a quasi-Newton model (`_bfgs`). While the
     linearization is inconsistent and no least-distance step was taken, up to `max_elastic`
     `elastic_step`s are taken instead (0 turns them off), until a least-distance step stays within
     the radius; the least-distance steps after them give a start only where they settle. live
@@ -315,12 +318,13 @@ def steps(linearize, x0, w, xbar, lo, hi, row_scale=None, row_ok=None, cfg: LdpC
     init = dict(x=x0, mult_g=jnp.zeros(m), mult_lo=jnp.zeros(n), mult_hi=jnp.zeros(n), idx=jnp.zeros(K, int),
                 valid=jnp.zeros(K, bool), eidx=jnp.zeros(Ke, int), evalid=jnp.zeros(Ke, bool), moved=jnp.inf,
                 steps=zero, elastic=zero, best=False, done=~jnp.asarray(live, bool), failed=False,
-                metric=jnp.diag(jnp.asarray(w, jnp.float64)), x_prev=x0, jtmu_prev=jnp.zeros(n), stable=False)
+                metric=jnp.diag(jnp.asarray(w, jnp.float64)), x_prev=x0, jtmu_prev=jnp.zeros(n), stable=False,
+                modeled=False)
 
     def body(st):
         x = st["x"]
         g, J = linearize(x)
-        metric = _bfgs(st, J, w) if cfg.quasi_newton else None
+        metric, modeled = _bfgs(st, J, w) if cfg.quasi_newton else (None, jnp.asarray(False))
         s = ldp_step(g, J, x, w, xbar, lo, hi, row_scale, row_ok, (st["idx"], st["valid"] & st["best"]), metric=metric)
         move = jnp.where(s.ok, jnp.max(jnp.abs(s.x - x)), jnp.inf)
         want_elastic = ~st["best"] & (~s.ok | ((st["elastic"] > 0) & (move > cfg.radius)))
@@ -335,7 +339,9 @@ def steps(linearize, x0, w, xbar, lo, hi, row_scale=None, row_ok=None, cfg: LdpC
                            idx=st["eidx"], valid=st["evalid"], warm=jnp.asarray(False))
 
         e = jax.lax.cond(do_elastic, elastic, none, None)
-        grew = st["best"] & (move > cfg.growth * st["moved"])
+        # the growth rule guards Gauss–Newton steps; a quasi-Newton step may be longer than the one
+        # before it where the model extrapolates a slow approach
+        grew = st["best"] & (move > cfg.growth * st["moved"]) & ~modeled
         take = ~want_elastic & ~grew
         x_take = jnp.clip(s.x, lo, hi)
         steps_n = st["steps"] + take
@@ -353,6 +359,7 @@ def steps(linearize, x0, w, xbar, lo, hi, row_scale=None, row_ok=None, cfg: LdpC
             new["x_prev"] = jnp.where(take, x, st["x_prev"])
             new["jtmu_prev"] = jnp.where(take, J.T @ s.mult_g, st["jtmu_prev"])
             new["stable"] = take & s.warm & st["best"]
+            new["modeled"] = modeled
         new["failed"] = do_elastic & ~e.ok
         new["done"] = ((want_elastic & ~do_elastic) | new["failed"] | grew
                        | (take & (_small(move, x_take, cfg.tol) | (steps_n >= cfg.max_steps))))

@@ -145,19 +145,26 @@ def test_sequential_ldp_converges_on_a_curved_row_and_ipopt_starts_there():
 
 
 def test_sequential_ldp_takes_a_step_that_grows_less_than_growth_and_stops_at_one_that_grows_more():
-    """Row x ≥ r_k at the k-th linearization (x̄ = 0): the steps move 1, 0.5, 0.9 (< GROWTH·0.5, taken,
-    though farther than the one before) and then 2.1 (> GROWTH·0.9: not taken, the steps stop)."""
+    """Row x ≥ r_k at the k-th linearization (x̄ = 0): the Gauss–Newton steps move 1, 0.5, 0.9 (<
+    GROWTH·0.5, taken, though farther than the one before) and then 2.1 (> GROWTH·0.9: not taken,
+    the steps stop). Under the quasi-Newton model (from the third step on: the row stays active)
+    the rule is off: the 2.1 step is taken and the steps go on to the last target."""
+    import itertools
+
     from jaxplan.least_distance import GROWTH
 
-    targets = iter([1.0, 1.5, 2.4, 4.5, 4.6])
-
-    def linearize(z):
-        return onp.array([z[0] - next(targets)]), onp.ones((1, 1))
-
     assert 0.9 < GROWTH * 0.5 and 2.1 > GROWTH * 0.9
-    start = sequential_ldp(linearize, onp.zeros(1), onp.ones(1), onp.zeros(1), -10 * onp.ones(1), 10 * onp.ones(1))
-    assert start.steps == 3 and abs(start.x[0] - 2.4) < 1e-12
-    assert abs(start.mult_g[0] - 2 * 2.4) < 1e-9  # 2 w (x − x̄) = μ
+    for qn in (False, True):
+        targets = itertools.chain([1.0, 1.5, 2.4, 4.5], itertools.repeat(4.6))
+
+        def linearize(z):
+            return onp.array([z[0] - next(targets)]), onp.ones((1, 1))
+
+        start = sequential_ldp(linearize, onp.zeros(1), onp.ones(1), onp.zeros(1), -10 * onp.ones(1),
+                               10 * onp.ones(1), quasi_newton=qn)
+        last = 4.6 if qn else 2.4
+        assert start.steps == (6 if qn else 3) and abs(start.x[0] - last) < 1e-12
+        assert abs(start.mult_g[0] - 2 * last) < 1e-9  # 2 w (x − x̄) = μ
 
 
 def test_least_distance_steps_of_lanes_together_equal_each_alone(monkeypatch):
