@@ -45,8 +45,12 @@ def _active(s):
     return onp.sort(onp.asarray(s.idx)[onp.asarray(s.valid)])
 
 
+@pytest.mark.parametrize("with_metric", [False, True])
 @pytest.mark.parametrize("seed", range(6))
-def test_ldp_step_satisfies_the_kkt_conditions_of_its_qp(seed):
+def test_ldp_step_satisfies_the_kkt_conditions_of_its_qp(seed, with_metric):
+    """The QP min ∇f·d + dᵀ M d (f = Σ w (x − x̄)², d = x' − x) on the linearized rows and bounds:
+    M = diag(w) without a metric (the objective itself), else a random SPD metric; with M = diag(w)
+    passed as a metric the step is the one without."""
     rng = onp.random.default_rng(seed)
     n, m = 5, 12
     J = rng.normal(size=(m, n))
@@ -59,19 +63,26 @@ def test_ldp_step_satisfies_the_kkt_conditions_of_its_qp(seed):
     lo, hi = -2.0 * onp.ones(n), 2.0 * onp.ones(n)
     if seed % 2:  # some variables without a lower or an upper bound
         lo[0], hi[1] = -onp.inf, onp.inf
-    s = jax.tree_util.tree_map(onp.asarray, ldp_step(g, J, x, w, xbar, lo, hi, row_scale=rng.uniform(0.1, 10.0, m)))
+    c = rng.uniform(0.1, 10.0, m)
+    R = rng.normal(size=(n, n))
+    M = R @ R.T + 0.5 * onp.eye(n) if with_metric else onp.diag(w)
+    s = jax.tree_util.tree_map(onp.asarray, ldp_step(g, J, x, w, xbar, lo, hi, row_scale=c,
+                                                     metric=M if with_metric else None))
     assert s.ok
     rows = g + J @ (s.x - x)
     assert rows.min() >= -1e-9 and onp.all(s.x >= lo - 1e-12) and onp.all(s.x <= hi + 1e-12)
     assert s.mult_g.min() >= 0 and s.mult_lo.min() >= 0 and s.mult_hi.min() >= 0
-    # stationarity of Σw(x − x̄)² − μᵀ(g + J dx) − μ_loᵀ(x − lo) − μ_hiᵀ(hi − x)
-    grad = 2.0 * w * (s.x - xbar) - J.T @ s.mult_g - s.mult_lo + s.mult_hi
+    # stationarity of ∇f(x)·d + dᵀMd − μᵀ(g + J d) − μ_loᵀ(x' − lo) − μ_hiᵀ(hi − x') (M = diag w: Σw(x' − x̄)²)
+    grad = 2.0 * w * (x - xbar) + 2.0 * M @ (s.x - x) - J.T @ s.mult_g - s.mult_lo + s.mult_hi
     assert onp.abs(grad).max() < 1e-8
     assert onp.abs(s.mult_g * rows).max() < 1e-8  # complementarity
     fl, fh = onp.isfinite(lo), onp.isfinite(hi)
     assert onp.all(s.mult_lo[~fl] == 0) and onp.all(s.mult_hi[~fh] == 0)
     assert onp.abs(s.mult_lo[fl] * (s.x - lo)[fl]).max() < 1e-8
     assert onp.abs(s.mult_hi[fh] * (hi - s.x)[fh]).max() < 1e-8
+    if not with_metric:
+        diag = ldp_step(g, J, x, w, xbar, lo, hi, row_scale=c, metric=M)
+        assert onp.abs(diag.x - s.x).max() < 1e-10 and onp.abs(diag.mult_g - s.mult_g).max() < 1e-8
 
 
 @pytest.mark.parametrize("seed", range(4))
@@ -369,32 +380,6 @@ def test_vectorized_lanes_equal_lanes_one_after_another():
     assert one.elastic[2] > 0 and one.elastic[3] == MAX_ELASTIC and one.steps[4] == one.elastic[4] == 0
     onp.testing.assert_allclose(vec.x, one.x, atol=1e-12)
     onp.testing.assert_allclose(vec.mult_g, one.mult_g, atol=1e-10)
-
-
-@pytest.mark.parametrize("seed", range(4))
-def test_ldp_step_with_a_metric_solves_the_qp_of_that_model(seed):
-    """metric M: the QP min ∇f·d + dᵀ M d (f = Σ w (x − x̄)², d = x' − x) on the linearized rows and
-    bounds; M = diag(w) is the objective itself (the step without a metric)."""
-    rng = onp.random.default_rng(10 + seed)
-    n, m = 5, 12
-    J, x, x_f = rng.normal(size=(m, n)), rng.normal(size=n), rng.uniform(-1.0, 1.0, n)
-    g = onp.abs(rng.normal(size=m)) - J @ (x_f - x)
-    w, xbar, c = rng.uniform(0.5, 3.0, n), rng.normal(size=n), rng.uniform(0.1, 10.0, m)
-    lo, hi = -2.0 * onp.ones(n), 2.0 * onp.ones(n)
-    R = rng.normal(size=(n, n))
-    M = R @ R.T + 0.5 * onp.eye(n)
-    s = jax.tree_util.tree_map(onp.asarray, ldp_step(g, J, x, w, xbar, lo, hi, c, metric=M))
-    assert s.ok
-    rows = g + J @ (s.x - x)
-    assert rows.min() >= -1e-9 and onp.all(s.x >= lo - 1e-12) and onp.all(s.x <= hi + 1e-12)
-    assert s.mult_g.min() >= 0 and s.mult_lo.min() >= 0 and s.mult_hi.min() >= 0
-    grad = 2.0 * w * (x - xbar) + 2.0 * M @ (s.x - x) - J.T @ s.mult_g - s.mult_lo + s.mult_hi
-    assert onp.abs(grad).max() < 1e-8
-    assert onp.abs(s.mult_g * rows).max() < 1e-8
-    assert onp.abs(s.mult_lo * (s.x - lo)).max() < 1e-8 and onp.abs(s.mult_hi * (hi - s.x)).max() < 1e-8
-    plain = ldp_step(g, J, x, w, xbar, lo, hi, c)
-    diag = ldp_step(g, J, x, w, xbar, lo, hi, c, metric=onp.diag(w))
-    assert onp.abs(diag.x - plain.x).max() < 1e-10 and onp.abs(diag.mult_g - plain.mult_g).max() < 1e-8
 
 
 def test_quasi_newton_steps_reach_the_gauss_newton_point_in_fewer_steps():
