@@ -848,7 +848,7 @@ def solve_lanes(programs, starts, cfg: IpmConfig, segment: int = 40, width: int 
     L = len(programs)
     P = nlp.host_stack(programs)
     lanes = onp.arange(L)
-    pad = onp.concatenate([lanes, onp.full(nlp.lanes_bucket(L) - L, L - 1)])
+    pad = nlp.padded(lanes)
     st0 = nlp.host_stack(starts)
     P_pad, S_pad = (P, st0) if len(pad) == L else (_take(P, pad), _take(st0, pad))  # padded only where needed
     if width == 1:  # every lane to its end in one call; the padding lanes take no iteration
@@ -858,8 +858,7 @@ def solve_lanes(programs, starts, cfg: IpmConfig, segment: int = 40, width: int 
     states = jax.tree_util.tree_map(lambda a: onp.array(onp.asarray(a)[:L]), states)  # sliced on the host
     running = lanes[states.status == RUNNING]  # the others stopped at their start (init_state's test)
     while len(running):
-        bucket = nlp.lanes_bucket(len(running))
-        sel = onp.concatenate([running, onp.full(bucket - len(running), running[-1])])
+        sel = nlp.padded(running)
         S = _take(states, sel)
         k = len(running)
         limits = onp.full_like(S.it, cfg.max_iter if width == 1 else

@@ -454,11 +454,17 @@ def default_vector_lanes() -> int | None:
     return 1 if jax.default_backend() == "cpu" else None
 
 
+def padded(idx) -> onp.ndarray:
+    """Lane indices idx (k ≥ 1,) padded to lanes_bucket(k) by repeating the last: how every batch is
+    padded (a padding lane is a copy of a real one, so its values are valid; its results are dropped)."""
+    idx = onp.asarray(idx)
+    return onp.concatenate([idx, onp.full(lanes_bucket(len(idx)) - len(idx), idx[-1], idx.dtype)])
+
+
 def map_lanes(fn, lanes, *extra):
-    """fn(stacked lanes, *extra) on the lanes (pytrees of one shape_key) padded to lanes_bucket:
-    (outputs per lane, seconds, compile seconds)."""
-    pad = lanes + [lanes[-1]] * (lanes_bucket(len(lanes)) - len(lanes))
-    out, t, tc = timed(fn, host_stack(pad), *extra)
+    """fn(stacked lanes, *extra) on the lanes (pytrees of one shape_key) padded to lanes_bucket
+    (`padded`): (outputs per lane, seconds, compile seconds)."""
+    out, t, tc = timed(fn, host_stack([lanes[i] for i in padded(onp.arange(len(lanes)))]), *extra)
     out = jax.tree_util.tree_map(onp.asarray, out)
     return [jax.tree_util.tree_map(lambda v: v[k], out) for k in range(len(lanes))], t, tc
 

@@ -16,7 +16,7 @@ import numpy as onp
 
 from . import kinematics as K
 from .exported import Exported
-from .nlp import lanes_bucket
+from .nlp import padded
 from .plan_metrics import stage_table
 from .paper import PAPER
 
@@ -174,7 +174,7 @@ def save_plan(plan, robot, scene, out_dir, dt: float = 0.01) -> dict:
     spheres = {}
     for i in sorted(set(stage_of)):
         ks = [k for k, s in zip(keys, stage_of) if s == i]
-        Q = th[ks + [ks[-1]] * (lanes_bucket(len(ks)) - len(ks))]
+        Q = th[padded(ks)]
         for k, S in zip(ks, onp.asarray(_frame_spheres(robot, jnp.asarray(Q), plan.stages[i].check.arms))):
             spheres[k] = S
     tm = scene_to_trimesh(scene, [spheres[k][side] for k in keys for side in (0, 1)])

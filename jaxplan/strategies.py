@@ -142,8 +142,8 @@ def primal_dual_start(program, x, rows, mult, zl, zu) -> Solution:
 def least_distance_start_many(programs, xs, row_scales) -> list:
     """Least-distance QP steps from each x on its program's masked rows, rows scaled by the
     row_scales (m,) (`least_distance.program_steps_lanes`: each layout's lanes, stacked and padded
-    to `nlp.lanes_bucket`, in one compiled call). ([(LdpStart of the lane (numpy), a Solution-shaped
-    primal–dual start or None), ...], compile seconds)."""
+    as `nlp.padded`, in one compiled call; the padding lanes take no step). ([(LdpStart of the lane
+    (numpy), a Solution-shaped primal–dual start or None), ...], compile seconds)."""
     from .least_distance import program_steps_lanes
 
     c0 = compile_seconds()
@@ -152,7 +152,7 @@ def least_distance_start_many(programs, xs, row_scales) -> list:
         groups.setdefault(nlp.shape_key(p), []).append(i)
     out = [None] * len(programs)
     for idx in groups.values():
-        pad = idx + [idx[-1]] * (nlp.lanes_bucket(len(idx)) - len(idx))
+        pad = nlp.padded(idx)
         starts = program_steps_lanes(nlp.host_stack([programs[i] for i in pad]),
                                      onp.stack([onp.asarray(xs[i], dtype=onp.float64) for i in pad]),
                                      onp.stack([onp.asarray(row_scales[i], dtype=onp.float64) for i in pad]),

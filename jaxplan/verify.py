@@ -16,7 +16,7 @@ from . import geometry as G
 from . import problems as P
 from .solution import STATUS_OK
 from .exported import Exported
-from .nlp import lanes_bucket
+from .nlp import padded
 from .trajectory import evaluate
 
 
@@ -107,8 +107,8 @@ def box_clearances(spheres, boxes) -> onp.ndarray:
     b = G.make_boxes(onp.stack([x.position for x in boxes]), onp.stack([x.rotation for x in boxes]),
                      onp.stack([x.size for x in boxes]))
     s = onp.asarray(spheres, float).reshape(-1, 4)
-    k = len(s)  # padded to a power of two (repeating the first sphere): one program serves many sample counts
-    s = onp.concatenate([s, onp.repeat(s[:1], lanes_bucket(k) - k, axis=0)])
+    k = len(s)  # padded to a power of two: one program serves many sample counts
+    s = s[padded(onp.arange(k))]
     return onp.asarray(_box_clearances(jnp.asarray(s), b))[:, :k]
 
 

@@ -5,7 +5,7 @@ import numpy as onp
 import pandas as pd
 import pytest
 
-from jaxplan import ipm, strategies
+from jaxplan import ipm, nlp, strategies
 from jaxplan.differentiate import differentiable
 from jaxplan.meshes import sphere_box_distance
 from jaxplan.scene import Box
@@ -34,6 +34,16 @@ def test_verification_distances_in_jax_equal_trimesh_on_scene_boxes():
     assert jax_d.shape == (10, 300)
     assert (jax_d < 0).sum() > 30 and (jax_d > 0).sum() > 30  # inside and outside both met
     assert onp.max(onp.abs(jax_d - mesh_d)) <= 1e-6
+
+
+def test_lanes_are_padded_to_the_next_power_of_two_with_copies_of_the_last():
+    """nlp.padded, the one padding rule of every batch (map_lanes, the IPM's lanes and compaction,
+    the least-distance lanes, verification's spheres, the report's frames)."""
+    for idx in ([4], [0, 1], [3, 5, 7], [2, 9, 4, 1, 8], list(range(9))):
+        pad = nlp.padded(idx)
+        assert len(pad) == nlp.lanes_bucket(len(idx)) and len(pad) & (len(pad) - 1) == 0 and len(pad) >= len(idx)
+        assert pad[:len(idx)].tolist() == idx and set(pad[len(idx):].tolist()) <= {idx[-1]}
+    assert nlp.padded([3, 5, 7]).tolist() == [3, 5, 7, 7] and len(nlp.padded(list(range(9)))) == 16
 
 
 def test_lanes_solved_together_equal_lanes_solved_alone():
