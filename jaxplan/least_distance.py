@@ -317,9 +317,10 @@ def steps(linearize, x0, w, xbar, lo, hi, row_scale=None, row_ok=None, cfg: LdpC
     zero = jnp.zeros((), int)
     init = dict(x=x0, mult_g=jnp.zeros(m), mult_lo=jnp.zeros(n), mult_hi=jnp.zeros(n), idx=jnp.zeros(K, int),
                 valid=jnp.zeros(K, bool), eidx=jnp.zeros(Ke, int), evalid=jnp.zeros(Ke, bool), moved=jnp.inf,
-                steps=zero, elastic=zero, best=False, done=~jnp.asarray(live, bool), failed=False,
-                metric=jnp.diag(jnp.asarray(w, jnp.float64)), x_prev=x0, jtmu_prev=jnp.zeros(n), stable=False,
-                modeled=False)
+                steps=zero, elastic=zero, best=False, done=~jnp.asarray(live, bool), failed=False)
+    if cfg.quasi_newton:  # the model's state (`_bfgs`)
+        init.update(metric=jnp.diag(jnp.asarray(w, jnp.float64)), x_prev=x0, jtmu_prev=jnp.zeros(n), stable=False,
+                    modeled=False)
 
     def body(st):
         x = st["x"]
