@@ -11,9 +11,12 @@ reachability (perturb.least_hand_residuals: the least scaled IK residual of 240 
 joint limits; r² > 2: no posture meets the hand rows, clearances ignored). Prints the failing lanes
 (or every lane with --verbose), the agreement counts (same optimum: f within 1e-6 relative; another
 minimum; one or both failing), over all lanes and over those with reachable goals, the IPM's batch
-time without compilation and IPOPT's median time per lane.
+time without compilation and IPOPT's median time per lane. `--search K`: for every lane with
+reachable goals where both fail, the hand-pose IK from K uniform draws within the joint limits (120
+steps each) and the IPM from every draw whose IK converged (warm options): how many converge, and
+at the start that ends least violated, its largest violation and which row families it violates.
 
-    python benchmarks/ipm_batch.py [--lanes 16] [--verbose]    # the README's table: --lanes 256 (12 min here)
+    python benchmarks/ipm_batch.py [--lanes 16] [--verbose] [--search 64]  # README: --lanes 256 --search 64
 """
 
 import argparse
@@ -53,6 +56,42 @@ def posed_lanes(count: int):
     return posed, strategies.ik_start_many([p for p, _ in posed], [x for _, x in posed])
 
 
+def search_starts(program, x0, count: int, seed: int, solver):
+    """The IPM from the converged hand-pose IK points of `count` uniform draws in the joint limits:
+    (IK points converged, statuses of the solves, the least-violated solve's Solution or None)."""
+    import jax
+    import jax.numpy as jnp
+
+    from jaxplan import ik
+
+    robot, _, qref, gp, gx, gz, dho, lo, hi = strategies._ik_args(program, x0)
+    u = jax.random.uniform(jax.random.PRNGKey(seed), (count,) + qref.shape, jnp.float64)
+    Q, r = _SEARCH_IK(lo + (hi - lo) * u, (robot, qref, gp, gx, gz, dho, lo, hi))
+    conv = onp.nonzero(onp.all(onp.asarray(r) < ik.CONVERGED, axis=1))[0]
+    if not len(conv):
+        return 0, [], None
+    out = solver.solve_many([(program, onp.asarray(Q[k]).ravel(), None, solver.warm_options) for k in conv])
+    best = min((s for s, _ in out), key=lambda s: s.max_violation)
+    return len(conv), [int(s.status) for s, _ in out], best
+
+
+def _search_ik(seeds, a):
+    from jaxplan import ik
+
+    return ik.hand_pose_ik(a[0], seeds, *a[1:], steps=120)
+
+
+def violated_families(program, sol) -> dict:
+    """{family: its least row value at sol} for the masked families with a row below −1e-6."""
+    g, mask = onp.asarray(sol.g), onp.asarray(program.row_mask, bool)
+    out = {}
+    for name, spans in program.layout.family_slices.items():
+        v = min((g[a:b][mask[a:b]].min() for a, b in spans if mask[a:b].any()), default=onp.inf)
+        if v < -1e-6:
+            out[name] = float(v)
+    return out
+
+
 def classify(ipm_ok: bool, ipopt_ok: bool, f_ipm: float, f_ipopt: float) -> str:
     if ipm_ok and ipopt_ok:
         return CLASSES[0] if abs(f_ipm - f_ipopt) <= 1e-6 * abs(f_ipopt) else CLASSES[1]
@@ -63,7 +102,15 @@ def main():
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--lanes", type=int, default=16)
     ap.add_argument("--verbose", action="store_true", help="print every lane, not only the failing ones")
+    ap.add_argument("--search", type=int, default=0, metavar="K",
+                    help="for reachable lanes where both fail: the IPM from the IK points of K random draws")
     args = ap.parse_args()
+    if args.search < 0:
+        ap.error(f"--search {args.search}: expected a count >= 0 (0: no search)")
+    global _SEARCH_IK
+    import jax
+
+    _SEARCH_IK = jax.jit(jax.vmap(_search_ik, in_axes=(0, None)))
     t0 = time.perf_counter()
     posed, iks = posed_lanes(args.lanes)
     t_pose = time.perf_counter() - t0
@@ -82,7 +129,7 @@ def main():
     print(f"{'lane':>4} {'IK':>3} {'IPM st':>6} {'it':>4} {'IPM f':>14} {'IPOPT st':>8} {'it':>5} {'IPOPT f':>14}"
           f"  {'least r² (right, left)':>22}  class")
     counts = {"all": collections.Counter(), "reachable": collections.Counter()}
-    unreachable = 0
+    unreachable, blocked = 0, []
     for i, ((a, _), b, (_, info)) in enumerate(zip(ipm, ipopt, iks)):
         a_ok, b_ok = int(a.status) in (0, 1), int(b.status) in (0, 1)
         key = classify(a_ok, b_ok, float(a.f), float(b.f))
@@ -97,6 +144,20 @@ def main():
             print(f"{i:>4} {'y' if info['converged'] else 'n':>3} {int(a.status):>6} {int(a.iterations):>4} "
                   f"{float(a.f):>14.10g} {int(b.status):>8} {int(b.iterations):>5} {float(b.f):>14.10g}  {r2s:>22}  "
                   f"{key}{'' if reachable else ' (unreachable)'}")
+        if args.search and reachable and key == CLASSES[4]:
+            blocked.append(i)
+    if blocked:
+        print(f"reachable lanes where both fail, the IPM from the IK points of {args.search} random draws each:")
+        solved = 0
+        for i in blocked:
+            conv, statuses, best = search_starts(*posed[i], args.search, i, ipm_solver)
+            ok = sum(s in (0, 1) for s in statuses)
+            solved += ok > 0
+            worst = "" if best is None else (f"; least max violation {best.max_violation:.3g}, violated: " + ", ".join(
+                f"{k} {v:.3g}" for k, v in violated_families(posed[i][0], best).items()))
+            print(f"  lane {i}: {conv} IK points converged, {ok} converge from them, statuses "
+                  f"{dict(collections.Counter(statuses))}{worst}")
+        print(f"  {solved} of {len(blocked)} such lanes converge from some draw")
     for name, c in counts.items():
         n = sum(c.values())
         ipm_ok = c[CLASSES[0]] + c[CLASSES[1]] + c[CLASSES[3]]
