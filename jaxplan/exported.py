@@ -16,6 +16,7 @@ usual; an entry that cannot be read is exported again: never an error.
 
 import dataclasses
 import hashlib
+import json
 import os
 import re
 import sys
@@ -68,20 +69,53 @@ def _static_functions(treedef):
         yield from _static_functions(child)
 
 
+def function_name(f) -> str | None:
+    """"module.qualname" of a module-level function (the same in every process), else None."""
+    name = getattr(f, "__qualname__", "<")
+    if "<" in name or getattr(sys.modules.get(getattr(f, "__module__", None)), name, None) is not f:
+        return None
+    return f"{f.__module__}.{name}"
+
+
 def stable_structure(args) -> str | None:
     """A description of what fixes fn's compiled program for these arguments that is the same in
     every process (the pytree structure with its static fields, functions in them by module and
     name, leaf shapes and dtypes), or None when there is none: a function that is not a module-level
     one, or an object known only by its address."""
     treedef, shapes = shape_key(args)
-    fns = list(_static_functions(treedef))
-    if any("<" in getattr(f, "__qualname__", "<") or getattr(sys.modules.get(getattr(f, "__module__", None)),
-                                                             f.__qualname__, None) is not f for f in fns):
+    names = [function_name(f) for f in _static_functions(treedef)]
+    if None in names:
         return None
     text = re.sub(r"<function (\w+) at 0x[0-9a-f]+>", r"\1", str(treedef))
     if " at 0x" in text:
         return None
-    return "|".join([text, *(f"{f.__module__}.{f.__qualname__}" for f in fns), repr(shapes)])
+    return "|".join([text, *names, repr(shapes)])
+
+
+def kept_value(name: str, key: str | None, compute):
+    """compute() (a JSON value) kept in the cache's `values/` folder (`values/NAME-DIGEST.json`,
+    written atomically; the digest covers name, key, jaxplan's sources and the jax versions, as an
+    export's): a later process reads it instead of computing it again. key None (nothing stable to
+    name it by) or no cache: computed; an entry that cannot be read: computed and written again."""
+    from ._config import CACHE
+
+    if key is None or CACHE is None:
+        return compute()
+    digest = hashlib.sha256(f"{name}|{key}|{SOURCES}".encode()).hexdigest()[:32]
+    path = Path(CACHE) / "values" / f"{name}-{digest}.json"
+    try:
+        return json.loads(path.read_text())
+    except Exception:  # absent or unreadable
+        pass
+    value = compute()
+    try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        tmp = path.with_suffix(f".{os.getpid()}.tmp")
+        tmp.write_text(json.dumps(value))
+        os.replace(tmp, path)
+    except OSError:
+        pass
+    return value
 
 
 class Exported:

@@ -25,7 +25,7 @@ import jax.numpy as jnp
 import numpy as onp
 
 from ._pytree import pytree_dataclass, static
-from .exported import Exported, shape_key  # noqa: F401  (shape_key: nlp.shape_key)
+from .exported import Exported, function_name, kept_value, shape_key, stable_structure  # noqa: F401  (shape_key: nlp.shape_key)
 
 
 def canonical(data):
@@ -126,18 +126,42 @@ class Program:
 _LAYOUTS: dict = {}
 
 
+LAYOUT_TRACES = collections.Counter()
+"""Row counts found by abstract evaluation, per group function (not read from the cache; tests count them)."""
+
+
+def _row_counts(groups, data) -> list:
+    """[[rows of each family] of each group] by abstract evaluation of the group functions."""
+    out = []
+    for grp in groups:
+        LAYOUT_TRACES[getattr(grp.fn, "__name__", type(grp.fn).__name__)] += 1
+        z = jax.ShapeDtypeStruct((len(grp.cols),), jnp.float64)
+        _, rows = jax.eval_shape(lambda zz, g=grp: g.fn(zz, data), z)
+        out.append([int(onp.prod(r.shape)) for r in rows])
+    return out
+
+
+def _layout_key(n: int, groups, data) -> str | None:
+    """What fixes the row counts, the same in every process (None: a group function without a
+    module-level name, e.g. a restricted program's, or data without a stable structure)."""
+    data_key = stable_structure(data)
+    names = [[function_name(f) for f in (grp.fn, grp.subset) if f is not None] for grp in groups]
+    if data_key is None or None in sum(names, []):
+        return None
+    return repr((n, [(grp.cols, grp.families, nm) for grp, nm in zip(groups, names)], data_key))
+
+
 def make_layout(n: int, groups, data) -> Layout:
-    """The layout of `groups` for data of this structure (row counts by abstract evaluation; cached)."""
+    """The layout of `groups` for data of this structure (row counts by abstract evaluation, kept
+    in this process and in the cache: `exported.kept_value`)."""
     groups = tuple(groups)
     key = (n, groups, shape_key(data))
     if key not in _LAYOUTS:
+        counts = kept_value("layout", _layout_key(n, groups, data), lambda: _row_counts(groups, data))
         fam, group_rows, row = {}, [], 0
-        for grp in groups:
-            z = jax.ShapeDtypeStruct((len(grp.cols),), jnp.float64)
-            _, rows = jax.eval_shape(lambda zz, g=grp: g.fn(zz, data), z)
+        for grp, cnts in zip(groups, counts):
             start = row
-            for name, r in zip(grp.families, rows):
-                cnt = int(onp.prod(r.shape))
+            for name, cnt in zip(grp.families, cnts):
                 fam.setdefault(name, []).append((row, row + cnt))
                 row += cnt
             group_rows.append((start, row))

@@ -114,7 +114,7 @@ if sys.argv[1] != "callback":  # a callback has no derivative
     _, grad, _, J = nlp.first(p, x)
     H = nlp.hessian(p, x, lam)
     out.update(grad=onp.asarray(grad).tolist(), J=onp.asarray(J).tolist(), H=onp.asarray(H).tolist())
-print(json.dumps({"traces": dict(nlp.TRACES), **out}))
+print(json.dumps({"traces": dict(nlp.TRACES), "layouts": dict(nlp.LAYOUT_TRACES), "m": p.layout.m, **out}))
 """
 
 
@@ -129,21 +129,32 @@ def _evaluate(tmp_path, kind, **env):
 
 def test_evaluators_are_kept_across_processes_and_equal_the_traced_ones(tmp_path):
     """A new process loads the exported evaluators (no trace) and gets what tracing gave; an entry
-    that cannot be read is exported again; a closure's structure has no stable name (traced, no entry)."""
+    that cannot be read is exported again; a closure's structure has no stable name (traced, no entry).
+    Likewise the program's layout (its row counts: `exported.kept_value`): read, not evaluated, by a
+    new process; evaluated again where its entry is damaged, and every time for a closure."""
     first = _evaluate(tmp_path, "module")
     entries = sorted((tmp_path / "c").glob("jax-*/exported/*.bin"))
     assert [e.name.split("-")[0] for e in entries] == ["first", "hessian", "values"]
     assert first["traces"] == {"values": 1, "first": 1, "hessian": 1}
+    assert first["layouts"] == {"disc_fn": 1} and first["m"] == 1
+    layout_entries = list((tmp_path / "c").glob("jax-*/values/layout-*.json"))
+    assert len(layout_entries) == 1
     second = _evaluate(tmp_path, "module")
-    assert second["traces"] == {}  # loaded, not traced
-    assert {k: v for k, v in second.items() if k != "traces"} == {k: v for k, v in first.items() if k != "traces"}
+    assert second["traces"] == {} and second["layouts"] == {}  # loaded, not traced
+    same = lambda r: {k: v for k, v in r.items() if k not in ("traces", "layouts")}  # noqa: E731
+    assert same(second) == same(first)
     assert abs(first["f"] - ((0.3 - 2.0) ** 2 + (-0.4 - 1.0) ** 2)) <= 1e-12
     assert abs(first["H"][0][0] - 0.6) <= 1e-12 and abs(first["H"][1][1] - 0.6) <= 1e-12 and first["H"][0][1] == 0.0
     entries[0].write_bytes(b"not an export")  # a damaged entry: exported again, never an error
+    layout_entries[0].write_text("{not json")
     third = _evaluate(tmp_path, "module")
     assert third["traces"] == {"first": 1} and third["J"] == first["J"]
+    assert third["layouts"] == {"disc_fn": 1} and third["m"] == 1  # evaluated again, and written again
+    assert _evaluate(tmp_path, "module")["layouts"] == {}
     closure = _evaluate(tmp_path, "closure")
-    assert closure["traces"] == {"values": 1, "first": 1, "hessian": 1}
+    assert closure["traces"] == {"values": 1, "first": 1, "hessian": 1} and closure["layouts"] == {"<lambda>": 1}
+    assert _evaluate(tmp_path, "closure")["layouts"] == {"<lambda>": 1}
+    assert len(list((tmp_path / "c").glob("jax-*/values/layout-*.json"))) == 1
     assert len(list((tmp_path / "c").glob("jax-*/exported/*.bin"))) == 3
     callback = _evaluate(tmp_path, "callback")  # a host callback cannot be exported: traced, no entry
     # traced twice: in the export that fails, then by jax.jit
