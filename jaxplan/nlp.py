@@ -479,9 +479,12 @@ def default_vector_lanes() -> int | None:
 
 
 def padded(idx) -> onp.ndarray:
-    """Lane indices idx (k ≥ 1,) padded to lanes_bucket(k) by repeating the last: how every batch is
-    padded (a padding lane is a copy of a real one, so its values are valid; its results are dropped)."""
-    idx = onp.asarray(idx)
+    """Lane indices idx (k,) padded to lanes_bucket(k) by repeating the last (none: none): how every
+    batch is padded (a padding lane is a copy of a real one, so its values are valid; its results
+    are dropped)."""
+    idx = onp.asarray(idx, dtype=int)
+    if not len(idx):
+        return idx
     return onp.concatenate([idx, onp.full(lanes_bucket(len(idx)) - len(idx), idx[-1], idx.dtype)])
 
 

@@ -44,6 +44,7 @@ def test_lanes_are_padded_to_the_next_power_of_two_with_copies_of_the_last():
         assert len(pad) == nlp.lanes_bucket(len(idx)) and len(pad) & (len(pad) - 1) == 0 and len(pad) >= len(idx)
         assert pad[:len(idx)].tolist() == idx and set(pad[len(idx):].tolist()) <= {idx[-1]}
     assert nlp.padded([3, 5, 7]).tolist() == [3, 5, 7, 7] and len(nlp.padded(list(range(9)))) == 16
+    assert nlp.padded([]).tolist() == []
 
 
 def test_lanes_solved_together_equal_lanes_solved_alone():
