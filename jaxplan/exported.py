@@ -108,14 +108,20 @@ def kept_value(name: str, key: str | None, compute):
     except Exception:  # absent or unreadable
         pass
     value = compute()
+    _write_entry(path, json.dumps(value).encode())
+    return value
+
+
+def _write_entry(path: Path, data: bytes):
+    """A cache entry written atomically (a concurrent reader sees the whole entry or none); a cache
+    that cannot be written is no error."""
     try:
         path.parent.mkdir(parents=True, exist_ok=True)
         tmp = path.with_suffix(f".{os.getpid()}.tmp")
-        tmp.write_text(json.dumps(value))
+        tmp.write_bytes(data)
         os.replace(tmp, path)
     except OSError:
         pass
-    return value
 
 
 class Exported:
@@ -162,12 +168,6 @@ class Exported:
                 blob = exported.serialize()
             except Exception:  # not serializable (e.g. a host callback): traced as by jax.jit
                 return self._traced
-            try:
-                path.parent.mkdir(parents=True, exist_ok=True)
-                tmp = path.with_suffix(f".{os.getpid()}.tmp")
-                tmp.write_bytes(blob)
-                os.replace(tmp, path)  # atomic: a concurrent reader sees the whole entry or none
-            except OSError:
-                pass
+            _write_entry(path, blob)
         run = jax.jit(exported.call)
         return lambda treedef, leaves: run(leaves)
