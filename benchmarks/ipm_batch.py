@@ -21,6 +21,7 @@ at the start that ends least violated, its largest violation and which row famil
 
 import argparse
 import collections
+import functools
 import sys
 import time
 from pathlib import Path
@@ -66,7 +67,7 @@ def search_starts(program, x0, count: int, seed: int, solver):
 
     robot, _, qref, gp, gx, gz, dho, lo, hi = strategies._ik_args(program, x0)
     u = jax.random.uniform(jax.random.PRNGKey(seed), (count,) + qref.shape, jnp.float64)
-    Q, r = _SEARCH_IK(lo + (hi - lo) * u, (robot, qref, gp, gx, gz, dho, lo, hi))
+    Q, r = _search_ik_program()(lo + (hi - lo) * u, (robot, qref, gp, gx, gz, dho, lo, hi))
     conv = onp.nonzero(onp.all(onp.asarray(r) < ik.CONVERGED, axis=1))[0]
     if not len(conv):
         return 0, [], None
@@ -79,6 +80,14 @@ def _search_ik(seeds, a):
     from jaxplan import ik
 
     return ik.hand_pose_ik(a[0], seeds, *a[1:], steps=120)
+
+
+@functools.cache
+def _search_ik_program():
+    """`_search_ik` of stacked draws, compiled once per process."""
+    import jax
+
+    return jax.jit(jax.vmap(_search_ik, in_axes=(0, None)))
 
 
 def violated_families(program, sol) -> dict:
@@ -107,10 +116,6 @@ def main():
     args = ap.parse_args()
     if args.search < 0:
         ap.error(f"--search {args.search}: expected a count >= 0 (0: no search)")
-    global _SEARCH_IK
-    import jax
-
-    _SEARCH_IK = jax.jit(jax.vmap(_search_ik, in_axes=(0, None)))
     t0 = time.perf_counter()
     posed, iks = posed_lanes(args.lanes)
     t_pose = time.perf_counter() - t0
