@@ -283,23 +283,64 @@ def objective_and_rows(p: Program, x):
     return sum(fs), jnp.concatenate(gs)
 
 
+def _contiguous(cols) -> slice | None:
+    """cols as a slice where they are one increasing run of columns (static slicing), else None."""
+    cols = tuple(cols)
+    if cols and cols == tuple(range(cols[0], cols[0] + len(cols))):
+        return slice(cols[0], cols[0] + len(cols))
+    return None
+
+
+def _placed(block, cols, n: int, axes: tuple):
+    """block with its `axes` (of length len(cols)) placed at columns `cols` of n, zero elsewhere:
+    zero-padded where cols are contiguous (no scatter: XLA's CPU scatter of a Jacobian block ran as
+    a loop over its columns, 0.35 ms of Task 2's P1b (f, ∇f, g, J) of 2.3), else scattered."""
+    run = _contiguous(cols)
+    if run is not None:
+        widths = [(0, 0)] * block.ndim
+        for ax in axes:
+            widths[ax] = (run.start, n - run.stop)
+        return jnp.pad(block, widths) if run != slice(0, n) else block
+    idx = jnp.asarray(cols)
+    out = jnp.zeros(tuple(n if ax in axes else d for ax, d in enumerate(block.shape)), block.dtype)
+    where = {(0,): idx, (1,): (slice(None), idx), (0, 1): jnp.ix_(idx, idx)}[tuple(axes)]
+    return out.at[where].add(block)
+
+
 def first_order(p: Program, x):
     """f, ∇f (n,), g (m,) and the dense Jacobian J (m, n), each group's block by forward mode."""
     TRACES["first"] += 1
-    n, m = p.layout.n, p.layout.m
-    f_tot, grad, gs = 0.0, jnp.zeros(n, dtype=x.dtype), []
-    J = jnp.zeros((m, n), dtype=x.dtype)
-    for grp, (a, b) in zip(p.layout.groups, p.layout.group_rows):
-        cols = jnp.asarray(grp.cols)
-        z = x[cols]
+    n = p.layout.n
+    f_tot, grad, gs, Js = 0.0, jnp.zeros(n, dtype=x.dtype), [], []
+    for grp in p.layout.groups:
+        z = x[jnp.asarray(grp.cols)]
         fun = lambda zz, g=grp: _group_rows(g, zz, p.data)  # noqa: E731
         eye = jnp.eye(z.shape[0], dtype=z.dtype)
-        (f, g), (df, dg) = jax.vmap(lambda t: jax.jvp(fun, (z,), (t,)), out_axes=((None, None), 0))(eye)
+        # the tangents on the last axis: J's (rows, cols) order without a transpose
+        (f, g), (df, dg) = jax.vmap(lambda t: jax.jvp(fun, (z,), (t,)), out_axes=((None, None), -1))(eye)
         f_tot = f_tot + f
-        grad = grad.at[cols].add(df)
+        grad = grad + _placed(df, grp.cols, n, (0,))
         gs.append(g)
-        J = J.at[a:b, cols].set(dg.T)
-    return f_tot, grad, jnp.concatenate(gs), J
+        Js.append(_placed(dg, grp.cols, n, (1,)))
+    return f_tot, grad, jnp.concatenate(gs), jnp.concatenate(Js) if len(Js) > 1 else Js[0]
+
+
+def largest(v, k: int):
+    """Indices (k,) of the k entries of largest |v| (m,), ties to the lower index, in increasing
+    order: the set of `lax.top_k(|v|, k)`, whose sort cost 1.0-1.4 ms of 6912 rows on this 2-core
+    CPU against 0.3 ms here. The k-th largest |v| by bisection on its float64 bits (non-negative
+    floats order as their int64 views), then every entry above it and the first ties."""
+    bits = jax.lax.bitcast_convert_type(jnp.abs(v), jnp.int64)
+
+    def halve(_, lohi):  # count(bits >= lo) >= k > count(bits >= hi)
+        lo, hi = lohi
+        mid = lo + (hi - lo) // 2
+        enough = jnp.sum(bits >= mid) >= k
+        return jnp.where(enough, mid, lo), jnp.where(enough, hi, mid)
+
+    t, _ = jax.lax.fori_loop(0, 64, halve, (jnp.zeros((), jnp.int64), jnp.max(bits) + 1))
+    above, tie = bits > t, bits == t
+    return jnp.nonzero(above | (tie & (jnp.cumsum(tie) <= k - jnp.sum(above))), size=k)[0]
 
 
 def lagrangian_hessian(p: Program, x, lam, sigma, rows: int | None = None):
@@ -310,10 +351,9 @@ def lagrangian_hessian(p: Program, x, lam, sigma, rows: int | None = None):
     n = p.layout.n
     H = jnp.zeros((n, n), dtype=x.dtype)
     for grp, (a, b) in zip(p.layout.groups, p.layout.group_rows):
-        cols = jnp.asarray(grp.cols)
         lk = lam[a:b]
         if rows is not None and grp.subset is not None and rows < b - a:
-            idx = jax.lax.top_k(jnp.abs(lk), rows)[1]
+            idx = largest(lk, rows)
 
             def lagr(z, g=grp, lk=lk[idx], idx=idx):
                 f, gs = g.subset(z, p.data, idx)
@@ -323,7 +363,7 @@ def lagrangian_hessian(p: Program, x, lam, sigma, rows: int | None = None):
                 f, gs = _group_rows(g, z, p.data)
                 return sigma * f + jnp.dot(lk, gs)
 
-        H = H.at[jnp.ix_(cols, cols)].add(jax.hessian(lagr)(x[cols]))
+        H = H + _placed(jax.hessian(lagr)(x[jnp.asarray(grp.cols)]), grp.cols, n, (0, 1))
     return H
 
 

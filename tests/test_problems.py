@@ -125,6 +125,67 @@ def test_ipopt_adapter_hs071():
     assert sol.max_violation < 1e-6 and sol.mult_g.min() >= 0.0
 
 
+def test_groups_place_their_blocks_at_their_columns():
+    """A program of three groups, on contiguous columns (one run, not all), on scattered columns and
+    on all of them: f, ∇f, g, J and ∇²L equal one group's on all columns computing the same
+    function (each block at its columns, zero elsewhere), and against central differences."""
+    from jaxplan.nlp import Group, program
+
+    def part_a(z, data):  # columns 1, 2
+        return z[0] ** 2 * z[1], (jnp.stack([z[0] * z[1] - 0.5, jnp.sin(z[1])]),)
+
+    def part_b(z, data):  # columns 3, 0 (scattered, out of order)
+        return jnp.exp(0.3 * z[0]) + z[1] ** 3, (jnp.stack([z[0] - z[1] ** 2]),)
+
+    def part_c(z, data):  # every column
+        return jnp.sum(z ** 2), (jnp.stack([jnp.prod(z) + 1.0, z[0] + 2.0 * z[3]]),)
+
+    def whole(x, data):
+        fa, (ga,) = part_a(x[jnp.asarray([1, 2])], data)
+        fb, (gb,) = part_b(x[jnp.asarray([3, 0])], data)
+        fc, (gc,) = part_c(x, data)
+        return fa + fb + fc, (ga, gb, gc)
+
+    lo, hi = -2.0 * onp.ones(4), 2.0 * onp.ones(4)
+    p = program(4, [Group((1, 2), part_a, ("a",)), Group((3, 0), part_b, ("b",)), Group((0, 1, 2, 3), part_c, ("c",))],
+                jnp.zeros(0), lo, hi)
+    q = program(4, [Group((0, 1, 2, 3), whole, ("a", "b", "c"))], jnp.zeros(0), lo, hi)
+    x = onp.array([0.3, -0.7, 1.1, 0.45])
+    lam = onp.array([0.5, 1.5, -0.8, 0.9, 1.2])
+    for a, b in zip(nlp.first(p, x), nlp.first(q, x)):
+        assert onp.allclose(onp.asarray(a), onp.asarray(b), rtol=1e-14, atol=1e-15)
+    H = onp.asarray(nlp.hessian(p, x, lam, 0.7))
+    assert onp.allclose(H, onp.asarray(nlp.hessian(q, x, lam, 0.7)), rtol=1e-14, atol=1e-15)
+    f, grad, g, J = (onp.asarray(v) for v in nlp.first(p, x))
+    assert onp.all(J[:2, [0, 3]] == 0) and onp.all(J[2, [1, 2]] == 0)
+    assert relative_error(J, central_jacobian(lambda z: onp.asarray(nlp.values(p, z)[1]), x)) <= 1e-6
+
+    def grad_lagrangian(z):
+        _, gr, _, Jz = (onp.asarray(v) for v in nlp.first(p, z))
+        return 0.7 * gr + Jz.T @ lam
+
+    assert relative_error(H, central_jacobian(grad_lagrangian, x)) <= 1e-6
+
+
+def test_largest_is_the_set_of_top_k():
+    """nlp.largest(v, k): the indices of lax.top_k(|v|, k) (ties to the lower index), in increasing
+    order, on vectors with ties, zeros, signs and all-zero ones."""
+    import jax
+
+    rng = onp.random.default_rng(7)
+    for trial in range(40):
+        m = int(rng.integers(1, 300))
+        k = int(rng.integers(1, m + 1))
+        v = rng.normal(size=m) * (rng.random(m) < rng.uniform(0.0, 1.0))
+        if trial % 3 == 0:
+            v = onp.round(v, 1)
+        if trial == 5:
+            v = onp.zeros(m)
+        got = onp.asarray(nlp.largest(jnp.asarray(v), k))
+        want = onp.sort(onp.asarray(jax.lax.top_k(jnp.abs(jnp.asarray(v)), k)[1]))
+        assert onp.array_equal(got, want), (trial, m, k)
+
+
 BOUNCE_CASES = [(t, n) for t, n in CASES if n.endswith("b")]
 
 
