@@ -54,6 +54,10 @@ class Group:
     """subset(z, data, rows) -> (f_part, g (R,)): the objective part and only the rows `rows` (R,)
     int (indices into this group's rows) of fn, by the same formulas; lets a solver carry the rows
     that matter without computing the others (`restrict`). None: the group's rows come whole."""
+    first: Callable | None = None
+    """first(z, data) -> (f_part, ∇f_part (k,), g, J (rows, k)) of fn at z (k,) by the same formulas,
+    differentiated in a way that knows the rows' structure (`first_order`). None: forward mode
+    through fn along every column."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -198,6 +202,10 @@ class _PartFn:
         f, g = self.group.subset(z, part.data, part.rows)
         return f, (g,)
 
+    def first(self, z, data):
+        """The whole group's `Group.first`."""
+        return self.group.first(z, data[self.k].data)
+
 
 RESTRICT_MIN = 32
 """A restricted group's rows are padded to the next power of two, at least this (fewer layouts)."""
@@ -226,7 +234,8 @@ def restrict(p: Program, keep, fraction: float | None = None):
         size = max(RESTRICT_MIN, lanes_bucket(len(idx)))
         if grp.subset is None or size > fraction * (b - a):
             parts.append(_Part(p.data)), rows.append(onp.arange(a, b))
-            groups.append(Group(grp.cols, _PartFn(grp, k, False, lay), grp.families))
+            part = _PartFn(grp, k, False, lay)
+            groups.append(Group(grp.cols, part, grp.families, first=None if grp.first is None else part.first))
             continue
         smaller = True
         pad = onp.concatenate([idx, onp.full(size - len(idx), idx[-1] if len(idx) else 0)])
@@ -314,10 +323,13 @@ def first_order(p: Program, x):
     f_tot, grad, gs, Js = 0.0, jnp.zeros(n, dtype=x.dtype), [], []
     for grp in p.layout.groups:
         z = x[jnp.asarray(grp.cols)]
-        fun = lambda zz, g=grp: _group_rows(g, zz, p.data)  # noqa: E731
-        eye = jnp.eye(z.shape[0], dtype=z.dtype)
-        # the tangents on the last axis: J's (rows, cols) order without a transpose
-        (f, g), (df, dg) = jax.vmap(lambda t: jax.jvp(fun, (z,), (t,)), out_axes=((None, None), -1))(eye)
+        if grp.first is not None:
+            f, df, g, dg = grp.first(z, p.data)
+        else:
+            fun = lambda zz, g=grp: _group_rows(g, zz, p.data)  # noqa: E731
+            eye = jnp.eye(z.shape[0], dtype=z.dtype)
+            # the tangents on the last axis: J's (rows, cols) order without a transpose
+            (f, g), (df, dg) = jax.vmap(lambda t: jax.jvp(fun, (z,), (t,)), out_axes=((None, None), -1))(eye)
         f_tot = f_tot + f
         grad = grad + _placed(df, grp.cols, n, (0,))
         gs.append(g)

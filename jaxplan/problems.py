@@ -141,15 +141,19 @@ def arm_arm_rows(S, gamma):
     return jax.vmap(lambda s: jax.vmap(lambda t: sphere_sphere_clearance(s, t, gamma))(b))(a)
 
 
+def side_obstacle_rows(S, ad: ArmsData, side: int, eps):
+    """(K_b·n,) clearances of arm `side`'s spheres S (n, 4) vs its obstacle slots, slot-major
+    (exempt spheres and padding slots EXEMPT_ROW)."""
+    idx = ad.obstacle_index[side]
+    ell = jax.tree_util.tree_map(lambda a: a[idx], ad.obstacles)
+    rows = vs_boxes(S, ell, eps, ad.exact_boxes)
+    keep = ad.obstacle_on[side][:, None] & (jnp.arange(S.shape[0])[None, :] < ad.exempt_from[side][idx][:, None])
+    return jnp.where(keep, rows, EXEMPT_ROW).ravel()
+
+
 def clearance_families(robot: Robot, S, body_p, body_r, ad: ArmsData, eps_obs, eps_tar):
     """obstacles, other_target and body rows at one posture (flattened, right arm first)."""
-    obs = []
-    for side in (0, 1):
-        idx = ad.obstacle_index[side]
-        ell = jax.tree_util.tree_map(lambda a: a[idx], ad.obstacles)
-        rows = vs_boxes(S[side], ell, eps_obs, ad.exact_boxes)
-        keep = ad.obstacle_on[side][:, None] & (jnp.arange(S.shape[1])[None, :] < ad.exempt_from[side][idx][:, None])
-        obs.append(jnp.where(keep, rows, EXEMPT_ROW).ravel())
+    obs = [side_obstacle_rows(S[side], ad, side, eps_obs) for side in (0, 1)]
     if ad.other_target_on:
         tar = jax.vmap(lambda s, e: vs_box(s, e, eps_tar, ad.exact_boxes))(S, ad.other_target).ravel()
     else:
@@ -383,13 +387,100 @@ def _samples_min_jerk(d: BounceData):
     return bd.theta_0 + P @ coef, b
 
 
+def _bounce_objective(x, d: BounceData):
+    """f = Σλ(x_0 − x)², x_0 the variables of θ_0."""
+    return jnp.sum(d.lam * (x_from_theta_jnp(d.boundary.theta_0, d.free_hands) - x) ** 2)
+
+
 def _bounce_postures(x, d: BounceData):
     """(f = Σλ(x_0 − x)², the postures θ(t_i) (N, 22) at the sample times)."""
     th0 = d.boundary.theta_0
     th_b = theta_b_from_x(x, th0, d.free_hands)
     m, b = _samples_min_jerk(d)
-    x0 = x_from_theta_jnp(th0, d.free_hands)
-    return jnp.sum(d.lam * (x0 - x) ** 2), m + b[:, None] * (th_b - th0)
+    return _bounce_objective(x, d), m + b[:, None] * (th_b - th0)
+
+
+def _arm_samples(z, d: BounceData, side: int):
+    """Arm `side`'s postures (N, 11) (arm joints, hand) at the sample times from its P#b variables z
+    (9 or 7,): `_bounce_postures`' columns of that arm."""
+    th0 = d.boundary.theta_0[11 * side:11 * side + 11]
+    hand = jnp.concatenate([th0[7:8], z[7:8], z[7:8], z[8:9]]) if d.free_hands else th0[7:11]
+    m, b = _samples_min_jerk(d)
+    return m[:, 11 * side:11 * side + 11] + b[:, None] * (jnp.concatenate([z[:7], hand]) - th0)
+
+
+def _arm_geometry(q, d: BounceData, side: int):
+    """Spheres (n, 4) and body points (3, 3) of arm `side` at its posture q (11,): `posture_geometry`'s
+    of that arm."""
+    ad = d.arms
+    E = K._arm_elements(d.robot, d.robot.dh[side], d.robot.T_world_base[side], q[:7], q[7:])
+    pts = K._points_of(E)
+    sph = K._spheres(pts, K._fingers_of(E), K.side_radii(ad.radii, side))
+    carried = K.carried_object_spheres(K.homogeneous(pts.R_hand, pts.hand), ad.carried_p[side], ad.carried_R[side],
+                                       ad.carried_offsets[side], ad.carried_radius[side])
+    return jnp.concatenate([sph, carried], axis=0), jnp.stack([pts.elbow, pts.wrist, pts.hand])
+
+
+def _arm_rows(S, bp, d: BounceData, side: int):
+    """Arm `side`'s rows at the samples from its spheres S (N, n, 4) and body points bp (N, 3, 3):
+    (obstacles, other_target, own_target, body), each (N, rows of the family per arm)."""
+    ad, lo, hi = d.arms, *OWN_TARGET_SPHERES
+    other = jax.tree_util.tree_map(lambda a: a[side], ad.other_target)
+    own = jax.tree_util.tree_map(lambda a: a[side], ad.own_target)
+    torso = lambda p, r: torso_clearance(p, r, d.robot.torso_center, d.robot.torso_size)  # noqa: E731
+
+    def at(Ss, b, eo, et, ew):
+        return (side_obstacle_rows(Ss, ad, side, eo),
+                vs_box(Ss, other, et, ad.exact_boxes) if ad.other_target_on else jnp.zeros(0),
+                vs_box(Ss[lo:hi], own, ew, ad.exact_boxes) if ad.own_target_on else jnp.zeros(0),
+                jax.vmap(torso)(b, ad.radii.arm[side, 1:4]))
+
+    return jax.vmap(at)(S, bp, d.eps_obs, d.eps_tar, d.eps_own)
+
+
+def _along(fun, z, k: int):
+    """fun(z) and its derivatives along the k unit tangents of z (k,), stacked on a last axis."""
+    return jax.vmap(lambda t: jax.jvp(fun, (z,), (t,)), out_axes=(None, -1))(jnp.eye(k, dtype=z.dtype))
+
+
+def _bounce_first(x, d: BounceData):
+    """(f, ∇f, g, J) of `_bounce_fn` (`nlp.Group.first`), J by arm: each arm's rows depend on its
+    own variables (half of x) only, so its geometry is differentiated along those alone, its rows
+    pushed from the geometry's tangents, and the arm–arm rows from both arms'; forward mode
+    through `_bounce_fn` differentiates both arms along every variable. The same formulas (tested
+    equal to forward mode)."""
+    n = x.shape[0]
+    h = n // 2
+    f, df = _along(lambda z: _bounce_objective(z, d), x, n)
+    geo, dgeo, fams, dfams = [], [], [], []
+    for side in (0, 1):
+        z = x[side * h:(side + 1) * h]
+        (S, bp), (dS, dbp) = _along(lambda zz: jax.vmap(lambda q: _arm_geometry(q, d, side))(_arm_samples(zz, d, side)),
+                                    z, h)
+        rows, drows = jax.vmap(lambda tS, tb: jax.jvp(lambda S_, b_: _arm_rows(S_, b_, d, side), (S, bp), (tS, tb)),
+                               in_axes=-1, out_axes=(None, -1))(dS, dbp)
+        geo.append(S), dgeo.append(dS), fams.append(rows), dfams.append(drows)
+
+    def cols(J, side):  # (..., h) of one arm's variables at its columns of n
+        pad = [(0, 0)] * (J.ndim - 1) + [(side * h, n - (side + 1) * h)]
+        return jnp.pad(J, pad)
+
+    gs, Js = [], []
+    for k in range(4):  # per sample: the right arm's rows, then the left's
+        gs.append(jnp.stack([fams[0][k], fams[1][k]], axis=1).reshape(-1))
+        Js.append(jnp.stack([cols(dfams[0][k], 0), cols(dfams[1][k], 1)], axis=1).reshape(-1, n))
+    if d.arm_arm:
+        aa = lambda S0, S1: jax.vmap(lambda a, b, p: arm_arm_rows(jnp.stack([a, b]), p).ravel())(S0, S1, d.psi)  # noqa: E731
+        g_aa, d_right = jax.vmap(lambda t: jax.jvp(lambda S_: aa(S_, geo[1]), (geo[0],), (t,)), in_axes=-1,
+                                 out_axes=(None, -1))(dgeo[0])
+        d_left = jax.vmap(lambda t: jax.jvp(lambda S_: aa(geo[0], S_), (geo[1],), (t,))[1], in_axes=-1,
+                          out_axes=-1)(dgeo[1])
+        gs.append(g_aa.reshape(-1))
+        Js.append(jnp.concatenate([d_right, d_left], axis=-1).reshape(-1, n))
+    else:
+        gs.append(jnp.zeros(0, x.dtype)), Js.append(jnp.zeros((0, n), x.dtype))
+    # _bounce_fn's family order: obstacles, other_target, own_target, body, arm_arm
+    return f, df, jnp.concatenate(gs), jnp.concatenate(Js)
 
 
 def _bounce_fn(x, d: BounceData):
@@ -501,7 +592,8 @@ def bounce_row_mask(layout, ad: ArmsData, num_real: int, num_samples: int, own_r
     return mask
 
 
-BOUNCE_GROUPS = {n: Group(tuple(range(n)), _bounce_fn, BOUNCE_FAMILIES, _bounce_subset) for n in (14, 18)}
+BOUNCE_GROUPS = {n: Group(tuple(range(n)), _bounce_fn, BOUNCE_FAMILIES, _bounce_subset, _bounce_first)
+                 for n in (14, 18)}
 
 
 def bounce_program(d: BounceData, lo, hi, num_real: int, own_rows, row_scaling: dict | None = None) -> Program:

@@ -81,6 +81,27 @@ def _evaluate_all(p, x):
     nlp.first(p, x), nlp.values(p, x), nlp.hessian(p, x, onp.zeros(p.m))
 
 
+@pytest.mark.parametrize("task,name", [(t, n) for t, n in CASES if n.endswith("b")])
+def test_bounce_first_is_forward_mode(task, name):
+    """P#b's first-order rule by arm (`Group.first`, each arm's geometry along its own variables)
+    gives forward mode's f, ∇f, g and J through the group's function, every family (hands free or
+    holding objects, arm–arm rows on)."""
+    import jax
+
+    b = built(task)[name]
+    p, x0 = b.program, b.x0
+    lo, hi = onp.asarray(p.lower), onp.asarray(p.upper)
+    x = jnp.asarray(onp.clip(x0 + 0.3 * (lo + (hi - lo) * onp.random.default_rng(3).random(p.n) - x0), lo, hi))
+    (grp,) = p.layout.groups
+    assert grp.first is not None
+    f, df, g, J = (onp.asarray(v) for v in grp.first(x, p.data))
+    fn = lambda z: nlp._group_rows(grp, z, p.data)  # noqa: E731
+    (f0, g0), (df0, J0) = jax.vmap(lambda t: jax.jvp(fn, (x,), (t,)), out_axes=((None, None), -1))(jnp.eye(p.n))
+    assert f == pytest.approx(float(f0), rel=1e-14) and onp.allclose(df, df0, rtol=1e-13, atol=1e-14)
+    assert onp.array_equal(g.shape, onp.asarray(g0).shape) and onp.abs(g - g0).max() <= 1e-12 * onp.abs(g0).max()
+    assert onp.abs(J - J0).max() <= 1e-12 * onp.abs(J0).max()
+
+
 def test_no_retrace_when_values_change():
     """New numbers (targets, obstacle poses, tolerances, margins, T, t_b) reuse the compiled code."""
     b = built("task2")
