@@ -339,7 +339,7 @@ def first_order(p: Program, x):
 
 def largest(v, k: int):
     """Indices (k,) of the k entries of largest |v| (m,), ties to the lower index, in increasing
-    order: the set of `lax.top_k(|v|, k)`, whose sort cost 1.0-1.4 ms of 6912 rows on this 2-core
+    order: the set of `lax.top_k(|v|, k)`, whose sort cost 0.9-1.6 ms of 6912 rows on a 2-core
     CPU against 0.3 ms here. The k-th largest |v| by bisection on its float64 bits (non-negative
     floats order as their int64 views), then every entry above it and the first ties."""
     bits = jax.lax.bitcast_convert_type(jnp.abs(v), jnp.int64)
