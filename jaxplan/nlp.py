@@ -300,7 +300,13 @@ def _contiguous(cols) -> slice | None:
     return None
 
 
-def _placed(block, cols, n: int, axes: tuple):
+def pushed(fun, primals: tuple, tangents: tuple):
+    """fun(*primals) and its JVPs along the tangents, each stacked on a last axis (of every tangent
+    in, every output's derivative out): forward mode along k directions at once."""
+    return jax.vmap(lambda *t: jax.jvp(fun, primals, t), in_axes=-1, out_axes=(None, -1))(*tangents)
+
+
+def placed(block, cols, n: int, axes: tuple):
     """block with its `axes` (of length len(cols)) placed at columns `cols` of n, zero elsewhere:
     zero-padded where cols are contiguous (no scatter: XLA's CPU scatter of a Jacobian block ran as
     a loop over its columns, 0.35 ms of Task 2's P1b (f, ∇f, g, J) of 2.3), else scattered."""
@@ -317,7 +323,8 @@ def _placed(block, cols, n: int, axes: tuple):
 
 
 def first_order(p: Program, x):
-    """f, ∇f (n,), g (m,) and the dense Jacobian J (m, n), each group's block by forward mode."""
+    """f, ∇f (n,), g (m,) and the dense Jacobian J (m, n), each group's block by its rule
+    (`Group.first`) or by forward mode."""
     TRACES["first"] += 1
     n = p.layout.n
     f_tot, grad, gs, Js = 0.0, jnp.zeros(n, dtype=x.dtype), [], []
@@ -325,15 +332,13 @@ def first_order(p: Program, x):
         z = x[jnp.asarray(grp.cols)]
         if grp.first is not None:
             f, df, g, dg = grp.first(z, p.data)
-        else:
-            fun = lambda zz, g=grp: _group_rows(g, zz, p.data)  # noqa: E731
-            eye = jnp.eye(z.shape[0], dtype=z.dtype)
-            # the tangents on the last axis: J's (rows, cols) order without a transpose
-            (f, g), (df, dg) = jax.vmap(lambda t: jax.jvp(fun, (z,), (t,)), out_axes=((None, None), -1))(eye)
+        else:  # the unit tangents on the last axis: J's (rows, cols) order without a transpose
+            (f, g), (df, dg) = pushed(lambda zz, g=grp: _group_rows(g, zz, p.data), (z,),
+                                      (jnp.eye(z.shape[0], dtype=z.dtype),))
         f_tot = f_tot + f
-        grad = grad + _placed(df, grp.cols, n, (0,))
+        grad = grad + placed(df, grp.cols, n, (0,))
         gs.append(g)
-        Js.append(_placed(dg, grp.cols, n, (1,)))
+        Js.append(placed(dg, grp.cols, n, (1,)))
     return f_tot, grad, jnp.concatenate(gs), jnp.concatenate(Js) if len(Js) > 1 else Js[0]
 
 
@@ -375,7 +380,7 @@ def lagrangian_hessian(p: Program, x, lam, sigma, rows: int | None = None):
                 f, gs = _group_rows(g, z, p.data)
                 return sigma * f + jnp.dot(lk, gs)
 
-        H = H + _placed(jax.hessian(lagr)(x[jnp.asarray(grp.cols)]), grp.cols, n, (0, 1))
+        H = H + placed(jax.hessian(lagr)(x[jnp.asarray(grp.cols)]), grp.cols, n, (0, 1))
     return H
 
 

@@ -29,7 +29,7 @@ import numpy as onp
 from . import kinematics as K
 from ._pytree import pytree_dataclass, static
 from .geometry import Boxes, sphere_solid_clearance, sphere_sphere_clearance, torso_clearance
-from .nlp import Group, Program, program
+from .nlp import Group, Program, placed, program, pushed
 from .robot import Robot, SphereRadii, arm_slice
 from .trajectory import Boundary, basis, bounce_profile, coefficients, evaluate
 
@@ -438,11 +438,6 @@ def _arm_rows(S, bp, d: BounceData, side: int):
     return jax.vmap(at)(S, bp, d.eps_obs, d.eps_tar, d.eps_own)
 
 
-def _along(fun, z, k: int):
-    """fun(z) and its derivatives along the k unit tangents of z (k,), stacked on a last axis."""
-    return jax.vmap(lambda t: jax.jvp(fun, (z,), (t,)), out_axes=(None, -1))(jnp.eye(k, dtype=z.dtype))
-
-
 def _bounce_first(x, d: BounceData):
     """(f, ∇f, g, J) of `_bounce_fn` (`nlp.Group.first`), J by arm: each arm's rows depend on its
     own variables (half of x) only, so its geometry is differentiated along those alone, its rows
@@ -451,30 +446,24 @@ def _bounce_first(x, d: BounceData):
     equal to forward mode)."""
     n = x.shape[0]
     h = n // 2
-    f, df = _along(lambda z: _bounce_objective(z, d), x, n)
+    f, df = pushed(lambda z: _bounce_objective(z, d), (x,), (jnp.eye(n, dtype=x.dtype),))
     geo, dgeo, fams, dfams = [], [], [], []
     for side in (0, 1):
-        z = x[side * h:(side + 1) * h]
-        (S, bp), (dS, dbp) = _along(lambda zz: jax.vmap(lambda q: _arm_geometry(q, d, side))(_arm_samples(zz, d, side)),
-                                    z, h)
-        rows, drows = jax.vmap(lambda tS, tb: jax.jvp(lambda S_, b_: _arm_rows(S_, b_, d, side), (S, bp), (tS, tb)),
-                               in_axes=-1, out_axes=(None, -1))(dS, dbp)
-        geo.append(S), dgeo.append(dS), fams.append(rows), dfams.append(drows)
-
-    def cols(J, side):  # (..., h) of one arm's variables at its columns of n
-        pad = [(0, 0)] * (J.ndim - 1) + [(side * h, n - (side + 1) * h)]
-        return jnp.pad(J, pad)
+        a, b = side * h, (side + 1) * h  # this arm's columns of x
+        (S, bp), (dS, dbp) = pushed(lambda z: jax.vmap(lambda q: _arm_geometry(q, d, side))(_arm_samples(z, d, side)),
+                                    (x[a:b],), (jnp.eye(h, dtype=x.dtype),))
+        rows, drows = pushed(lambda S_, b_: _arm_rows(S_, b_, d, side), (S, bp), (dS, dbp))
+        geo.append(S), dgeo.append(dS), fams.append(rows)
+        dfams.append([placed(J, tuple(range(a, b)), n, (J.ndim - 1,)) for J in drows])
 
     gs, Js = [], []
     for k in range(4):  # per sample: the right arm's rows, then the left's
         gs.append(jnp.stack([fams[0][k], fams[1][k]], axis=1).reshape(-1))
-        Js.append(jnp.stack([cols(dfams[0][k], 0), cols(dfams[1][k], 1)], axis=1).reshape(-1, n))
+        Js.append(jnp.stack([dfams[0][k], dfams[1][k]], axis=1).reshape(-1, n))
     if d.arm_arm:
         aa = lambda S0, S1: jax.vmap(lambda a, b, p: arm_arm_rows(jnp.stack([a, b]), p).ravel())(S0, S1, d.psi)  # noqa: E731
-        g_aa, d_right = jax.vmap(lambda t: jax.jvp(lambda S_: aa(S_, geo[1]), (geo[0],), (t,)), in_axes=-1,
-                                 out_axes=(None, -1))(dgeo[0])
-        d_left = jax.vmap(lambda t: jax.jvp(lambda S_: aa(geo[0], S_), (geo[1],), (t,))[1], in_axes=-1,
-                          out_axes=-1)(dgeo[1])
+        g_aa, d_right = pushed(lambda S_: aa(S_, geo[1]), (geo[0],), (dgeo[0],))
+        d_left = pushed(lambda S_: aa(geo[0], S_), (geo[1],), (dgeo[1],))[1]
         gs.append(g_aa.reshape(-1))
         Js.append(jnp.concatenate([d_right, d_left], axis=-1).reshape(-1, n))
     else:
