@@ -4,7 +4,8 @@ Each task is planned once (which compiles every problem structure); then each pr
 again `--repeats` times the way the planner solves it (`strategies.solve`: the P#a IK start,
 the P#b known-optimum check and least-distance steps, IPOPT), and the median wall time (JAX
 compile excluded) is reported beside the paper's CPU column. "start": how the solve began (ik = IK
-from the previous posture, ik×8 = multi-start IK, known = θ_b = θ_0 feasible, so IPOPT was not run,
+from the previous posture, ik×8 = multi-start IK; +kkt / +hand_program: the primal–dual start of
+the hand rows' KKT point, by Newton or by the solver; known = θ_b = θ_0 feasible, so IPOPT was not run,
 ldp×k = IPOPT from k least-distance QP steps, previous = IPOPT from x0).
 `--solver ipopt ipm` plans and times with each solver in turn in one run (IPOPT, the default, or
 the pure-JAX IPM behind the same strategies); for the IPM "eval ms" is its whole solve.
@@ -31,7 +32,9 @@ from jaxplan.tasks import TaskPlanner  # noqa: E402
 def _start(info) -> str:
     m = info.get("method")
     if m == "ik":
-        return ("ik" if info["starts"] == 1 else f"ik×{info['starts']}") + ("" if info["converged"] else " (no)")
+        hand = (info.get("hand_start") or {}).get("method")
+        return (("ik" if info["starts"] == 1 else f"ik×{info['starts']}") + ("" if info["converged"] else " (no)")
+                + (f"+{hand}" if hand else ""))
     if m == "least_distance":
         return f"ldp×{info['steps']}"
     return {"known_optimum": "known"}.get(m, m)

@@ -65,13 +65,14 @@ def hand_pose_ik(robot, q_start, q_ref, goal_pos, goal_x, goal_z, d_ho, lo, hi, 
     """Both arms' postures (2, 7) that put each hand on its goal, near q_ref.
 
     q_start, q_ref, lo, hi: (2, 7) rad; goal_pos (2, 3) mm; goal_x, goal_z (2, 3); d_ho (2,) mm.
-    The weight w on ‖θ − θ_ref‖² is `weight` for the first half of the steps and `final_weight` after
-    (the hand error then shrinks to what the bounds allow). pos_scale, ori_scale: the residuals'
-    scales (hand_residuals). Each step is a damped Gauss–Newton step on the joints that are free: a
-    joint at a bound that the gradient pushes out stays there, and one that the step takes out of the
-    box stops at its bound while the others are solved again (`_box_newton`); a step that only
-    clipped the Newton step at the box stalled at a bound (Task 2's P1a2 from the home posture: a
-    residual of 1.02 after 60 steps, 0.03 rad from P#a's optimum). Returns (θ (2, 7), residual norms (2,)).
+    The weight w of Σ w (θ − θ_ref)² is `weight` for the first half of the steps and `final_weight`
+    after (the hand error then shrinks to what the bounds allow); scalars or per joint, (2, 7).
+    pos_scale, ori_scale: the residuals' scales (hand_residuals). Each step is a damped Gauss–Newton
+    step on the joints that are free: a joint at a bound that the gradient pushes out stays there,
+    and one that the step takes out of the box stops at its bound while the others are solved again
+    (`_box_newton`); a step that only clipped the Newton step at the box stalled at a bound (Task 2's
+    P1a2 from the home posture: a residual of 1.02 after 60 steps, 0.03 rad from P#a's optimum).
+    Returns (θ (2, 7), residual norms (2,)).
     """
     sides = jnp.arange(q_start.shape[0])
     ps, os_ = _per_arm(pos_scale, q_start), _per_arm(ori_scale, q_start)
@@ -83,16 +84,17 @@ def hand_pose_ik(robot, q_start, q_ref, goal_pos, goal_x, goal_z, d_ho, lo, hi, 
         return hand_residuals(robot, q, goal_pos, goal_x, goal_z, d_ho, ps, os_)
 
     def cost(r, q, w):
-        return jnp.sum(r * r, axis=1) + w * jnp.sum((q - q_ref) ** 2, axis=1)
+        return jnp.sum(r * r, axis=1) + jnp.sum(w * (q - q_ref) ** 2, axis=1)
 
     eye = jnp.eye(q_start.shape[1], dtype=q_start.dtype)
+    weights = [jnp.broadcast_to(jnp.asarray(v, q_start.dtype), q_start.shape) for v in (weight, final_weight)]
 
     def step(i, carry):
         q, damp = carry
-        w = jnp.where(i < steps // 2, weight, final_weight)
+        w = jnp.where(i < steps // 2, *weights)
         r = res(q)
         J = jax.vmap(jax.jacfwd(arm_res, argnums=1))(sides, q)  # (2, 9, 7): each hand on its own arm
-        A = jnp.einsum("sri,srj->sij", J, J) + (w + damp)[:, None, None] * eye
+        A = jnp.einsum("sri,srj->sij", J, J) + (w[:, :, None] + damp[:, None, None]) * eye
         b = jnp.einsum("sri,sr->si", J, r) + w * (q - q_ref)
         fixed = ((q <= lo) & (b > 0)) | ((q >= hi) & (b < 0))
         dq, _ = jax.vmap(_box_newton)(A, -b, q, lo, hi, fixed)
@@ -133,13 +135,40 @@ multi_start_ik_jit = jax.jit(multi_start_ik, static_argnames=("num_random", "ste
 KKT_STEPS = 12  # Newton steps of `hand_kkt`
 KKT_TOL = 1e-9  # max |KKT residual| of `hand_kkt` below which its point counts as converged
 KKT_BACKTRACKS = 5  # step lengths 1, 1/2, …, 1/16 tried per Newton step (then it stops: far from a KKT point)
+KKT_WEIGHTED_STEPS = 20
+"""Damped least-squares steps of `hand_kkt`'s second start: `hand_pose_ik` on
+Σ λ (θ − θ_ref)²/z_o + ‖e‖² z_p/z_o + ‖o‖², whose minimizer is stationary for P#a's hand-row
+Lagrangian at the multipliers z (Task 2's P1a1: Newton from the first-order start stalls 0.3 rad
+from the KKT point, from this one it converges)."""
 
 
-def _arm_kkt(robot, side: int, q0, q_ref, lam, goal_pos, goal_x, goal_z, d_ho, beta, delta, lo, hi, steps):
-    """`hand_kkt` of one arm: q0, q_ref, lam, lo, hi (7,); goal_* (3,); d_ho, beta, delta scalars."""
+def _arm_predicted(resid, q0, q_ref, lam, beta, delta, lo, hi):
+    """The predicted KKT point (q (7,), z (2,)) of `_arm_kkt` from q0: ν of ∇f = J_rᵀν at q0 (r = 0
+    there), then z_p = ‖ν_e‖/(2√β), z_o = ‖ν_o‖/(2√δ) and the point where r = −√β ν_e/‖ν_e‖,
+    −√δ ν_o/‖ν_o‖ (to first order); resid(q) the hand residuals (6,) [e, o]."""
+    q = jnp.clip(q0, lo, hi)
+    r = resid(q)
+    Jr = jax.jacfwd(resid)(q)
+    nu = jnp.linalg.lstsq(Jr.T, 2.0 * lam * (q - q_ref))[0]
+    ne, no = jnp.linalg.norm(nu[:3]), jnp.linalg.norm(nu[3:])
+    sb, sd = jnp.sqrt(beta), jnp.sqrt(delta)
+    z = jnp.stack([ne / (2.0 * sb), no / (2.0 * sd)])
+    r_hat = jnp.concatenate([-sb * nu[:3] / jnp.maximum(ne, 1e-300), -sd * nu[3:] / jnp.maximum(no, 1e-300)])
+    return jnp.clip(q + jnp.linalg.lstsq(Jr, r_hat - r)[0], lo, hi), z
+
+
+def _arm_resid(robot, side: int, goal_pos, goal_x, goal_z, d_ho):
+    """q (7,) -> arm `side`'s hand residuals (6,) [e (mm), x_H − x_t, z_H − z_t]; goal_* (3,), d_ho scalar."""
     def resid(q):
         e, ex, ez = K.hand_pose_error(K.arm_points(robot, side, q), goal_pos, goal_x, goal_z, d_ho)
         return jnp.concatenate([e, ex, ez])
+    return resid
+
+
+def _arm_kkt(robot, side: int, q0, q_ref, lam, goal_pos, goal_x, goal_z, d_ho, beta, delta, lo, hi, steps):
+    """`hand_kkt`'s Newton steps for one arm from q0: q0, q_ref, lam, lo, hi (7,); goal_* (3,); d_ho,
+    beta, delta scalars."""
+    resid = _arm_resid(robot, side, goal_pos, goal_x, goal_z, d_ho)
 
     def c(q):  # ‖e‖² − β, ‖o‖² − δ: P#a's hand rows, negated
         r = resid(q)
@@ -155,17 +184,7 @@ def _arm_kkt(robot, side: int, q0, q_ref, lam, goal_pos, goal_x, goal_z, d_ho, b
         fixed = ((q <= lo) & (gL > 0)) | ((q >= hi) & (gL < 0))
         return jnp.concatenate([jnp.where(fixed, 0.0, gL), c(q)]), fixed, gL
 
-    # predicted start: ν of ∇f = J_rᵀν at q0 (r = 0 there), then z_p = ‖ν_e‖/(2√β) and the point
-    # where r = −√β ν_e/‖ν_e‖, −√δ ν_o/‖ν_o‖ (to first order)
-    q = jnp.clip(q0, lo, hi)
-    r = resid(q)
-    Jr = jax.jacfwd(resid)(q)
-    nu = jnp.linalg.lstsq(Jr.T, 2.0 * lam * (q - q_ref))[0]
-    ne, no = jnp.linalg.norm(nu[:3]), jnp.linalg.norm(nu[3:])
-    sb, sd = jnp.sqrt(beta), jnp.sqrt(delta)
-    z = jnp.stack([ne / (2.0 * sb), no / (2.0 * sd)])
-    r_hat = jnp.concatenate([-sb * nu[:3] / jnp.maximum(ne, 1e-300), -sd * nu[3:] / jnp.maximum(no, 1e-300)])
-    q = jnp.clip(q + jnp.linalg.lstsq(Jr, r_hat - r)[0], lo, hi)
+    q, z = _arm_predicted(resid, q0, q_ref, lam, beta, delta, lo, hi)
     def held_kkt(q, z, held):
         """(F with the joints in `held` at their bounds, held joints whose multiplier ∇_q L has the
         wrong sign: lower bound ∇L < 0, upper ∇L > 0, ∇_q L)."""
@@ -230,11 +249,29 @@ def hand_kkt(robot, q, q_ref, lam, goal_pos, goal_x, goal_z, d_ho, beta, delta, 
     rows r = 0 as equations) give z_p = ‖ν_e‖/(2√β), z_o = ‖ν_o‖/(2√δ) and the point on the rows'
     boundary to first order; then `steps` Newton steps on the KKT system (∇f + Σ z ∇c = 0, c = 0;
     joints at a bound that ∇L pushes out stay there), each backtracked on ‖F‖, until |F| ≤ KKT_TOL/10
-    or a step finds no decrease.
+    or a step finds no decrease. Where an arm's Newton steps end without a KKT point, they run again
+    from the minimizer of Σ λ (θ − θ_ref)²/z_o + ‖e‖² z_p/z_o + ‖o‖² at the predicted multipliers
+    (`hand_pose_ik`, KKT_WEIGHTED_STEPS steps from q; stationary where the Lagrangian is: far from
+    q the first-order point misses, Newton backtracks to a halt).
     q, q_ref, lam, lo, hi (2, 7) rad (lam: P#a's λ); goal_* (2, 3); d_ho (2,) mm; beta (2,) mm²; delta (2,).
     Returns (q (2, 7), z (2, 2) the rows' multipliers [position, orientation], z_l, z_u (2, 7) the
     bounds', ok (2,): |KKT residual| ≤ KKT_TOL, z ≥ 0 and ∇²L positive definite on the null space).
     """
-    outs = [_arm_kkt(robot, s, q[s], q_ref[s], lam[s], goal_pos[s], goal_x[s], goal_z[s], d_ho[s], beta[s],
-                     delta[s], lo[s], hi[s], steps) for s in range(q.shape[0])]
-    return tuple(jnp.stack(a) for a in zip(*outs))
+    sides = range(q.shape[0])
+
+    def newton(q):
+        outs = [_arm_kkt(robot, s, q[s], q_ref[s], lam[s], goal_pos[s], goal_x[s], goal_z[s], d_ho[s], beta[s],
+                         delta[s], lo[s], hi[s], steps) for s in sides]
+        return tuple(jnp.stack(a) for a in zip(*outs))
+
+    def weighted(_):  # the weighted least squares of the predicted multipliers, then Newton again
+        z = jnp.stack([_arm_predicted(_arm_resid(robot, s, goal_pos[s], goal_x[s], goal_z[s], d_ho[s]), q[s],
+                                      q_ref[s], lam[s], beta[s], delta[s], lo[s], hi[s])[1] for s in sides])
+        zp, zo = (jnp.maximum(z[:, k:k + 1], 1e-12) for k in (0, 1))
+        q_w, _ = hand_pose_ik(robot, q, q_ref, goal_pos, goal_x, goal_z, d_ho, lo, hi, KKT_WEIGHTED_STEPS,
+                              lam / zo, lam / zo, jnp.sqrt(zo / zp), 1.0)
+        second = newton(q_w)
+        return tuple(jnp.where(first[4].reshape((-1,) + (1,) * (a.ndim - 1)), a, b) for a, b in zip(first, second))
+
+    first = newton(q)
+    return jax.lax.cond(jnp.all(first[4]), lambda _: first, weighted, None)

@@ -42,6 +42,40 @@ def test_ik_reaches_poses_of_random_postures():
             assert onp.linalg.norm(R[:, 0] - gx[side]) < 1e-3 and onp.linalg.norm(R[:, 2] - z[side]) < 1e-3
 
 
+def test_ik_weights_per_joint_minimize_their_least_squares():
+    """hand_pose_ik with a weight per joint (2, 7) ends where ‖r‖² + Σ w (θ − θ_ref)² is stationary
+    (its gradient, by jax.grad, vanishes on the joints inside their bounds), and the constant array
+    gives the scalar weight's point."""
+    import jax
+
+    robot = load_robot("aros")
+    lo, hi = _arm_bounds(robot)
+    rng = onp.random.default_rng(5)
+    home = onp.asarray(robot.q_home)
+    q_ref = onp.stack([home[arm_slice(s)] for s in (0, 1)])
+    pts = K.both_arm_points(robot, jnp.asarray(onp.clip(q_ref + rng.uniform(-0.4, 0.4, (2, 7)), lo + 0.1, hi - 0.1)))
+    d_ho = jnp.asarray([50.0, 50.0])
+    goal = (pts.hand + d_ho[:, None] * pts.R_hand[:, :, 2], pts.R_hand[:, :, 0], pts.R_hand[:, :, 2])
+    w = rng.uniform(0.05, 0.5, (2, 7))
+    run = jax.jit(ik.hand_pose_ik, static_argnames=("steps",))
+    q, _ = run(robot, jnp.asarray(q_ref), jnp.asarray(q_ref), *goal, d_ho, jnp.asarray(lo), jnp.asarray(hi),
+               steps=80, weight=w, final_weight=w)
+
+    def cost(q):
+        r = ik.hand_residuals(robot, q, *goal, d_ho)
+        return jnp.sum(r * r) + jnp.sum(w * (q - q_ref) ** 2)
+
+    grad, q = onp.asarray(jax.grad(cost)(q)), onp.asarray(q)
+    inside = (q > lo + 1e-9) & (q < hi - 1e-9)
+    assert inside.sum() >= 10 and onp.abs(grad[inside]).max() < 1e-7, grad
+    assert onp.abs(q - q_ref).max() > 0.05  # a compromise: neither θ_ref nor the goal
+    a = run(robot, jnp.asarray(q_ref), jnp.asarray(q_ref), *goal, d_ho, jnp.asarray(lo), jnp.asarray(hi),
+            weight=0.01, final_weight=1e-5)[0]
+    b = run(robot, jnp.asarray(q_ref), jnp.asarray(q_ref), *goal, d_ho, jnp.asarray(lo), jnp.asarray(hi),
+            weight=onp.full((2, 7), 0.01), final_weight=onp.full((2, 7), 1e-5))[0]
+    onp.testing.assert_allclose(onp.asarray(b), onp.asarray(a), rtol=0, atol=1e-12)
+
+
 def test_ik_stays_near_the_reference_when_the_goal_is_at_it():
     """A goal already met at θ_ref: the IK returns θ_ref (the pull towards θ_ref picks it)."""
     robot = load_robot("aros")
@@ -142,6 +176,15 @@ def test_hand_kkt_is_the_kkt_point_of_p_a_with_its_hand_rows_alone():
     onp.testing.assert_allclose(onp.concatenate([z[:, 0], z[:, 1]]), sol.mult_g, rtol=1e-3)
     onp.testing.assert_allclose(zl.ravel(), sol.mult_lower, atol=1e-3 * max(1.0, sol.mult_lower.max()))
     assert not kkt(x_ik, steps=0)[4].any()
+    # from the (multi-start) IK point itself the first-order start's Newton steps stall 0.2–0.3 rad
+    # from the KKT point; the second start, the weighted least squares, reaches it
+    assert not all(bool(ik._arm_kkt(robot, s, *[a[s] for a in (x_ik.reshape(2, 7), qref, lam, gp, gx, gz, dho,
+                                                                 d.beta, d.delta, lo, hi)], ik.KKT_STEPS)[4])
+                   for s in (0, 1))
+    q, z, zl, zu, ok = kkt(x_ik)
+    assert ok.all()
+    onp.testing.assert_allclose(q.ravel(), sol.x, atol=1e-5)
+    onp.testing.assert_allclose(onp.concatenate([z[:, 0], z[:, 1]]), sol.mult_g, rtol=1e-3)
 
 
 def test_a_lane_that_fails_from_its_hand_start_is_solved_from_its_ik_point():
