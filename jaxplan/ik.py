@@ -136,10 +136,13 @@ KKT_STEPS = 12  # Newton steps of `hand_kkt`
 KKT_TOL = 1e-9  # max |KKT residual| of `hand_kkt` below which its point counts as converged
 KKT_BACKTRACKS = 5  # step lengths 1, 1/2, …, 1/16 tried per Newton step (then it stops: far from a KKT point)
 KKT_WEIGHTED_STEPS = 20
-"""Damped least-squares steps of `hand_kkt`'s second start: `hand_pose_ik` on
-Σ λ (θ − θ_ref)²/z_o + ‖e‖² z_p/z_o + ‖o‖², whose minimizer is stationary for P#a's hand-row
-Lagrangian at the multipliers z (Task 2's P1a1: Newton from the first-order start stalls 0.3 rad
-from the KKT point, from this one it converges)."""
+KKT_WEIGHTED_ROUNDS = 2
+"""`hand_kkt`'s second start: KKT_WEIGHTED_ROUNDS rounds of KKT_WEIGHTED_STEPS damped least-squares
+steps (`hand_pose_ik`) on Σ λ (θ − θ_ref)²/z_o + ‖e‖² z_p/z_o + ‖o‖², whose minimizer is stationary
+for P#a's hand-row Lagrangian at the multipliers z, z updated by (c/b)^½ between rounds (c the
+rows' ‖e‖², ‖o‖² there, b = β, δ). Task 2's P1a1: Newton from the first-order start stalls 0.3 rad
+from the KKT point, from one round it converges; 5 of the first 32 perturbed P1a1 of
+benchmarks/throughput.py with a converged IK needed the second round (a joint at its bound)."""
 
 
 def _arm_predicted(resid, q0, q_ref, lam, beta, delta, lo, hi):
@@ -251,8 +254,8 @@ def hand_kkt(robot, q, q_ref, lam, goal_pos, goal_x, goal_z, d_ho, beta, delta, 
     joints at a bound that ∇L pushes out stay there), each backtracked on ‖F‖, until |F| ≤ KKT_TOL/10
     or a step finds no decrease. Where an arm's Newton steps end without a KKT point, they run again
     from the minimizer of Σ λ (θ − θ_ref)²/z_o + ‖e‖² z_p/z_o + ‖o‖² at the predicted multipliers
-    (`hand_pose_ik`, KKT_WEIGHTED_STEPS steps from q; stationary where the Lagrangian is: far from
-    q the first-order point misses, Newton backtracks to a halt).
+    (stationary where the Lagrangian is: far from q the first-order point misses, Newton backtracks
+    to a halt; KKT_WEIGHTED_ROUNDS).
     q, q_ref, lam, lo, hi (2, 7) rad (lam: P#a's λ); goal_* (2, 3); d_ho (2,) mm; beta (2,) mm²; delta (2,).
     Returns (q (2, 7), z (2, 2) the rows' multipliers [position, orientation], z_l, z_u (2, 7) the
     bounds', ok (2,): |KKT residual| ≤ KKT_TOL, z ≥ 0 and ∇²L positive definite on the null space).
@@ -267,9 +270,16 @@ def hand_kkt(robot, q, q_ref, lam, goal_pos, goal_x, goal_z, d_ho, beta, delta, 
     def weighted(_):  # the weighted least squares of the predicted multipliers, then Newton again
         z = jnp.stack([_arm_predicted(_arm_resid(robot, s, goal_pos[s], goal_x[s], goal_z[s], d_ho[s]), q[s],
                                       q_ref[s], lam[s], beta[s], delta[s], lo[s], hi[s])[1] for s in sides])
-        zp, zo = (jnp.maximum(z[:, k:k + 1], 1e-12) for k in (0, 1))
-        q_w, _ = hand_pose_ik(robot, q, q_ref, goal_pos, goal_x, goal_z, d_ho, lo, hi, KKT_WEIGHTED_STEPS,
-                              lam / zo, lam / zo, jnp.sqrt(zo / zp), 1.0)
+        bounds = jnp.stack([beta, delta], axis=1)
+        q_w = q
+        for k in range(KKT_WEIGHTED_ROUNDS):
+            if k:  # a row the minimizer leaves beyond its bound weighs more: z ← z (c/b)^½
+                r = hand_residuals(robot, q_w, goal_pos, goal_x, goal_z, d_ho, 1.0, 1.0)
+                c = jnp.stack([jnp.sum(r[:, :3] ** 2, axis=1), jnp.sum(r[:, 3:] ** 2, axis=1)], axis=1)
+                z = z * jnp.sqrt(jnp.clip(c / bounds, 0.1, 10.0))
+            zp, zo = (jnp.maximum(z[:, i:i + 1], 1e-12) for i in (0, 1))
+            q_w, _ = hand_pose_ik(robot, q_w, q_ref, goal_pos, goal_x, goal_z, d_ho, lo, hi, KKT_WEIGHTED_STEPS,
+                                  lam / zo, lam / zo, jnp.sqrt(zo / zp), 1.0)
         second = newton(q_w)
         return tuple(jnp.where(first[4].reshape((-1,) + (1,) * (a.ndim - 1)), a, b) for a, b in zip(first, second))
 

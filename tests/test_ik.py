@@ -251,3 +251,40 @@ def test_ik_and_hand_kkt_hold_joints_at_their_bounds():
     onp.testing.assert_allclose(onp.concatenate([z[:, 0], z[:, 1]]), sol.mult_g, rtol=1e-3)
     onp.testing.assert_allclose(zl.ravel(), sol.mult_lower, atol=1e-3 * max(1.0, sol.mult_lower.max()))
     onp.testing.assert_allclose(zu.ravel(), sol.mult_upper, atol=1e-3 * max(1.0, sol.mult_upper.max()))
+
+
+def test_hand_kkt_second_round_reaches_a_kkt_point_with_a_joint_at_its_bound(monkeypatch):
+    """A perturbed Task 2 P1a1 (benchmarks/throughput.py's case 0: columns and targets moved by up to
+    30 mm) whose hand-row KKT point holds a joint of the right arm at its bound: one round of the
+    weighted least squares leaves Newton 0.75 rad away on that arm, the second (multipliers
+    updated) reaches IPOPT's solution of the hand rows alone."""
+    import jax
+
+    from jaxplan import problems
+    from jaxplan.scene import load_scene, with_offsets
+    from jaxplan.tasks import TaskPlanner
+
+    scene = load_scene("task2")
+    rng = onp.random.default_rng([2, 0])
+    offsets = {}
+    for h in scene.hands:
+        d = onp.round(rng.uniform(-30.0, 30.0, 3), 3)
+        offsets.update({h.object: list(d), h.grasp_target: list(d)})
+    planner = TaskPlanner(with_offsets(scene, offsets), movements=1, dry=True)
+    planner.plan()
+    posed = next(p for p in planner.posed if p.name == "P1a1")
+    p = posed.program
+    x_ik, info = strategies.ik_start(p, posed.x0)
+    assert info["converged"]
+    sol, _ = ipopt.IpoptSolver().solve(problems.hand_program(p), x_ik, warm=ipopt.WARM_START)
+    assert sol.status == 0 and (sol.mult_lower[:7] > 1e-3).any() | (sol.mult_upper[:7] > 1e-3).any()
+    d = p.data
+    robot, q, qref, gp, gx, gz, dho, lo, hi = strategies._ik_args(p, x_ik)
+    args = (robot, q, qref, onp.reshape(onp.asarray(d.lam), (2, 7)), gp, gx, gz, dho, d.beta, d.delta, lo, hi)
+    monkeypatch.setattr(ik, "KKT_WEIGHTED_ROUNDS", 1)  # a new function per setting: a new trace
+    assert not bool(jax.jit(lambda *a: ik.hand_kkt(*a))(*args)[4][0])
+    monkeypatch.setattr(ik, "KKT_WEIGHTED_ROUNDS", 2)
+    q, z, zl, zu, ok = (onp.asarray(a) for a in jax.jit(lambda *a: ik.hand_kkt(*a))(*args))
+    assert ok.all()
+    onp.testing.assert_allclose(q.ravel(), sol.x, atol=1e-5)
+    onp.testing.assert_allclose(onp.concatenate([z[:, 0], z[:, 1]]), sol.mult_g, rtol=1e-3)
