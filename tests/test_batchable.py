@@ -72,11 +72,17 @@ def test_sixteen_bounce_programs_stack_and_vmap_equals_single_results():
     hess = [nlp.hessian(p, x, onp.linspace(0, 1, p.m)) for p, x in zip(programs, xs)]
     assert nlp.compilations() - before <= 2  # at most one per evaluator, for all 16
     batch, X = nlp.stack(programs), jnp.asarray(onp.stack(xs))
-    first = jax.jit(jax.vmap(nlp.first_order))
-    lagr = jax.jit(jax.vmap(nlp.lagrangian_hessian, in_axes=(0, 0, None, None)))
+    traces = []  # one trace each for the 16 lanes (counted in Python: a jit's C++ cache size is not
+    # always filled, once seen as 0 after a call in a fresh clone's full run)
+
+    def traced(fn):
+        return lambda *a: traces.append(fn) or fn(*a)
+
+    first = jax.jit(jax.vmap(traced(nlp.first_order)))
+    lagr = jax.jit(jax.vmap(traced(nlp.lagrangian_hessian), in_axes=(0, 0, None, None)))
     f, grad, g, J = first(batch, X)
     H = lagr(batch, X, jnp.linspace(0, 1, batch.m), 1.0)
-    assert first._cache_size() == 1 and lagr._cache_size() == 1
+    assert traces == [nlp.first_order, nlp.lagrangian_hessian]
     for i, (fi, gi, ri, Ji) in enumerate(singles):
         for u, v in ((f[i], fi), (grad[i], gi), (g[i], ri), (J[i], Ji), (H[i], hess[i])):
             u, v = onp.asarray(u), onp.asarray(v)  # batched sums may round in another order
