@@ -82,6 +82,9 @@ class Posed:
     program: nlp.Program
     x0: onp.ndarray
     """The planner's initial guess (P#a: the previous posture, before the IK start)."""
+    known_optimum: bool = True
+    """P#b: whether x̄ may satisfy every row (SolvePolicy.known_optimum's test). False where the
+    planner knows a row breaks there: a refinement, whose added samples or earlier rows do."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -429,7 +432,7 @@ def solve_bounce_many(policy: SolvePolicy, solver, posed: list) -> list:
     retry_options."""
     out, todo = [None] * len(posed), []
     for i, ps in enumerate(posed):
-        if policy.known_optimum:
+        if policy.known_optimum and ps.known_optimum:
             # f is 0 only at x̄: if that satisfies every row, it is the optimum
             done = known_optimum(ps.program, ps.program.distance.x_bar)
             if done is not None:

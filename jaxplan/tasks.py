@@ -195,7 +195,8 @@ class TaskPlanner:
             x0 = onp.clip(P.x_from_theta(q0, free_hands) if x_start is None else x_start, onp.asarray(lo),
                           onp.asarray(hi))
             prog = P.bounce_program(d, lo, hi, len(real), own_rows, self._row_scaling())
-            posed = S.Posed(name, "P#b", prog, x0)
+            # a refinement's x̄ breaks a row: the first set's, or (where x̄ solved it) an added sample's
+            posed = S.Posed(name, "P#b", prog, x0, known_optimum=attempt == 0)
             self.posed.append(posed)
             solved = yield posed
             fallback = solved.fallback or fallback

@@ -107,6 +107,19 @@ def test_refinement_catches_violations_between_samples():
         assert r.added_samples == 0
 
 
+def test_a_refined_bounce_posture_is_never_its_known_optimum():
+    """The planner poses a refined P#b with known_optimum False (the test skipped): at its x̄ some row
+    breaks, of the first sample set or an added sample, so the test could only fail there."""
+    from jaxplan.strategies import known_optimum
+
+    planner = TaskPlanner("task2", movements=1, screen=10.0)
+    planner.plan()
+    sets = [p for p in planner.posed if p.kind == "P#b"]
+    assert len(sets) > 1 and sets[0].known_optimum and not any(p.known_optimum for p in sets[1:])
+    for p in sets:
+        assert known_optimum(p.program, p.program.distance.x_bar) is None
+
+
 def test_hand_pose_beyond_beta_fails_verification(robot):
     """A plan whose P#a hand errors exceed β (or δ) fails verification, whatever IPOPT reported."""
     from jaxplan.verify import verify_plan
