@@ -112,15 +112,21 @@ def hand_pose_ik(robot, q_start, q_ref, goal_pos, goal_x, goal_z, d_ho, lo, hi, 
 def multi_start_ik(robot, q_start, q_ref, goal_pos, goal_x, goal_z, d_ho, lo, hi,
                    num_random: int = MULTI_START_RANDOM,
                    steps: int = 60, weight=1e-3, tol=CONVERGED, seed=0, pos_scale=POSITION_SCALE,
-                   ori_scale=1.0):
+                   ori_scale=1.0, first=None):
     """`hand_pose_ik` from q_start, q_ref and `num_random` uniform draws in [lo, hi] (batched); per arm
     the solution with a residual below `tol` nearest θ_ref, else the one with the least residual.
+    first: (θ (2, 7), residuals (2,)) of `hand_pose_ik` from q_start (same steps and weight), found
+    by the caller where q_start = q_ref: then only the random draws are solved (the planner's case:
+    its two given starts and its first IK were one computation three times).
     Returns (θ (2, 7), residual norms (2,))."""
     u = jax.random.uniform(jax.random.PRNGKey(seed), (num_random,) + q_start.shape, q_start.dtype)
-    seeds = jnp.concatenate([q_start[None], q_ref[None], lo + (hi - lo) * u])
+    draws = lo + (hi - lo) * u
+    seeds = draws if first is not None else jnp.concatenate([q_start[None], q_ref[None], draws])
     solve = lambda q0: hand_pose_ik(robot, q0, q_ref, goal_pos, goal_x, goal_z, d_ho, lo, hi,  # noqa: E731
                                     steps, weight, pos_scale=pos_scale, ori_scale=ori_scale)
     Q, R = jax.vmap(solve)(seeds)  # (S, 2, 7), (S, 2)
+    if first is not None:
+        Q, R = jnp.concatenate([first[0][None], Q]), jnp.concatenate([first[1][None], R])
     dist = jnp.sum((Q - q_ref) ** 2, axis=2)
     score = jnp.where(R < tol, dist, 1e6 + R)
     best = jnp.argmin(score, axis=0)  # (2,)

@@ -177,6 +177,9 @@ def _ik_args(program, x0):
 
 _IK_FIRST = Exported("ik-first", jax.vmap(lambda a: ik.hand_pose_ik(*a)))
 _IK_MULTI = Exported("ik-multi", jax.vmap(lambda a, seed: ik.multi_start_ik(*a, seed=seed), (0, None)))
+_IK_DRAWS = Exported("ik-draws", jax.vmap(lambda lane: ik.multi_start_ik(*lane[0], first=lane[1])))
+"""The multi-start IK after `_IK_FIRST` where a lane's start is its θ_ref: only the random draws
+solved, the first IK's point one of the candidates (ik.multi_start_ik's `first`)."""
 
 
 def ik_start_many(programs, x0s, seed: int = 0) -> list:
@@ -186,25 +189,32 @@ def ik_start_many(programs, x0s, seed: int = 0) -> list:
     multi-start IK alone, with that seed's random starts (a retry)."""
     args = [_ik_args(p, x) for p, x in zip(programs, x0s)]
     infos = [{"method": "ik", "starts": 1, "time_s": 0.0, "compile_time_s": 0.0} for _ in args]
-    qs, todo = [None] * len(args), list(range(len(args)))
-    calls = [(_IK_MULTI, (seed,))] if seed else [(_IK_FIRST, ()), (_IK_MULTI, (0,))]
-    for fn, extra in calls:
-        if not todo:
-            break
-        outs, t, tc = nlp.map_lanes(fn, [args[i] for i in todo], *extra)
-        left = []
+    qs, firsts = [None] * len(args), [None] * len(args)
+
+    def run(fn, todo, lanes, *extra):
+        outs, t, tc = nlp.map_lanes(fn, lanes, *extra)
         for k, (i, (q, res)) in enumerate(zip(todo, outs)):
             info = infos[i]
             info["time_s"] += t / len(todo)
             info["compile_time_s"] += tc if k == 0 else 0.0
-            qs[i] = q.ravel()
+            qs[i], firsts[i] = q.ravel(), (q, res)
             info["residuals"] = res.tolist()
             info["converged"] = bool(onp.all(res < ik.CONVERGED))
-            if fn is _IK_MULTI:
+            if fn is not _IK_FIRST:
                 info["starts"] = 2 + ik.MULTI_START_RANDOM
-            if not info["converged"]:
-                left.append(i)
-        todo = left
+        return [i for i in todo if not infos[i]["converged"]]
+
+    if seed:
+        run(_IK_MULTI, list(range(len(args))), args, seed)
+        return list(zip(qs, infos))
+    left = run(_IK_FIRST, list(range(len(args))), args)
+    # a lane whose start is its θ_ref has solved two of the multi-start's starts already
+    same = [i for i in left if onp.array_equal(args[i][1], args[i][2])]
+    other = [i for i in left if i not in same]
+    if same:
+        run(_IK_DRAWS, same, [(args[i], firsts[i]) for i in same])
+    if other:
+        run(_IK_MULTI, other, [args[i] for i in other], 0)
     return list(zip(qs, infos))
 
 

@@ -187,6 +187,28 @@ def test_hand_kkt_is_the_kkt_point_of_p_a_with_its_hand_rows_alone():
     onp.testing.assert_allclose(onp.concatenate([z[:, 0], z[:, 1]]), sol.mult_g, rtol=1e-3)
 
 
+def test_multi_start_after_the_first_ik_equals_every_start_solved():
+    """Where a P#a's start is its θ_ref (the planner's), `strategies.ik_start` solves only the
+    multi-start's random draws after its first IK (`ik.multi_start_ik`'s `first`): the same point as
+    the multi-start with both given starts solved again (Task 2's P1a1, whose first IK from home does
+    not converge); a start away from θ_ref takes the whole multi-start."""
+    from jaxplan.tasks import TaskPlanner
+
+    planner = TaskPlanner("task2", movements=1, dry=True)
+    planner.plan()
+    posed = next(p for p in planner.posed if p.name == "P1a1")
+    p = posed.program
+    rng = onp.random.default_rng(3)
+    for x0 in (posed.x0, onp.clip(posed.x0 + rng.normal(0.0, 0.05, 14), p.lower, p.upper)):
+        args = strategies._ik_args(p, x0)
+        assert onp.array_equal(args[1], args[2]) == (x0 is posed.x0)
+        x_ik, info = strategies.ik_start(p, x0)
+        assert info["starts"] == 2 + ik.MULTI_START_RANDOM and info["converged"]
+        q, r = ik.multi_start_ik_jit(*args)
+        onp.testing.assert_allclose(x_ik, onp.asarray(q).ravel(), rtol=0, atol=1e-10)
+        onp.testing.assert_allclose(info["residuals"], onp.asarray(r), rtol=1e-6, atol=1e-12)
+
+
 def test_a_lane_that_fails_from_its_hand_start_is_solved_from_its_ik_point():
     """strategies.solve_final_many: where the solve from the hand rows' KKT start fails, the lane is
     solved again from its IK point (as without the start), its first status recorded."""
