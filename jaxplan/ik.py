@@ -50,13 +50,15 @@ def _box_newton(A, rhs, q, lo, hi, held):
         return jnp.linalg.solve(jnp.where(rows[:, None], eye, A),
                                 jnp.where(rows, jnp.concatenate([target, jnp.zeros(k - n, A.dtype)]), rhs))
 
-    def bound_round(cr, _):
-        fx, target = cr
+    def bound_round(cr):  # a round that stops no joint changes nothing after it: the rounds end there
+        fx, target, k, _ = cr
         qn = q + solve(fx, target)[:n]
         below, above = ~fx & (qn < lo), ~fx & (qn > hi)
-        return (fx | below | above, jnp.where(below, lo - q, jnp.where(above, hi - q, target))), None
+        return (fx | below | above, jnp.where(below, lo - q, jnp.where(above, hi - q, target)), k + 1,
+                jnp.any(below | above))
 
-    (fx, target), _ = jax.lax.scan(bound_round, (held, jnp.zeros_like(q)), None, length=BOUND_ROUNDS)
+    fx, target, _, _ = jax.lax.while_loop(lambda c: (c[2] < BOUND_ROUNDS) & c[3], bound_round,
+                                          (held, jnp.zeros_like(q), 0, jnp.asarray(True)))
     return solve(fx, target), fx
 
 
@@ -90,23 +92,23 @@ def hand_pose_ik(robot, q_start, q_ref, goal_pos, goal_x, goal_z, d_ho, lo, hi, 
     weights = [jnp.broadcast_to(jnp.asarray(v, q_start.dtype), q_start.shape) for v in (weight, final_weight)]
 
     def step(i, carry):
-        q, damp = carry
+        q, damp, r = carry  # r = res(q), carried from the step that chose q
         w = jnp.where(i < steps // 2, *weights)
-        r = res(q)
         J = jax.vmap(jax.jacfwd(arm_res, argnums=1))(sides, q)  # (2, 9, 7): each hand on its own arm
         A = jnp.einsum("sri,srj->sij", J, J) + (w[:, :, None] + damp[:, None, None]) * eye
         b = jnp.einsum("sri,sr->si", J, r) + w * (q - q_ref)
         fixed = ((q <= lo) & (b > 0)) | ((q >= hi) & (b < 0))
         dq, _ = jax.vmap(_box_newton)(A, -b, q, lo, hi, fixed)
         q_new = jnp.clip(q + dq, lo, hi)
-        better = cost(res(q_new), q_new, w) < cost(r, q, w)
-        q = jnp.where(better[:, None], q_new, q)
+        r_new = res(q_new)
+        better = cost(r_new, q_new, w) < cost(r, q, w)
+        q, r = jnp.where(better[:, None], q_new, q), jnp.where(better[:, None], r_new, r)
         damp = jnp.clip(jnp.where(better, damp * 0.3, damp * 10.0), 1e-9, 1e6)
-        return q, damp
+        return q, damp, r
 
     q0 = jnp.clip(q_start, lo, hi)
-    q, _ = jax.lax.fori_loop(0, steps, step, (q0, jnp.full(q_start.shape[0], 1e-2, q_start.dtype)))
-    return q, jnp.linalg.norm(res(q), axis=1)
+    q, _, r = jax.lax.fori_loop(0, steps, step, (q0, jnp.full(q_start.shape[0], 1e-2, q_start.dtype), res(q0)))
+    return q, jnp.linalg.norm(r, axis=1)
 
 
 def multi_start_ik(robot, q_start, q_ref, goal_pos, goal_x, goal_z, d_ho, lo, hi,
