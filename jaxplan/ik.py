@@ -196,46 +196,52 @@ def _arm_kkt(robot, side: int, q0, q_ref, lam, goal_pos, goal_x, goal_z, d_ho, b
         return jnp.concatenate([jnp.where(fixed, 0.0, gL), c(q)]), fixed, gL
 
     q, z = _arm_predicted(resid, q0, q_ref, lam, beta, delta, lo, hi)
-    def held_kkt(q, z, held):
+    def held_at(gL, cq, q, held):
         """(F with the joints in `held` at their bounds, held joints whose multiplier ∇_q L has the
-        wrong sign: lower bound ∇L < 0, upper ∇L > 0, ∇_q L)."""
-        gL = jax.grad(lagr)(q, z)
+        wrong sign: lower bound ∇L < 0, upper ∇L > 0) from ∇_q L = gL and c = cq at q."""
         wrong = held & (((q <= lo) & (gL < 0)) | ((q >= hi) & (gL > 0)))
-        return jnp.concatenate([jnp.where(held, 0.0, gL), c(q)]), wrong, gL
+        return jnp.concatenate([jnp.where(held, 0.0, gL), cq]), wrong
 
     def step(carry):
-        q, z, held, i, _, F, _ = carry
+        q, z, held, i, _, F, _, gL, cq = carry  # gL = ∇_q L(q, z), cq = c(q): carried from the last step
         G = jax.jacfwd(c)(q)
         A0 = jnp.block([[jax.hessian(lagr)(q, z), G.T], [G, jnp.zeros((2, 2), q.dtype)]])
-        du, fx = _box_newton(A0, -jnp.concatenate([jax.grad(lagr)(q, z), c(q)]), q, lo, hi, held)
-        n0 = jnp.linalg.norm(held_kkt(q, z, fx)[0])
+        du, fx = _box_newton(A0, -jnp.concatenate([gL, cq]), q, lo, hi, held)
+        n0 = jnp.linalg.norm(held_at(gL, cq, q, fx)[0])
         trial = lambda a: (jnp.clip(q + a * du[:7], lo, hi), z + a * du[7:])  # noqa: E731
 
-        def worse(c_):  # backtracking while the trial's ‖F‖ has not decreased enough
-            a, k, _ = c_
-            return (k < KKT_BACKTRACKS) & ~(jnp.linalg.norm(held_kkt(*trial(a), fx)[0]) < (1.0 - 1e-4 * a) * n0)
+        def at(a):  # the trial's ∇_q L, c and whether its ‖F‖ decreased enough
+            qt, zt = trial(a)
+            gt, ct = jax.grad(lagr)(qt, zt), c(qt)
+            return gt, ct, jnp.linalg.norm(held_at(gt, ct, qt, fx)[0]) < (1.0 - 1e-4 * a) * n0
 
-        a, k, _ = jax.lax.while_loop(worse, lambda c_: (0.5 * c_[0], c_[1] + 1, c_[2]),
-                                     (jnp.asarray(1.0, q.dtype), 0, 0))
+        def halve(c_):  # backtracking while the trial's ‖F‖ has not decreased enough
+            a, k = 0.5 * c_[0], c_[1] + 1
+            return (a, k) + at(a)
+
+        one = jnp.asarray(1.0, q.dtype)
+        a, k, gt, ct, _ = jax.lax.while_loop(lambda c_: (c_[1] < KKT_BACKTRACKS) & ~c_[4], halve, (one, 0) + at(one))
         q2, z2 = trial(a)
         good = k < KKT_BACKTRACKS
         q, z = jnp.where(good, q2, q), jnp.where(good, z2, z)
+        gL, cq = jnp.where(good, gt, gL), jnp.where(good, ct, cq)
         held = jnp.where(good, fx & ((q <= lo) | (q >= hi)), held)
-        F, wrong, gL = held_kkt(q, z, held)
+        F, wrong = held_at(gL, cq, q, held)
         # solved with these joints held: let go of those whose bound pulls (then step again)
         let_go = wrong & (jnp.max(jnp.abs(F)) <= 0.1 * KKT_TOL)
         F = jnp.where(jnp.concatenate([let_go, jnp.zeros(2, bool)]), jnp.concatenate([gL, F[7:]]), F)
-        return q, z, held & ~let_go, i + 1, good, F, wrong & ~let_go
+        return q, z, held & ~let_go, i + 1, good, F, wrong & ~let_go, gL, cq
 
     def running(carry):
-        _, _, _, i, moved, F, wrong = carry
+        _, _, _, i, moved, F, wrong, _, _ = carry
         return (i < steps) & moved & ((jnp.max(jnp.abs(F)) > 0.1 * KKT_TOL) | jnp.any(wrong))
 
     # every joint at a bound is held there first; one whose multiplier has the wrong sign at the
     # solution of the held system is let go (an active-set Newton method on the bounds)
     held = (q <= lo) | (q >= hi)
-    start = (q, z, held, 0, jnp.asarray(True)) + held_kkt(q, z, held)[:2]
-    q, z, _, _, _, _, _ = jax.lax.while_loop(running, step, start)
+    gL0, c0 = jax.grad(lagr)(q, z), c(q)
+    start = (q, z, held, 0, jnp.asarray(True)) + held_at(gL0, c0, q, held) + (gL0, c0)
+    q, z, _, _, _, _, _, _, _ = jax.lax.while_loop(running, step, start)
     F, fixed, gL = kkt(q, z)
     # second-order sufficiency: ∇²L positive definite on the free joints' null space of ∇c
     free = (~fixed).astype(q.dtype)
