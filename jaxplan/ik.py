@@ -188,13 +188,6 @@ def _arm_kkt(robot, side: int, q0, q_ref, lam, goal_pos, goal_x, goal_z, d_ho, b
     def lagr(q, z):
         return jnp.sum(lam * (q - q_ref) ** 2) + z @ c(q)
 
-    def kkt(q, z):
-        """(F, fixed, ∇_q L): F the KKT residual (∇L on the free joints, c), fixed the joints at a
-        bound that ∇L pushes out of the box."""
-        gL = jax.grad(lagr)(q, z)
-        fixed = ((q <= lo) & (gL > 0)) | ((q >= hi) & (gL < 0))
-        return jnp.concatenate([jnp.where(fixed, 0.0, gL), c(q)]), fixed, gL
-
     q, z = _arm_predicted(resid, q0, q_ref, lam, beta, delta, lo, hi)
     def held_at(gL, cq, q, held):
         """(F with the joints in `held` at their bounds, held joints whose multiplier ∇_q L has the
@@ -241,8 +234,10 @@ def _arm_kkt(robot, side: int, q0, q_ref, lam, goal_pos, goal_x, goal_z, d_ho, b
     held = (q <= lo) | (q >= hi)
     gL0, c0 = jax.grad(lagr)(q, z), c(q)
     start = (q, z, held, 0, jnp.asarray(True)) + held_at(gL0, c0, q, held) + (gL0, c0)
-    q, z, _, _, _, _, _, _, _ = jax.lax.while_loop(running, step, start)
-    F, fixed, gL = kkt(q, z)
+    q, z, _, _, _, _, _, gL, cq = jax.lax.while_loop(running, step, start)
+    # the KKT residual F (∇L on the free joints, c); fixed: the joints at a bound that ∇L pushes out
+    fixed = ((q <= lo) & (gL > 0)) | ((q >= hi) & (gL < 0))
+    F = held_at(gL, cq, q, fixed)[0]
     # second-order sufficiency: ∇²L positive definite on the free joints' null space of ∇c
     free = (~fixed).astype(q.dtype)
     G = jax.jacfwd(c)(q) * free
