@@ -4,7 +4,8 @@ Sequential linearization (SQP): at x_k solve the least-distance QP
   min Σ w (x − x̄)²  s.t.  g(x_k) + J(x_k)(x − x_k) ≥ 0,  lo ≤ x ≤ hi
 exactly, by Lawson & Hanson's LDP reduction to non-negative least squares (their NNLS active-set
 method, here in JAX with a passive set of fixed capacity), which also gives the QP's multipliers;
-from the second step on the NNLS starts on the previous step's active set. The QP's quadratic term
+from the second step on the NNLS starts on the previous step's active set. The LDP's matrix is never
+formed (`LdpMatrix`: its columns and products through the rows' Jacobian). The QP's quadratic term
 is the objective's (Gauss–Newton) until a step keeps its active set; from then on a damped BFGS
 model of the Lagrangian's curvature (the rows' included), which the objective alone leaves out and
 which made the Gauss–Newton steps converge only linearly (`LdpConfig.quasi_newton`). Near a solution whose
@@ -86,15 +87,70 @@ class LdpConfig:
 # --------------------------------------------------------------------------- NNLS (Lawson & Hanson)
 
 
+@pytree_dataclass
+class LdpMatrix:
+    """E = [Gᵀ; hᵀ] (n + 1, M) of a step's LDP, G = A S, h = b − A x_c, where the rows A x' ≥ b are
+    c (g + J (x' − x)) ≥ 0, x' ≥ lo, −x' ≥ −hi (M = m + 2n; a row off `free` is 0 ≥ 0). Neither E
+    nor A is formed: columns and products are taken through J (m, n) (a step's rows are thousands,
+    its passive set at most a few tens)."""
+
+    J: jnp.ndarray
+    scale: jnp.ndarray
+    """(m,) c: the rows' scale."""
+    free: jnp.ndarray
+    """(M,) bool: the rows that count (the finite bounds among the last 2n)."""
+    b: jnp.ndarray
+    """(M,), 0 off `free`."""
+    S: jnp.ndarray
+    center: jnp.ndarray
+
+    @property
+    def shape(self):
+        return self.J.shape[1] + 1, self.b.shape[0]
+
+    def rows(self, idx):
+        """A[idx] ((K, n))."""
+        m, n = self.J.shape
+        e = (idx[:, None] - m) % n == jnp.arange(n)[None, :]
+        Ai = jnp.where((idx < m + n)[:, None], 1.0, -1.0) * e
+        if m:  # (no rows: bounds alone)
+            j = jnp.clip(idx, 0, m - 1)
+            Ai = jnp.where((idx < m)[:, None], self.scale[j][:, None] * self.J[j], Ai)
+        return jnp.where(self.free[idx][:, None], Ai, 0.0)
+
+    def matvec(self, u):
+        """A u ((M,))."""
+        return jnp.where(self.free, jnp.concatenate([self.scale * (self.J @ u), u, -u]), 0.0)
+
+    def cols(self, idx):
+        """E[:, idx] ((n + 1, K))."""
+        Ai = self.rows(idx)
+        return jnp.concatenate([(Ai @ self.S).T, (self.b[idx] - Ai @ self.center)[None, :]])
+
+    def rmatvec(self, v):
+        """Eᵀ v ((M,)) = A (S v_{:n} − x_c v_n) + b v_n."""
+        n = self.S.shape[0]
+        return self.matvec(self.S @ v[:n] - self.center * v[n]) + self.b * v[n]
+
+    def bound(self):
+        """An upper bound on max|E| (|a_i S_j| ≤ ‖a_i‖ ‖S_j‖), E not formed."""
+        m = self.J.shape[0]
+        norms = jnp.abs(self.scale) * jnp.sqrt(jnp.sum(self.J * self.J, axis=1))
+        a = jnp.maximum(jnp.max(jnp.where(self.free[:m], norms, 0.0), initial=0.0),
+                        jnp.any(self.free[m:]).astype(norms.dtype))
+        cols = jnp.sqrt(jnp.max(jnp.sum(self.S * self.S, axis=0)))
+        return jnp.maximum(a * cols, jnp.max(jnp.abs(self.b - self.matvec(self.center))))
+
+
 def _passive_lsq(E, f, d, idx, valid):
     """min ‖E_P z − f‖² + Σ_P d z² over the passive slots (idx (K,), valid (K,)); 0 on empty slots.
     By the R of a QR of [E_P f; diag(√d) 0] (empty slots: a unit row, so z = 0 there): its last
     column is Qᵀ[f; 0], so Q is never formed (LAPACK's orgqr left out: 38 → 22 µs a solve at K = 47)."""
     K = idx.shape[0]
-    A = E[:, idx] * valid[None, :]
+    A = E.cols(idx) * valid[None, :]
     reg = jnp.where(valid, jnp.sqrt(d[idx]), 1.0)
     top = jnp.concatenate([A, f[:, None]], axis=1)
-    bottom = jnp.concatenate([jnp.diag(reg), jnp.zeros((K, 1), E.dtype)], axis=1)
+    bottom = jnp.concatenate([jnp.diag(reg), jnp.zeros((K, 1), A.dtype)], axis=1)
     r = jnp.linalg.qr(jnp.concatenate([top, bottom], axis=0), mode="r")
     z = solve_triangular(r[:K, :K], r[:K, K])
     return jnp.where(valid, z, 0.0)
@@ -112,14 +168,14 @@ class Nnls:
     warm: jnp.ndarray
 
 
-def nnls(E, f, free, d, idx0, valid0) -> Nnls:
+def nnls(E: LdpMatrix, f, free, d, idx0, valid0) -> Nnls:
     """Lawson & Hanson's active-set method for min ‖E u − f‖² + Σ d u² s.t. u ≥ 0, u_j = 0 where
-    ~free: E (k, M), f (k,), free (M,) bool, d (M,) ≥ 0 (0: a plain column). The passive set holds at
+    ~free: E (k, M) an LdpMatrix, f (k,), free (M,) bool, d (M,) ≥ 0 (0: a plain column). The passive set holds at
     most K = len(idx0) columns; it starts on the slots idx0 where valid0 (a guess, taken where its
     least-squares solution is positive, else the method starts from u = 0)."""
     k, M = E.shape
     K = idx0.shape[0]
-    tol = 10.0 * jnp.finfo(E.dtype).eps * max(k, M) * jnp.maximum(1.0, jnp.max(jnp.abs(E)))
+    tol = 10.0 * jnp.finfo(f.dtype).eps * max(k, M) * jnp.maximum(1.0, E.bound())
     z0 = _passive_lsq(E, f, d, idx0, valid0)
     warm = jnp.any(valid0) & jnp.all(jnp.where(valid0, z0 > 0.0, True))
     valid = valid0 & warm
@@ -127,7 +183,7 @@ def nnls(E, f, free, d, idx0, valid0) -> Nnls:
     idx = jnp.where(valid, idx0, 0)
 
     def dual(idx, valid, u):  # −∇ of ½‖E u − f‖² + ½ Σ d u², on the free columns outside the passive set
-        w = E.T @ (f - E[:, idx] @ (u * valid))
+        w = E.rmatvec(f - E.cols(idx) @ (u * valid))
         inside = jnp.zeros(M, bool).at[idx].max(valid)
         return jnp.where(free & ~inside, w, -jnp.inf)
 
@@ -207,31 +263,26 @@ def ldp_step(g, J, x, w, xbar, lo, hi, row_scale=None, row_ok=None, warm=None, r
     free = jnp.concatenate([jnp.ones(m, bool) if row_ok is None else jnp.asarray(row_ok, bool), has_lo, has_hi])
     eye = jnp.eye(n)
     # rows A x' >= b: c(g + J(x' − x)) >= 0, x' >= lo, −x' >= −hi (only the finite bounds are free)
-    A = jnp.concatenate([c[:, None] * J, eye, -eye])
-    b = jnp.concatenate([c * (J @ x - g), lo, -hi])
-    A, b = jnp.where(free[:, None], A, 0.0), jnp.where(free, b, 0.0)  # an infinite bound's row: 0 ≥ 0
-    if metric is None:  # x' = x̄ + s·y: min ‖y‖² s.t. G y >= h; its dual: NNLS of E = [Gᵀ; hᵀ], f = e_n
-        s = 1.0 / jnp.sqrt(w)
-        center, G = xbar, A * s[None, :]
-        x_of = lambda y: center + s * y  # noqa: E731
-    else:  # M = L Lᵀ: the model is (x' − x_c)ᵀ M (x' − x_c) + const, x_c = x − M⁻¹ w (x − x̄); x' = x_c + L⁻ᵀ y
+    b = jnp.where(free, jnp.concatenate([c * (J @ x - g), lo, -hi]), 0.0)  # an infinite bound's row: 0 ≥ 0
+    # x' = x_c + S y: min ‖y‖² s.t. G y >= h (G = A S, h = b − A x_c); its dual: NNLS of E = [Gᵀ; hᵀ], f = e_n
+    if metric is None:  # the objective's model: S = diag(1/√w), x_c = x̄
+        S, center = jnp.diag(1.0 / jnp.sqrt(w)), xbar
+    else:  # M = L Lᵀ: the model is (x' − x_c)ᵀ M (x' − x_c) + const, x_c = x − M⁻¹ w (x − x̄), S = L⁻ᵀ
         S = solve_triangular(jnp.linalg.cholesky(metric), eye, lower=True).T
         center = x - S @ (S.T @ (w * (x - xbar)))
-        G = A @ S
-        x_of = lambda y: center + S @ y  # noqa: E731
-    h = b - A @ center
-    E = jnp.concatenate([G.T, h[None, :]])
+    x_of = lambda y: center + S @ y  # noqa: E731
+    E = LdpMatrix(J=J, scale=c, free=free, b=b, S=S, center=center)
     f = jnp.zeros(n + 1).at[n].set(1.0)
-    d = jnp.zeros(A.shape[0]) if relax is None else jnp.concatenate([jnp.asarray(relax), jnp.zeros(2 * n)])
+    d = jnp.zeros(m + 2 * n) if relax is None else jnp.concatenate([jnp.asarray(relax), jnp.zeros(2 * n)])
     idx0, valid0 = (jnp.zeros(n + 1, int), jnp.zeros(n + 1, bool)) if warm is None else warm
     sol = nnls(E, f, free, d, idx0, valid0)
-    r = E[:, sol.idx] @ (sol.u * sol.valid) - f
+    r = E.cols(sol.idx) @ (sol.u * sol.valid) - f
     gap = -r[n]
     ok = sol.converged & (gap >= INCONSISTENT) & jnp.all(jnp.isfinite(r))
     gap = jnp.where(ok, gap, 1.0)
     y = r[:n] / gap  # Lawson & Hanson: y = −r[:n] / r[n]
     # multipliers for the model ‖y‖² (Σ w (x − x̄)² without a metric; LDP's own are for ½‖y‖²)
-    mu = jnp.zeros(A.shape[0]).at[sol.idx].add(jnp.where(sol.valid, 2.0 * sol.u / gap, 0.0))
+    mu = jnp.zeros(m + 2 * n).at[sol.idx].add(jnp.where(sol.valid, 2.0 * sol.u / gap, 0.0))
     mu = jnp.where(ok, mu, 0.0)
     return LdpStep(x=x_of(y), mult_g=c * mu[:m], mult_lo=mu[m:m + n], mult_hi=mu[m + n:], ok=ok,
                    idx=sol.idx, valid=sol.valid & ok, warm=sol.warm & ok)
@@ -283,13 +334,23 @@ def _small(move, x, tol):
     return move <= tol * (1.0 + jnp.max(jnp.abs(x)))
 
 
+def _jt(J, idx, valid, mult):
+    """Jᵀ mult (n,) for multipliers mult (m,) that are 0 outside the active slots idx where valid
+    (a QP's: slots ≥ m are bounds), from those rows alone."""
+    if not J.shape[0]:
+        return jnp.zeros(J.shape[1], J.dtype)
+    on = valid & (idx < J.shape[0])
+    j = jnp.where(on, idx, 0)
+    return jnp.where(on, mult[j], 0.0) @ J[j]
+
+
 def _bfgs(st, J, w):
     """The QP's metric M ≈ ∇²L/2 at x = st["x"]: st["metric"] updated by Powell's damped BFGS with
     the step s = x − x_prev and y = 2w∘s − (J − J_prev)ᵀμ (μ: the multipliers of the QP at x_prev,
     whose solution x is), where that QP kept the active set of the one before it (`stable`: the
     curvature then is the active rows'); else unchanged. Also whether a model is in use (modeled)."""
     M, sv = st["metric"], st["x"] - st["x_prev"]
-    yv = 2.0 * w * sv - (J.T @ st["mult_g"] - st["jtmu_prev"])
+    yv = 2.0 * w * sv - (_jt(J, st["idx"], st["valid"], st["mult_g"]) - st["jtmu_prev"])
     B = 2.0 * M
     Bs = B @ sv
     sBs, sy = sv @ Bs, sv @ yv
@@ -362,7 +423,7 @@ def steps(linearize, x0, w, xbar, lo, hi, row_scale=None, row_ok=None, cfg: LdpC
         if cfg.quasi_newton:  # for the next update: this step's x, Jᵀμ, and whether it kept its active set
             new["metric"] = metric
             new["x_prev"] = jnp.where(take, x, st["x_prev"])
-            new["jtmu_prev"] = jnp.where(take, J.T @ s.mult_g, st["jtmu_prev"])
+            new["jtmu_prev"] = jnp.where(take, _jt(J, s.idx, s.valid, s.mult_g), st["jtmu_prev"])
             new["stable"] = take & s.warm & st["best"]
             new["modeled"] = modeled
         new["failed"] = do_elastic & ~e.ok

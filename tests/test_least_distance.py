@@ -85,6 +85,32 @@ def test_ldp_step_satisfies_the_kkt_conditions_of_its_qp(seed, with_metric):
         assert onp.abs(diag.x - s.x).max() < 1e-10 and onp.abs(diag.mult_g - s.mult_g).max() < 1e-8
 
 
+@pytest.mark.parametrize("seed", range(3))
+def test_the_ldp_matrix_is_the_dense_one_it_never_forms(seed):
+    """LdpMatrix's columns, Eᵀv and Jᵀμ from the active rows equal the dense E = [(A S)ᵀ; (b − A x_c)ᵀ]
+    (rows off `free` and infinite bounds zero), and its bound is at least max|E|."""
+    rng = onp.random.default_rng(seed)
+    n, m = 4, 9
+    J, scale = rng.normal(size=(m, n)), rng.uniform(0.1, 10.0, m)
+    S, center = rng.normal(size=(n, n)), rng.normal(size=n)
+    free = onp.concatenate([rng.uniform(size=m) < 0.7, [True, False, True, True], [False, True, True, True]])
+    b = onp.where(free, rng.normal(size=m + 2 * n), 0.0)
+    A = onp.where(free[:, None], onp.concatenate([scale[:, None] * J, onp.eye(n), -onp.eye(n)]), 0.0)
+    E = onp.concatenate([(A @ S).T, (b - A @ center)[None, :]])
+    L = least_distance.LdpMatrix(J=jnp.asarray(J), scale=jnp.asarray(scale), free=jnp.asarray(free),
+                                 b=jnp.asarray(b), S=jnp.asarray(S), center=jnp.asarray(center))
+    idx = onp.array([0, m - 1, m, m + n - 1, m + n, m + 2 * n - 1, 3])
+    assert L.shape == E.shape
+    assert onp.abs(onp.asarray(L.cols(jnp.asarray(idx))) - E[:, idx]).max() < 1e-12
+    v = rng.normal(size=n + 1)
+    assert onp.abs(onp.asarray(L.rmatvec(jnp.asarray(v))) - E.T @ v).max() < 1e-12
+    assert float(L.bound()) >= onp.abs(E).max()
+    valid = onp.array([True, True, True, False, True, True, True])
+    mult = onp.zeros(m)
+    mult[[0, m - 1, 3]] = rng.uniform(size=3)
+    assert onp.abs(onp.asarray(least_distance._jt(J, idx, valid, mult)) - J.T @ mult).max() < 1e-12
+
+
 @pytest.mark.parametrize("seed", range(4))
 def test_ldp_step_on_the_previous_active_set_is_the_qps_solution(seed):
     """A step started on the active set of the step before (a nearby QP) gives the NNLS solution and
