@@ -78,9 +78,27 @@ def make_boxes(center, rotation, size, model: str = "box") -> Boxes:
     )
 
 
+def mm(A, B):
+    """Matrix product of small matrices as a sum of outer-product terms, term by term: elementwise
+    operations that XLA fuses on CPU (a `dot` per 4x4 product is a separate kernel call, the main
+    cost of small-kernel FK, and a reduction over the short axis runs slower than the terms)."""
+    out = A[..., :, 0, None] * B[..., None, 0, :]
+    for k in range(1, A.shape[-1]):
+        out = out + A[..., :, k, None] * B[..., None, k, :]
+    return out
+
+
+def mv(A, v):
+    """Matrix-vector product A·v, term by term (see `mm`)."""
+    out = A[..., 0] * v[..., 0, None]
+    for k in range(1, A.shape[-1]):
+        out = out + A[..., k] * v[..., k, None]
+    return out
+
+
 def _local(point, box: Boxes):
     """Rᵀ(p − c): a point (3,) in the box frame, mm."""
-    return jnp.sum(box.rotation * (point - box.center)[:, None], axis=0)
+    return mv(box.rotation.T, point - box.center)
 
 
 def sphere_ellipsoid_clearance(sphere, box: Boxes, eps=0.0):
@@ -115,7 +133,7 @@ def _gap_gradient(point, box: Boxes):
 
 def _box_distance_gradient(point, box: Boxes):
     """∇sd (3,) = R ∂sd/∂l."""
-    return jnp.sum(box.rotation * _gap_gradient(point, box)[0][None, :], axis=1)
+    return mv(box.rotation, _gap_gradient(point, box)[0])
 
 
 def _box_gradient_tangent(grad, point, t, box: Boxes):
@@ -126,9 +144,9 @@ def _box_gradient_tangent(grad, point, t, box: Boxes):
     out2 = jnp.sum(jnp.maximum(q, 0.0) ** 2)
     outside = out2 > 0.0
     inv = jnp.where(outside, 1.0 / jnp.sqrt(jnp.where(outside, out2, 1.0)), 0.0)
-    tl = jnp.sum(box.rotation * t[:, None], axis=0)  # Rᵀ t
+    tl = mv(box.rotation.T, t)  # Rᵀ t
     hl = inv * (jnp.where(q > 0.0, tl, 0.0) - u * jnp.dot(u, tl))
-    return jnp.sum(box.rotation * hl[None, :], axis=1)
+    return mv(box.rotation, hl)
 
 
 box_distance_gradient = variable_rule(_box_distance_gradient, _box_gradient_tangent)

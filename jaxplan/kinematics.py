@@ -12,6 +12,7 @@ import numpy as onp
 
 from ._jvp import variable_rule
 from ._pytree import pytree_dataclass
+from .geometry import mm, mv
 from .robot import ARM_DOF, BarrettHand, Robot, SphereRadii, arm_slice, hand_slice
 
 NUM_ARM_SPHERES = 15
@@ -25,17 +26,6 @@ def rot_x(a):
 def rot_z(a):
     c, s = jnp.cos(a), jnp.sin(a)
     return jnp.array([[c, -s, 0.0], [s, c, 0.0], [0.0, 0.0, 1.0]])
-
-
-def mm(A, B):
-    """Matrix product of small matrices as broadcast-and-sum, which XLA fuses on CPU (a `dot` per
-    4x4 product is a separate kernel call, the main cost of small-kernel FK)."""
-    return jnp.sum(A[..., :, :, None] * B[..., None, :, :], axis=-2)
-
-
-def mv(A, v):
-    """Matrix-vector product A·v as broadcast-and-sum (see `mm`)."""
-    return jnp.sum(A * v[..., None, :], axis=-1)
 
 
 def homogeneous(R, p):
