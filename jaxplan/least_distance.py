@@ -71,8 +71,11 @@ class LdpConfig:
     """Options of the steps (static: part of the compiled loop)."""
 
     max_steps: int = MAX_STEPS
-    tol: float = 1e-9
-    """The steps stop when one moves x by less than tol·(1 + max|x|)."""
+    tol: float = 1e-8
+    """The steps stop when one moves x by less than tol·(1 + max|x|). 1e-9 until session 28: 1e-8
+    takes Task 2's plan 115 → 105 steps with every P#b still solved in 0 IPM iterations, both tasks'
+    objectives on both solvers the same to 10 digits, and 16 perturbed Task 2 movement-1 cases the
+    same IPM iterations and objectives (12 digits)."""
     max_elastic: int = MAX_ELASTIC
     radius: float = ELASTIC_RADIUS
     rho: float = ELASTIC_RHO
