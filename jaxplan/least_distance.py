@@ -171,9 +171,9 @@ class Nnls:
     warm: jnp.ndarray
 
 
-def nnls(E: LdpMatrix, f, free, d, idx0, valid0) -> Nnls:
-    """Lawson & Hanson's active-set method for min ‖E u − f‖² + Σ d u² s.t. u ≥ 0, u_j = 0 where
-    ~free: E (k, M) an LdpMatrix, f (k,), free (M,) bool, d (M,) ≥ 0 (0: a plain column). The passive set holds at
+def nnls(E: LdpMatrix, f, d, idx0, valid0) -> Nnls:
+    """Lawson & Hanson's active-set method for min ‖E u − f‖² + Σ d u² s.t. u ≥ 0, u_j = 0 off
+    E.free: E (k, M) an LdpMatrix, f (k,), d (M,) ≥ 0 (0: a plain column). The passive set holds at
     most K = len(idx0) columns; it starts on the slots idx0 where valid0 (a guess, taken where its
     least-squares solution is positive, else the method starts from u = 0)."""
     k, M = E.shape
@@ -188,7 +188,7 @@ def nnls(E: LdpMatrix, f, free, d, idx0, valid0) -> Nnls:
     def dual(idx, valid, u):  # −∇ of ½‖E u − f‖² + ½ Σ d u², on the free columns outside the passive set
         w = E.rmatvec(f - E.cols(idx) @ (u * valid))
         inside = jnp.zeros(M, bool).at[idx].max(valid)
-        return jnp.where(free & ~inside, w, -jnp.inf)
+        return jnp.where(E.free & ~inside, w, -jnp.inf)
 
     def inner(c):  # back onto u ≥ 0: move towards z until a passive u reaches 0, drop it
         idx, valid, u, z, it = c
@@ -278,7 +278,7 @@ def ldp_step(g, J, x, w, xbar, lo, hi, row_scale=None, row_ok=None, warm=None, r
     f = jnp.zeros(n + 1).at[n].set(1.0)
     d = jnp.zeros(m + 2 * n) if relax is None else jnp.concatenate([jnp.asarray(relax), jnp.zeros(2 * n)])
     idx0, valid0 = (jnp.zeros(n + 1, int), jnp.zeros(n + 1, bool)) if warm is None else warm
-    sol = nnls(E, f, free, d, idx0, valid0)
+    sol = nnls(E, f, d, idx0, valid0)
     r = E.cols(sol.idx) @ (sol.u * sol.valid) - f
     gap = -r[n]
     ok = sol.converged & (gap >= INCONSISTENT) & jnp.all(jnp.isfinite(r))
