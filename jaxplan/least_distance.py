@@ -52,11 +52,21 @@ MAX_ELASTIC = 20
 ELASTIC_RADIUS = 0.02
 ELASTIC_RHO = 1e4
 SETTLED = 1e-6
-"""Elastic steps: at most MAX_ELASTIC, each within ±ELASTIC_RADIUS of the point (x's units: 0.02
+"""Elastic steps: at most MAX_ELASTIC, the first within ±ELASTIC_RADIUS of the point (x's units: 0.02
 rad for joint angles), ELASTIC_RHO the price of the squared scaled violation; the least-distance
 steps after them give a start where their last move is under SETTLED·(1 + max|x|). Chosen on Task
 2's P2b (first sample set: 12 elastic steps to IPOPT's minimum) and the perturbed cases of
 benchmarks/throughput.py (README, "The planner")."""
+
+RADIUS_GROWTH = 2.0
+MAX_RADIUS = 0.16
+"""The elastic steps' radius Δ as a trust region's: after a step whose elastic objective φ (the QP's
+objective at the linearization's own rows, φ(x) = Σ w (x − x̄)² + ρ Σ min(0, c g)²) fell by more than
+3/4 of what its QP predicted, Δ ← min(RADIUS_GROWTH·Δ, MAX_RADIUS); by less than 1/4, Δ ←
+max(Δ / RADIUS_GROWTH, ELASTIC_RADIUS); the least-distance steps begin where one stays within the
+Δ of then. Session 29: Task 2's P2b (first sample set) 12 → 5 elastic steps and 6 → 8 least-distance
+steps to the same point (x within 4e-10); on the first-set P1b of 32 perturbed cases 2 more of 32
+lanes start (README, "The planner")."""
 
 ELASTIC_SLOTS = 32
 """Relaxed rows an elastic QP's active set may hold beyond the n + 1 of a least-distance QP (its
@@ -78,6 +88,10 @@ class LdpConfig:
     same IPM iterations and objectives (12 digits)."""
     max_elastic: int = MAX_ELASTIC
     radius: float = ELASTIC_RADIUS
+    radius_growth: float = RADIUS_GROWTH
+    """1: every elastic step within `radius` (before session 29)."""
+    max_radius: float = MAX_RADIUS
+    """(below `radius`: `radius`)"""
     rho: float = ELASTIC_RHO
     growth: float = GROWTH
     settled: float = SETTLED
@@ -374,8 +388,9 @@ def steps(linearize, x0, w, xbar, lo, hi, row_scale=None, row_ok=None, cfg: LdpC
     than `growth` times as far as the one before it is not taken (and the steps stop), unless the QP
     has a quasi-Newton model (`_bfgs`). While the
     linearization is inconsistent and no least-distance step was taken, up to `max_elastic`
-    `elastic_step`s are taken instead (0 turns them off), until a least-distance step stays within
-    the radius; the least-distance steps after them give a start only where they settle. live
+    `elastic_step`s are taken instead (0 turns them off), their radius a trust region's
+    (RADIUS_GROWTH), until a least-distance step stays within the radius; the least-distance steps
+    after them give a start only where they settle. live
     false: no step (a padding lane). Pure (one lax.while_loop; jit and vmap apply)."""
     x0 = jnp.asarray(x0, jnp.float64)
     n = x0.shape[0]
@@ -385,7 +400,14 @@ def steps(linearize, x0, w, xbar, lo, hi, row_scale=None, row_ok=None, cfg: LdpC
     zero = jnp.zeros((), int)
     init = dict(x=x0, mult_g=jnp.zeros(m), mult_lo=jnp.zeros(n), mult_hi=jnp.zeros(n), idx=jnp.zeros(K, int),
                 valid=jnp.zeros(K, bool), eidx=jnp.zeros(Ke, int), evalid=jnp.zeros(Ke, bool), moved=jnp.inf,
-                steps=zero, elastic=zero, best=False, done=~jnp.asarray(live, bool), failed=False)
+                steps=zero, elastic=zero, best=False, done=~jnp.asarray(live, bool), failed=False,
+                radius=jnp.asarray(cfg.radius, jnp.float64), phi=jnp.inf, predicted=0.0)
+    c = jnp.ones(m) if row_scale is None else jnp.asarray(row_scale)
+    cap = max(cfg.max_radius, cfg.radius)
+    counts = jnp.ones(m, bool) if row_ok is None else jnp.asarray(row_ok, bool)
+
+    def elastic_objective(x_new, v, rows):  # Σ w (x' − x̄)² + ρ Σ min(0, v)² over the rows (v: scaled values)
+        return jnp.sum(w * (x_new - xbar) ** 2) + cfg.rho * jnp.sum(jnp.where(rows, jnp.minimum(v, 0.0), 0.0) ** 2)
     if cfg.quasi_newton:  # the model's state (`_bfgs`)
         init.update(metric=jnp.diag(jnp.asarray(w, jnp.float64)), x_prev=x0, jtmu_prev=jnp.zeros(n), stable=False,
                     modeled=False)
@@ -393,14 +415,21 @@ def steps(linearize, x0, w, xbar, lo, hi, row_scale=None, row_ok=None, cfg: LdpC
     def body(st):
         x = st["x"]
         g, J = linearize(x)
+        # the radius as a trust region's: the last elastic step's actual against predicted reduction
+        phi = elastic_objective(x, c * g, counts)
+        ratio = (st["phi"] - phi) / jnp.where(st["predicted"] > 0.0, st["predicted"], 1.0)
+        after = (st["elastic"] > 0) & ~st["best"] & (st["predicted"] > 1e-10 * st["phi"])  # (not roundoff's)
+        radius = jnp.where(after & (ratio > 0.75), jnp.minimum(cfg.radius_growth * st["radius"], cap),
+                           jnp.where(after & (ratio < 0.25), jnp.maximum(st["radius"] / cfg.radius_growth, cfg.radius),
+                                     st["radius"]))
         metric, modeled = _bfgs(st, J, w) if cfg.quasi_newton else (None, jnp.asarray(False))
         s = ldp_step(g, J, x, w, xbar, lo, hi, row_scale, row_ok, (st["idx"], st["valid"] & st["best"]), metric=metric)
         move = jnp.where(s.ok, jnp.max(jnp.abs(s.x - x)), jnp.inf)
-        want_elastic = ~st["best"] & (~s.ok | ((st["elastic"] > 0) & (move > cfg.radius)))
+        want_elastic = ~st["best"] & (~s.ok | ((st["elastic"] > 0) & (move > radius)))
         do_elastic = want_elastic & (st["elastic"] < cfg.max_elastic)
 
         def elastic(_):
-            return elastic_step(g, J, x, w, xbar, lo, hi, row_scale, row_ok, cfg.radius, cfg.rho,
+            return elastic_step(g, J, x, w, xbar, lo, hi, row_scale, row_ok, radius, cfg.rho,
                                 (st["eidx"], st["evalid"] & (st["elastic"] > 0)), cfg.elastic_slots)
 
         def none(_):
@@ -430,6 +459,10 @@ def steps(linearize, x0, w, xbar, lo, hi, row_scale=None, row_ok=None, cfg: LdpC
             new["stable"] = take & s.warm & st["best"]
             new["modeled"] = modeled
         new["failed"] = do_elastic & ~e.ok
+        # the elastic QP's objective at its solution (its relaxed rows: those violated at x)
+        predicted = phi - elastic_objective(e.x, c * (g + J @ (e.x - x)), counts & (g < 0.0))
+        new["radius"], new["phi"] = radius, phi
+        new["predicted"] = jnp.where(do_elastic & e.ok, predicted, 0.0)
         new["done"] = ((want_elastic & ~do_elastic) | new["failed"] | grew
                        | (take & (_small(move, x_take, cfg.tol) | (steps_n >= cfg.max_steps))))
         return new

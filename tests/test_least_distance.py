@@ -259,9 +259,10 @@ def test_least_distance_steps_of_lanes_together_equal_each_alone(monkeypatch):
 
 def test_elastic_steps_lead_out_of_an_inconsistent_linearization_and_the_solver_starts_there():
     # outside the unit circle within |x| ≤ 1.05, from (0.72, 0): the linearized row
-    # |x|² − 1 + 2x·dx ≥ 0 has no step within the bounds (below |x| ≈ 0.73); elastic steps (each
-    # within ELASTIC_RADIUS) move out until a least-distance step is within the radius too
-    from jaxplan.least_distance import ELASTIC_RADIUS
+    # |x|² − 1 + 2x·dx ≥ 0 has no step within the bounds (below |x| ≈ 0.73); elastic steps (the
+    # first within ELASTIC_RADIUS, none beyond MAX_RADIUS) move out until a least-distance step is
+    # within the radius too; with a fixed radius (growth 1) each within ELASTIC_RADIUS, and more of them
+    from jaxplan.least_distance import ELASTIC_RADIUS, MAX_RADIUS
 
     xbar, x0, lo, hi = onp.zeros(2), onp.array([0.72, 0.0]), -1.05 * onp.ones(2), 1.05 * onp.ones(2)
     seen = []
@@ -274,8 +275,13 @@ def test_elastic_steps_lead_out_of_an_inconsistent_linearization_and_the_solver_
     seen.clear()
     start = sequential_ldp(linearize, x0, onp.ones(2), xbar, lo, hi)
     moves = onp.abs(onp.diff(onp.array(seen[:start.elastic + 1]), axis=0)).max(axis=1)
-    assert start.elastic >= 2 and moves.max() <= ELASTIC_RADIUS + 1e-12
+    assert start.elastic >= 2 and moves[0] <= ELASTIC_RADIUS + 1e-12 and moves.max() <= MAX_RADIUS + 1e-12
     assert start.steps >= 1 and onp.abs(start.x - [1.0, 0.0]).max() < 1e-6
+    seen.clear()
+    fixed = sequential_ldp(linearize, x0, onp.ones(2), xbar, lo, hi, radius_growth=1.0)
+    moves = onp.abs(onp.diff(onp.array(seen[:fixed.elastic + 1]), axis=0)).max(axis=1)
+    assert fixed.elastic > start.elastic and moves.max() <= ELASTIC_RADIUS + 1e-12
+    assert onp.abs(fixed.x - start.x).max() < 1e-6
     off = sequential_ldp(linearize, x0, onp.ones(2), xbar, lo, hi, max_elastic=0)
     assert not off.started and off.elastic == 0 and off.steps == 0
     solver = ipopt.IpoptSolver()
@@ -309,8 +315,8 @@ def test_least_distance_steps_after_elastic_ones_give_a_start_only_where_they_se
 
 def test_after_elastic_steps_a_least_distance_step_beyond_the_radius_is_an_elastic_step_instead():
     """1-D: inconsistent at the start (one elastic step), then the row x ≥ 1: its least-distance
-    step from near 0 would move x by 1 > radius 0.1, so elastic steps of 0.1 go on until it is
-    within 0.1; then least-distance steps end at 1 (settled: a start)."""
+    step from near 0 would move x by 1 > radius 0.1, so elastic steps of 0.1 (a fixed radius:
+    growth 1) go on until it is within 0.1; then least-distance steps end at 1 (settled: a start)."""
     calls = []
 
     def linearize(z):
@@ -320,14 +326,41 @@ def test_after_elastic_steps_a_least_distance_step_beyond_the_radius_is_an_elast
         return onp.array([z[0] - 1.0, 100.0]), onp.array([[1.0], [0.0]])  # a second row, never near
 
     start = sequential_ldp(linearize, onp.zeros(1), onp.ones(1), onp.zeros(1), -10 * onp.ones(1), 10 * onp.ones(1),
-                           radius=0.1)
+                           radius=0.1, radius_growth=1.0)
     moves = onp.abs(onp.diff(onp.array(calls)[:, 0]))
     assert 9 <= start.elastic <= 11 and moves[:start.elastic].max() <= 0.1 + 1e-12
     assert start.started and abs(start.x[0] - 1.0) < 1e-12 and start.steps >= 1
     calls.clear()
     short = sequential_ldp(linearize, onp.zeros(1), onp.ones(1), onp.zeros(1), -10 * onp.ones(1), 10 * onp.ones(1),
-                           radius=0.1, max_elastic=5)
+                           radius=0.1, radius_growth=1.0, max_elastic=5)
     assert short.elastic == 5 and not short.started and short.steps == 0  # the radius never reached: no start
+
+
+def test_the_elastic_radius_grows_where_its_model_predicts_well_and_shrinks_where_not():
+    """1-D, as above: after the inconsistent start (a step of 0, no prediction to judge) the row
+    x ≥ 1 is linear, each step's reduction of the elastic objective the predicted one: the radius
+    doubles, 0.1 → 0.2 → 0.4 (max_radius); then the row's value stops changing (a scripted
+    linearization): the reduction is none of the predicted, the radius halves back to 0.1 and
+    stays there. Without the stall the steps reach x = 1 in 4 elastic steps instead of 10."""
+    calls = []
+
+    def linearize(z, stall=True):
+        calls.append(z.copy())
+        if len(calls) == 1:
+            return onp.array([-1.0, -1.0]), onp.array([[1.0], [-1.0]])
+        if len(calls) <= 4 or not stall:
+            return onp.array([z[0] - 1.0, 100.0]), onp.array([[1.0], [0.0]])
+        return onp.array([-0.9, 100.0]), onp.array([[1.0], [0.0]])  # no progress however far x moves
+
+    box = (-10 * onp.ones(1), 10 * onp.ones(1))
+    st = sequential_ldp(linearize, onp.zeros(1), onp.ones(1), onp.zeros(1), *box, radius=0.1, max_radius=0.4,
+                        max_elastic=8)
+    onp.testing.assert_allclose(onp.diff(onp.array(calls)[:, 0]), [0, 0.1, 0.2, 0.4, 0.2, 0.1, 0.1, 0.1], atol=1e-10)
+    assert st.elastic == 8 and not st.started
+    calls.clear()
+    st = sequential_ldp(lambda z: linearize(z, stall=False), onp.zeros(1), onp.ones(1), onp.zeros(1), *box,
+                        radius=0.1, max_radius=0.4)
+    assert st.elastic == 4 and st.started and abs(st.x[0] - 1.0) < 1e-12
 
 
 @pytest.mark.parametrize("seed", range(4))
