@@ -183,6 +183,11 @@ class IpmState:
     rfilter_next: jnp.ndarray
     resto_iter: jnp.ndarray
     """Iterations spent in restoration."""
+    f: jnp.ndarray
+    g: jnp.ndarray
+    """(m,) f and g at x where `at_x` (the last evaluation was there), so that `solution` need not
+    evaluate them again."""
+    at_x: jnp.ndarray
 
 
 @pytree_dataclass
@@ -428,7 +433,8 @@ def init_state(p, start: Start, cfg: IpmConfig) -> IpmState:
     zero = jnp.asarray(0.0, jnp.float64)
     theta0 = jnp.sum(jnp.where(m, jnp.abs(gt - s), 0.0))
     empty = jnp.full(FILTER, jnp.inf)
-    y = jnp.where(start.dual, z, _least_squares_multipliers(grad - zl + zu, Jt, z, cfg.constr_mult_init_max))
+    y = jax.lax.cond(start.dual, lambda: z,  # (one branch where the lane is not batched)
+                     lambda: _least_squares_multipliers(grad - zl + zu, Jt, z, cfg.constr_mult_init_max))
     st = IpmState(x=x, s=s, z=z, y=y, zl=zl, zu=zu, mu=mu, filter_theta=empty, filter_phi=empty,
                   filter_next=jnp.asarray(0), theta_max=1e4 * jnp.maximum(1.0, theta0),
                   theta_min=1e-4 * jnp.maximum(1.0, theta0), delta=zero,
@@ -436,7 +442,7 @@ def init_state(p, start: Start, cfg: IpmConfig) -> IpmState:
                   error=jnp.asarray(jnp.inf, jnp.float64), alpha_p=zero, alpha_d=zero,
                   resto=jnp.asarray(False), n=jnp.zeros_like(s), w=jnp.zeros_like(s), mu_main=mu, x_ref=x,
                   theta_ref=zero, rfilter_theta=empty, rfilter_phi=empty, rfilter_next=jnp.asarray(0),
-                  resto_iter=jnp.asarray(0))
+                  resto_iter=jnp.asarray(0), f=f, g=g, at_x=jnp.asarray(True))
     # iteration 0's stopping test (optimal or non-finite: the status it would set there), so that a
     # start at a solution (a converged least-distance start) needs no iteration call; the
     # acceptable count is left to the iterations
@@ -688,8 +694,10 @@ def _iteration(p, st: IpmState, cfg: IpmConfig) -> IpmState:
         out = jax.tree_util.tree_map(lambda a, b: jnp.where(accepted | resto, a, b), stepped, entered)
         return jax.tree_util.tree_map(lambda a, b: jnp.where(stop, a, b), kept, out)
 
-    return jax.lax.cond(early, lambda: dataclasses.replace(st, status=early_status, error=err0, acceptable=acc),
-                        step)
+    out = jax.lax.cond(early, lambda: dataclasses.replace(st, status=early_status, error=err0, acceptable=acc),
+                       step)
+    at_x = jnp.all(out.x == st.x)  # x kept (a stop, a failed step): this iteration's f and g are at it
+    return dataclasses.replace(out, f=jnp.where(at_x, f, out.f), g=jnp.where(at_x, g, out.g), at_x=at_x)
 
 
 def _run(p, st: IpmState, limit, cfg: IpmConfig) -> IpmState:
@@ -713,9 +721,10 @@ def solve_state(p, start: Start, cfg: IpmConfig = IpmConfig()) -> IpmState:
 def solution(p, st: IpmState) -> Solution:
     """The Solution of a final state: x projected onto the original bounds (IPOPT's
     honor_original_bounds: the relaxed bounds let x pass them by up to bound_relax_factor), f and
-    g there, unscaled row multipliers λ = c∘z, violation over the masked rows."""
+    g there (the state's own where its last evaluation was there), unscaled row multipliers λ = c∘z,
+    violation over the masked rows."""
     x = jnp.clip(st.x, p.lower, p.upper)
-    f, g = nlp.objective_and_rows(p, x)
+    f, g = jax.lax.cond(st.at_x & jnp.all(x == st.x), lambda: (st.f, st.g), lambda: nlp.objective_and_rows(p, x))
     viol = jnp.max(jnp.where(p.row_mask, -g, 0.0), initial=0.0)
     return Solution(x=x, f=f, g=g, mult_g=jnp.where(p.row_mask, p.row_scale * st.y, 0.0), mult_lower=st.zl,
                     mult_upper=st.zu, status=st.status, iterations=st.it, max_violation=jnp.maximum(viol, 0.0))

@@ -89,6 +89,22 @@ def test_active_row_and_its_multiplier():
     assert abs(float(sol.mult_g[0]) - ip.mult_g[0]) < 1e-6  # one multiplier convention
 
 
+def test_a_solutions_f_and_g_are_those_at_its_x_however_the_lane_ended():
+    """`solution` takes f and g from the state where its last evaluation was at x (a lane that
+    stopped at a test, or at a start that passed the first one) and evaluates them where not (the
+    iteration limit: x moved after its evaluation): both equal nlp.values at the Solution's x (a
+    start that passes the first test: the test below)."""
+    p = _hs071()
+    cases = {"optimal": ipm.IpmConfig(), "iteration limit": ipm.IpmConfig(max_iter=3)}
+    for name, cfg in cases.items():
+        sol = ipm.solve_jit(p, jnp.array([1.0, 5.0, 5.0, 1.0]), cfg)
+        st = jax.jit(lambda x: ipm.solve_state(p, ipm.make_start(p, x, cfg), cfg))(jnp.array([1.0, 5.0, 5.0, 1.0]))
+        assert bool(st.at_x) == (name == "optimal"), name
+        f, g = nlp.values(p, sol.x)
+        onp.testing.assert_allclose(float(sol.f), float(f), rtol=1e-14, err_msg=name)
+        onp.testing.assert_allclose(onp.asarray(sol.g), onp.asarray(g), rtol=1e-14, atol=1e-12, err_msg=name)
+
+
 def test_lanes_of_a_batch_equal_single_solves_and_fail_alone():
     lowers = [-1.0, 0.5, 2.0, 3.0, 7.0]  # 7: infeasible within x ≤ 5
     programs = [_shifted(v) for v in lowers]
@@ -291,6 +307,9 @@ def test_a_start_that_passes_the_first_test_stops_in_init_state_and_solve_lanes_
     assert not calls and int(alone.status[0]) == 0 and int(alone.iterations[0]) == 0
     one = ipm.solve_lanes([p], [at_kkt], cfg, 40, 1)  # in one call: still no iteration
     assert int(one.status[0]) == 0 and int(one.iterations[0]) == 0
+    assert bool(st.at_x)  # its Solution's f and g are init_state's, those at its x
+    f, g = nlp.values(p, one.x[0])
+    onp.testing.assert_allclose([one.f[0], *one.g[0]], [float(f), *onp.asarray(g)], rtol=1e-15)
     both = ipm.solve_lanes([p, p], [at_kkt, away], cfg)
     assert calls
     for k, start in enumerate((at_kkt, away)):
