@@ -91,7 +91,7 @@ class LdpConfig:
     radius_growth: float = RADIUS_GROWTH
     """1: every elastic step within `radius` (before session 29)."""
     max_radius: float = MAX_RADIUS
-    """(below `radius`: `radius`)"""
+    """The largest radius the elastic steps grow to (one below `radius` counts as `radius`)."""
     rho: float = ELASTIC_RHO
     growth: float = GROWTH
     settled: float = SETTLED
@@ -428,15 +428,16 @@ def steps(linearize, x0, w, xbar, lo, hi, row_scale=None, row_ok=None, cfg: LdpC
         want_elastic = ~st["best"] & (~s.ok | ((st["elastic"] > 0) & (move > radius)))
         do_elastic = want_elastic & (st["elastic"] < cfg.max_elastic)
 
-        def elastic(_):
-            return elastic_step(g, J, x, w, xbar, lo, hi, row_scale, row_ok, radius, cfg.rho,
-                                (st["eidx"], st["evalid"] & (st["elastic"] > 0)), cfg.elastic_slots)
+        def elastic(_):  # the step, and the reduction of φ its QP predicts (its relaxed rows: those violated at x)
+            e = elastic_step(g, J, x, w, xbar, lo, hi, row_scale, row_ok, radius, cfg.rho,
+                             (st["eidx"], st["evalid"] & (st["elastic"] > 0)), cfg.elastic_slots)
+            return e, phi - elastic_objective(e.x, c * (g + J @ (e.x - x)), counts & (g < 0.0))
 
         def none(_):
             return LdpStep(x=x, mult_g=jnp.zeros(m), mult_lo=jnp.zeros(n), mult_hi=jnp.zeros(n), ok=jnp.asarray(True),
-                           idx=st["eidx"], valid=st["evalid"], warm=jnp.asarray(False))
+                           idx=st["eidx"], valid=st["evalid"], warm=jnp.asarray(False)), jnp.zeros_like(phi)
 
-        e = jax.lax.cond(do_elastic, elastic, none, None)
+        e, predicted = jax.lax.cond(do_elastic, elastic, none, None)
         # the growth rule guards Gauss–Newton steps; a quasi-Newton step may be longer than the one
         # before it where the model extrapolates a slow approach
         grew = st["best"] & (move > cfg.growth * st["moved"]) & ~modeled
@@ -459,8 +460,6 @@ def steps(linearize, x0, w, xbar, lo, hi, row_scale=None, row_ok=None, cfg: LdpC
             new["stable"] = take & s.warm & st["best"]
             new["modeled"] = modeled
         new["failed"] = do_elastic & ~e.ok
-        # the elastic QP's objective at its solution (its relaxed rows: those violated at x)
-        predicted = phi - elastic_objective(e.x, c * (g + J @ (e.x - x)), counts & (g < 0.0))
         new["radius"], new["phi"] = radius, phi
         new["predicted"] = jnp.where(do_elastic & e.ok, predicted, 0.0)
         new["done"] = ((want_elastic & ~do_elastic) | new["failed"] | grew
