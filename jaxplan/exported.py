@@ -7,7 +7,8 @@ and lowering fn again (XLA's compilation of it comes from the persistent compila
 digest covers the name, a `key` (what else fn depends on, e.g. a static configuration), the
 platform, the argument structure (pytree definition with its static fields; functions in static
 fields by module and name), the leaf shapes and dtypes, jaxplan's sources and the jax versions.
-Arguments are pytrees of arrays (every leaf is passed as an array); outputs are arrays, tuples,
+Arguments are pytrees of arrays (every leaf is passed as an array: the host leaves of each dtype
+packed into one buffer, `Packing`, device arrays as they are); outputs are arrays, tuples,
 lists, dicts or pytree dataclasses without static fields (registered for serialization by
 `_pytree`). Without a cache, with a function in the arguments' static fields that has no
 module-level name, or when fn cannot be exported (a host callback), fn is traced by jax.jit as
@@ -128,7 +129,7 @@ class Exported:
     """fn compiled per argument structure and shapes, kept across processes (module docstring)."""
 
     def __init__(self, name: str, fn, key: str = ""):
-        self.name, self.fn, self.key, self.jit = name, fn, key, jax.jit(fn)
+        self.name, self.fn, self.key = name, fn, key
         self._calls: dict = {}
 
     def _cache_size(self) -> int:
@@ -139,35 +140,74 @@ class Exported:
         # every leaf an array (Python scalars typed as numpy types them), as an export takes them
         leaves, treedef = jax.tree_util.tree_flatten(args)
         leaves = [a if hasattr(a, "dtype") else onp.asarray(a) for a in leaves]
-        key = (treedef, tuple((onp.shape(a), a.dtype.str) for a in leaves))
+        key = (treedef, tuple((onp.shape(a), a.dtype.str, not isinstance(a, jax.Array)) for a in leaves))
         call = self._calls.get(key)
         if call is None:
-            call = self._calls[key] = self._make(jax.tree_util.tree_unflatten(treedef, leaves))
-        return call(treedef, leaves)
+            call = self._calls[key] = self._make(treedef, leaves)
+        return call(leaves)
 
-    def _traced(self, treedef, leaves):
-        return self.jit(*jax.tree_util.tree_unflatten(treedef, leaves))
-
-    def _make(self, args):
-        """call(treedef, leaves) for this argument structure: a loaded or new export, else jax.jit."""
+    def _make(self, treedef, leaves):
+        """call(leaves) for this argument structure: a loaded or new export of fn on the packed
+        leaves (`Packing`), else fn traced by jax.jit on them."""
         from ._config import CACHE
 
+        packing = Packing(leaves)
+
+        def packed(buffers, kept):
+            return self.fn(*jax.tree_util.tree_unflatten(treedef, packing.unpack(buffers, kept)))
+
+        flat = jax.jit(packed)
+        args = jax.tree_util.tree_unflatten(treedef, leaves)
         stable = stable_structure(args) if CACHE is not None else None
-        if stable is None:
-            return self._traced
-        platform = jax.default_backend()  # an export runs on the platform it was made for
-        digest = hashlib.sha256(f"{self.name}|{self.key}|{platform}|{SOURCES}|{stable}".encode()).hexdigest()[:32]
-        path = Path(CACHE) / "exported" / f"{self.name}-{digest}.bin"
-        try:
-            exported = jax.export.deserialize(bytearray(path.read_bytes()))
-        except Exception:  # absent or unreadable: export it (again)
-            treedef = jax.tree_util.tree_structure(args)
-            flat = jax.jit(lambda leaves: self.fn(*jax.tree_util.tree_unflatten(treedef, leaves)))
+        if stable is not None:
+            platform = jax.default_backend()  # an export runs on the platform it was made for
+            digest = hashlib.sha256(f"{self.name}|{self.key}|{platform}|{SOURCES}|{stable}|{packing.host}"
+                                    .encode()).hexdigest()[:32]
+            path = Path(CACHE) / "exported" / f"{self.name}-{digest}.bin"
             try:
-                exported = jax.export.export(flat)(jax.tree_util.tree_leaves(args))
-                blob = exported.serialize()
-            except Exception:  # not serializable (e.g. a host callback): traced as by jax.jit
-                return self._traced
-            _write_entry(path, blob)
-        run = jax.jit(exported.call)
-        return lambda treedef, leaves: run(leaves)
+                flat = jax.jit(jax.export.deserialize(bytearray(path.read_bytes())).call)
+            except Exception:  # absent or unreadable: export it (again)
+                try:
+                    exported = jax.export.export(flat)(*packing.pack(leaves))
+                    blob = exported.serialize()
+                except Exception:  # not serializable (e.g. a host callback): traced as by jax.jit
+                    pass
+                else:
+                    _write_entry(path, blob)
+                    flat = jax.jit(exported.call)
+        return lambda leaves: flat(*packing.pack(leaves))
+
+
+class Packing:
+    """How a call's leaves travel: the host (numpy) leaves of each dtype raveled into one buffer,
+    the leaves already on a device (jax.Array) as they are, and back inside the compiled function.
+    One transfer per dtype instead of one per leaf: a P#b program has about 70 leaves, whose
+    dispatch cost about 0.7 ms of a one-lane solve's 4 ms on a 2-core CPU."""
+
+    def __init__(self, leaves):
+        self.host = tuple(not isinstance(a, jax.Array) for a in leaves)
+        self.dtypes = sorted({a.dtype.str for a, h in zip(leaves, self.host) if h})
+        ends = {d: 0 for d in self.dtypes}
+        self.places = []  # per leaf: (buffer, start, stop, shape) or None (a device leaf)
+        for a, h in zip(leaves, self.host):
+            if not h:
+                self.places.append(None)
+                continue
+            start = ends[a.dtype.str]
+            ends[a.dtype.str] = start + a.size
+            self.places.append((self.dtypes.index(a.dtype.str), start, start + a.size, a.shape))
+
+    def pack(self, leaves):
+        """(buffers (one per host dtype, numpy), device leaves) of leaves of this structure."""
+        parts = [[] for _ in self.dtypes]
+        for a, place in zip(leaves, self.places):
+            if place is not None:
+                parts[place[0]].append(onp.ravel(a))
+        buffers = tuple(p[0] if len(p) == 1 else onp.concatenate(p) for p in parts)
+        return buffers, tuple(a for a, place in zip(leaves, self.places) if place is None)
+
+    def unpack(self, buffers, kept):
+        """The leaves again from `pack`'s output (traced: static slices of the buffers)."""
+        kept = iter(kept)
+        return [next(kept) if place is None else buffers[place[0]][place[1]:place[2]].reshape(place[3])
+                for place in self.places]

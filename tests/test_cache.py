@@ -157,8 +157,8 @@ def test_evaluators_are_kept_across_processes_and_equal_the_traced_ones(tmp_path
     assert len(list((tmp_path / "c").glob("jax-*/values/layout-*.json"))) == 1
     assert len(list((tmp_path / "c").glob("jax-*/exported/*.bin"))) == 3
     callback = _evaluate(tmp_path, "callback")  # a host callback cannot be exported: traced, no entry
-    # traced twice: in the export that fails, then by jax.jit
-    assert callback["traces"] == {"values": 2} and callback["g"] == first["g"] and callback["f"] == first["f"]
+    # traced once: the export that fails and jax.jit after it share the jitted function's trace
+    assert callback["traces"] == {"values": 1} and callback["g"] == first["g"] and callback["f"] == first["f"]
     assert len(list((tmp_path / "c").glob("jax-*/exported/*.bin"))) == 3
     off = _evaluate(tmp_path, "module", JAXPLAN_CACHE="off")
     assert off["traces"] == {"values": 1, "first": 1, "hessian": 1} and off["H"] == first["H"]
@@ -273,3 +273,36 @@ def test_xla_cpu_flags_are_added_unless_named(monkeypatch):
         assert _config._set_xla_flags() == kept
     monkeypatch.setenv("XLA_FLAGS", "--xla_dump_to=/tmp/xla_cpu_use_fusion_emitters")  # a name inside a value
     assert _config._set_xla_flags().split()[1:] == list(_config.XLA_CPU_FLAGS)
+
+
+def test_a_calls_host_leaves_travel_packed_by_dtype_and_device_arrays_as_they_are():
+    """`exported.Packing`: the host leaves of each dtype in one buffer, a jax.Array apart, and the
+    leaves back exactly (shape, dtype, values); an Exported call equals jax.jit's on such arguments,
+    with a leaf on the host or on the device."""
+    import jax
+    import jax.numpy as jnp
+    import numpy as onp
+
+    from jaxplan.exported import Exported, Packing
+
+    tree = {"a": onp.arange(6.0).reshape(2, 3), "m": onp.array([True, False]), "k": onp.int64(3),
+            "s": onp.float64(0.5), "d": jnp.arange(4.0), "i": onp.arange(3, dtype=onp.int32), "e": onp.zeros((0, 2))}
+    leaves = jax.tree_util.tree_leaves(tree)
+    packing = Packing(leaves)
+    buffers, kept = packing.pack(leaves)
+    assert sorted(b.dtype.str for b in buffers) == sorted({"<f8", "|b1", "<i8", "<i4"}) and len(kept) == 1
+    assert all(b.ndim == 1 for b in buffers) and sum(b.size for b in buffers) == 6 + 2 + 1 + 1 + 3
+    for a, b in zip(leaves, packing.unpack(buffers, kept)):
+        assert b.shape == onp.shape(a) and b.dtype == a.dtype and onp.array_equal(onp.asarray(b), onp.asarray(a))
+
+    def fn(t):
+        return {"y": t["a"] * t["s"] + t["k"], "z": jnp.where(t["m"], t["d"][:2], -1.0),
+                "n": t["i"].sum() + t["e"].size}
+
+    f = Exported("packing-test", fn)
+    want = jax.jit(fn)(tree)
+    for t in (tree, {**tree, "d": onp.arange(4.0)}):  # the leaf on the device, then on the host
+        got = f(t)
+        assert jax.tree_util.tree_structure(got) == jax.tree_util.tree_structure(want)
+        for a, b in zip(jax.tree_util.tree_leaves(got), jax.tree_util.tree_leaves(want)):
+            assert a.dtype == b.dtype and onp.array_equal(onp.asarray(a), onp.asarray(b))
