@@ -16,6 +16,7 @@ usual; an entry that cannot be read is exported again: never an error.
 """
 
 import dataclasses
+import functools
 import hashlib
 import json
 import os
@@ -43,7 +44,7 @@ SOURCES = _source_digest()
 def shape_key(tree):
     """What fixes the compiled shape of a pytree (hashable): its structure, static fields, leaf shapes and dtypes."""
     leaves, treedef = jax.tree_util.tree_flatten(tree)
-    return treedef, tuple((onp.shape(x), (x.dtype if hasattr(x, "dtype") else onp.asarray(x).dtype).str)
+    return treedef, tuple((x.shape, x.dtype.str) if hasattr(x, "dtype") else (onp.shape(x), onp.asarray(x).dtype.str)
                           for x in leaves)
 
 
@@ -140,7 +141,8 @@ class Exported:
         # every leaf an array (Python scalars typed as numpy types them), as an export takes them
         leaves, treedef = jax.tree_util.tree_flatten(args)
         leaves = [a if hasattr(a, "dtype") else onp.asarray(a) for a in leaves]
-        key = (treedef, tuple((onp.shape(a), a.dtype.str, not isinstance(a, jax.Array)) for a in leaves))
+        cpu = _on_cpu()
+        key = (treedef, tuple((a.shape, a.dtype.str, _packed(a, cpu)) for a in leaves))
         call = self._calls.get(key)
         if call is None:
             call = self._calls[key] = self._make(treedef, leaves)
@@ -151,7 +153,7 @@ class Exported:
         leaves (`Packing`), else fn traced by jax.jit on them."""
         from ._config import CACHE
 
-        packing = Packing(leaves)
+        packing = Packing(leaves, _on_cpu())
 
         def packed(buffers, kept):
             return self.fn(*jax.tree_util.tree_unflatten(treedef, packing.unpack(buffers, kept)))
@@ -178,33 +180,47 @@ class Exported:
         return lambda leaves: flat(*packing.pack(leaves))
 
 
-class Packing:
-    """How a call's leaves travel: the host (numpy) leaves of each dtype raveled into one buffer,
-    the leaves already on a device (jax.Array) as they are, and back inside the compiled function.
-    One transfer per dtype instead of one per leaf: a P#b program has about 70 leaves, whose
-    dispatch cost about 0.7 ms of a one-lane solve's 4 ms on a 2-core CPU."""
+_HOST = (onp.ndarray, onp.generic)
 
-    def __init__(self, leaves):
-        self.host = tuple(not isinstance(a, jax.Array) for a in leaves)
+
+@functools.cache
+def _on_cpu() -> bool:
+    return jax.default_backend() == "cpu"
+
+
+def _packed(a, cpu: bool) -> bool:
+    """Whether a leaf travels packed: a numpy one, and on the CPU also a concrete jax.Array (its
+    memory is the host's); a tracer, or an array on an accelerator, is passed as it is."""
+    return isinstance(a, _HOST) or (cpu and isinstance(a, jax.Array) and not isinstance(a, jax.core.Tracer))
+
+
+class Packing:
+    """How a call's leaves travel: the host leaves of each dtype (`_packed`: numpy, and on the CPU
+    concrete jax arrays) raveled into one buffer, the others (on an accelerator, tracers) as they
+    are, and back inside the compiled function. One transfer per dtype instead of one per leaf: a
+    P#b program has about 70 leaves, whose dispatch cost about 0.7 ms of a one-lane solve's 4 ms on
+    a 2-core CPU."""
+
+    def __init__(self, leaves, cpu: bool = False):
+        self.host = tuple(_packed(a, cpu) for a in leaves)
         self.dtypes = sorted({a.dtype.str for a, h in zip(leaves, self.host) if h})
-        ends = {d: 0 for d in self.dtypes}
-        self.places = []  # per leaf: (buffer, start, stop, shape) or None (a device leaf)
-        for a, h in zip(leaves, self.host):
-            if not h:
-                self.places.append(None)
-                continue
-            start = ends[a.dtype.str]
-            ends[a.dtype.str] = start + a.size
-            self.places.append((self.dtypes.index(a.dtype.str), start, start + a.size, a.shape))
+        self.groups = [[i for i, (a, h) in enumerate(zip(leaves, self.host)) if h and a.dtype.str == d]
+                       for d in self.dtypes]
+        """Per buffer, the indices of its leaves."""
+        self.kept = [i for i, h in enumerate(self.host) if not h]
+        self.places = [None] * len(leaves)  # per leaf: (buffer, start, stop, shape) or None (a device leaf)
+        for b, idx in enumerate(self.groups):
+            start = 0
+            for i in idx:
+                a = leaves[i]
+                self.places[i] = (b, start, start + a.size, a.shape)
+                start += a.size
 
     def pack(self, leaves):
         """(buffers (one per host dtype, numpy), device leaves) of leaves of this structure."""
-        parts = [[] for _ in self.dtypes]
-        for a, place in zip(leaves, self.places):
-            if place is not None:
-                parts[place[0]].append(onp.ravel(a))
-        buffers = tuple(p[0] if len(p) == 1 else onp.concatenate(p) for p in parts)
-        return buffers, tuple(a for a, place in zip(leaves, self.places) if place is None)
+        buffers = tuple(onp.asarray(leaves[idx[0]]).reshape(-1) if len(idx) == 1 else
+                        onp.concatenate([onp.asarray(leaves[i]).reshape(-1) for i in idx]) for idx in self.groups)
+        return buffers, tuple(leaves[i] for i in self.kept)
 
     def unpack(self, buffers, kept):
         """The leaves again from `pack`'s output (traced: static slices of the buffers)."""

@@ -821,6 +821,12 @@ TRACED = ("mu_init", "bound_push", "bound_frac", "mult_push")
 """IpmConfig fields that a Start carries as values (they never make another compilation)."""
 
 
+@functools.lru_cache(maxsize=64)
+def _options(cfg: IpmConfig) -> dict:
+    """dataclasses.asdict(cfg), once per configuration (a SolveStats' options; copy before changing)."""
+    return dataclasses.asdict(cfg)
+
+
 def _take(tree, idx):
     return jax.tree_util.tree_map(lambda a: a[idx], tree)
 
@@ -971,5 +977,5 @@ class IpmSolver:
                     out[i] = (sol, SolveStats(message=status_name(sol.status), solve_time=share, eval_time=share,
                                               compile_time=compile_time if k == 0 else 0.0,
                                               rows_passed=int(onp.asarray(jobs[i][0].row_mask).sum()),
-                                              options=dataclasses.asdict(prepared[i][2])))
+                                              options=dict(_options(prepared[i][2]))))
         return out

@@ -276,9 +276,9 @@ def test_xla_cpu_flags_are_added_unless_named(monkeypatch):
 
 
 def test_a_calls_host_leaves_travel_packed_by_dtype_and_device_arrays_as_they_are():
-    """`exported.Packing`: the host leaves of each dtype in one buffer, a jax.Array apart, and the
-    leaves back exactly (shape, dtype, values); an Exported call equals jax.jit's on such arguments,
-    with a leaf on the host or on the device."""
+    """`exported.Packing`: the host leaves of each dtype in one buffer, a jax.Array apart (on the CPU
+    packed too), and the leaves back exactly (shape, dtype, values); an Exported call equals
+    jax.jit's on such arguments, with a leaf on the host or on the device."""
     import jax
     import jax.numpy as jnp
     import numpy as onp
@@ -293,6 +293,11 @@ def test_a_calls_host_leaves_travel_packed_by_dtype_and_device_arrays_as_they_ar
     assert sorted(b.dtype.str for b in buffers) == sorted({"<f8", "|b1", "<i8", "<i4"}) and len(kept) == 1
     assert all(b.ndim == 1 for b in buffers) and sum(b.size for b in buffers) == 6 + 2 + 1 + 1 + 3
     for a, b in zip(leaves, packing.unpack(buffers, kept)):
+        assert b.shape == onp.shape(a) and b.dtype == a.dtype and onp.array_equal(onp.asarray(b), onp.asarray(a))
+    cpu = Packing(leaves, cpu=True)  # on the CPU a concrete jax array is packed too (host memory)
+    buffers, kept = cpu.pack(leaves)
+    assert not kept and sum(b.size for b in buffers) == 6 + 2 + 1 + 1 + 3 + 4
+    for a, b in zip(leaves, cpu.unpack(buffers, kept)):
         assert b.shape == onp.shape(a) and b.dtype == a.dtype and onp.array_equal(onp.asarray(b), onp.asarray(a))
 
     def fn(t):
