@@ -1,0 +1,132 @@
+"""Where a batched sweep's time goes: the JAX backend's stages on the throughput benchmark's cases.
+
+Runs `--cases` of `benchmarks/throughput.py`'s perturbed cases (Task 2's movement 1, columns and
+targets ±30 mm) through `sweeps.JaxBackend` in one chunk, `--repeats` times in one process after a
+first run that compiles or loads the programs, and times each strategy's calls (`strategies`'
+IK starts, hand KKT starts, least-distance steps and solver calls, the solver calls per program
+layout by their row count m), the verification and the rows. Prints the machine, per stage the
+median over the repeats of its seconds per run (compile seconds apart, which a warm run has none
+of), its calls and lanes, and the IPM's lane-iterations per layout; the baseline is the chunk's
+whole wall time in the same runs (the rest: posing, the planners' own work). With `--ipopt-cases K`
+the IPOPT backend's rate on the first K cases in the same run.
+
+    python benchmarks/sweep_stages.py [--cases 64] [--repeats 2] [--ipopt-cases 0]
+"""
+
+import argparse
+import collections
+import statistics
+import sys
+import time
+from pathlib import Path
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+sys.path.insert(0, str(Path(__file__).resolve().parent))
+
+from throughput import perturbed_cases  # noqa: E402
+
+from jaxplan import strategies as S  # noqa: E402
+from jaxplan import sweeps as W  # noqa: E402
+from jaxplan import verify as V  # noqa: E402
+from jaxplan._config import compile_seconds  # noqa: E402
+from jaxplan.report import machine  # noqa: E402
+from jaxplan.scene import load_scene  # noqa: E402
+
+
+class Stages:
+    """Seconds, compile seconds, calls, lanes and iterations per stage of the current run."""
+
+    def __init__(self):
+        self.runs = []
+        self.new_run()
+
+    def new_run(self):
+        self.now = collections.defaultdict(lambda: [0.0, 0.0, 0, 0, 0])
+        self.runs.append(self.now)
+
+    def wrap(self, module, name, label):
+        """module.name timed; label(args, output) -> (stage, lanes, iterations)."""
+        fn = getattr(module, name)
+
+        def timed(*args, **kwargs):
+            t0, c0 = time.perf_counter(), compile_seconds()
+            out = fn(*args, **kwargs)
+            stage, lanes, iterations = label(args, out)
+            e = self.now[stage]
+            e[0] += time.perf_counter() - t0
+            e[1] += compile_seconds() - c0
+            e[2] += 1
+            e[3] += lanes
+            e[4] += iterations
+            return out
+
+        setattr(module, name, timed)
+
+
+def _solver_stage(args, out):
+    jobs = args[1]
+    ms = sorted({int(p.layout.m) for p, *_ in jobs})
+    return "solver m=" + ",".join(map(str, ms)), len(jobs), sum(int(sol.iterations) for sol, _ in out)
+
+
+def instrument() -> Stages:
+    st = Stages()
+    st.wrap(S, "solve_jobs", _solver_stage)
+    st.wrap(S, "least_distance_start_many", lambda a, o: ("least-distance steps", len(a[0]), 0))
+    st.wrap(S, "ik_start_many", lambda a, o: ("IK starts", len(a[0]), 0))
+    st.wrap(S, "hand_start_many", lambda a, o: ("hand KKT starts", len(a[1]), 0))
+    st.wrap(S, "known_optimum", lambda a, o: ("known optimum tests", 1, 0))
+    st.wrap(V, "verify_plan", lambda a, o: ("verification", 1, 0))
+    st.wrap(W, "plan_row", lambda a, o: ("rows", 1, 0))
+    return st
+
+
+def main(argv=None):
+    ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    ap.add_argument("--cases", type=int, default=64)
+    ap.add_argument("--repeats", type=int, default=2)
+    ap.add_argument("--ipopt-cases", type=int, default=0, help="cases the IPOPT backend runs (0: none)")
+    ap.add_argument("--screen", type=float, default=10.0)
+    args = ap.parse_args(argv)
+    if args.cases < 1 or args.repeats < 1 or args.ipopt_cases < 0:
+        ap.error(f"--cases {args.cases}, --repeats {args.repeats}, --ipopt-cases {args.ipopt_cases}: "
+                 "expected cases and repeats >= 1, ipopt-cases >= 0")
+    scene = load_scene("task2")
+    target = W.Target(scene, movements=1)
+    cases = list(enumerate(perturbed_cases(scene, args.cases)))
+    print(f"machine: {machine()}")
+    print(f"{args.cases} cases of benchmarks/throughput.py (Task 2 movement 1), JAX backend, one chunk; "
+          f"first run compiles or loads, then {args.repeats} warm runs (medians)")
+    st = instrument()
+    walls, solved = [], []
+    for r in range(args.repeats + 1):
+        st.new_run()
+        t0, c0 = time.perf_counter(), compile_seconds()
+        rows = dict(W.JaxBackend(chunk=args.cases, screen=args.screen or None).run(target, cases))
+        walls.append((time.perf_counter() - t0, compile_seconds() - c0))
+        solved.append(sum(row["status"] == "solved" for row in rows.values()))
+        print(f"run {r}: wall {walls[-1][0]:.1f} s, compile {walls[-1][1]:.1f} s, {solved[-1]} solved", flush=True)
+    warm = st.runs[2:]  # runs[0] is the empty one before the first run
+    wall = statistics.median(w - c for w, c in walls[1:])
+    stages = sorted({k for run in warm for k in run}, key=lambda k: -statistics.median(run[k][0] for run in warm))
+    print(f"\n{'stage':<28} {'s per run':>9} {'share':>6} {'calls':>6} {'lanes':>6} {'lane-its':>9}")
+    total = 0.0
+    for k in stages:
+        t = statistics.median(run[k][0] - run[k][1] for run in warm)
+        total += t
+        calls, lanes, its = warm[-1][k][2:]
+        print(f"{k:<28} {t:>9.2f} {t / wall:>6.1%} {calls:>6} {lanes:>6} {its if its else '':>9}")
+    print(f"{'the rest':<28} {wall - total:>9.2f} {(wall - total) / wall:>6.1%}")
+    print(f"{'the whole chunk (baseline)':<28} {wall:>9.2f} {1:>6.0%}   {args.cases / wall:.3f} cases/s")
+    if args.ipopt_cases:
+        k = min(args.ipopt_cases, args.cases)
+        ipopt = W.IpoptBackend(screen=args.screen or None)
+        dict(ipopt.run(target, cases[:1]))  # compile IPOPT's evaluators
+        t0, c0 = time.perf_counter(), compile_seconds()
+        dict(ipopt.run(target, cases[:k]))
+        print(f"IPOPT backend, the first {k} cases one after another: "
+              f"{k / (time.perf_counter() - t0 - compile_seconds() + c0):.3f} cases/s without compilation")
+
+
+if __name__ == "__main__":
+    main()
