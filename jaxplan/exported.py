@@ -145,15 +145,15 @@ class Exported:
         key = (treedef, tuple((a.shape, a.dtype.str, _packed(a, cpu)) for a in leaves))
         call = self._calls.get(key)
         if call is None:
-            call = self._calls[key] = self._make(treedef, leaves)
+            call = self._calls[key] = self._make(treedef, leaves, cpu)
         return call(leaves)
 
-    def _make(self, treedef, leaves):
+    def _make(self, treedef, leaves, cpu: bool):
         """call(leaves) for this argument structure: a loaded or new export of fn on the packed
-        leaves (`Packing`), else fn traced by jax.jit on them."""
+        leaves (`Packing`; cpu: the CPU rule of `_packed`), else fn traced by jax.jit on them."""
         from ._config import CACHE
 
-        packing = Packing(leaves, _on_cpu())
+        packing = Packing(leaves, cpu)
 
         def packed(buffers, kept):
             return self.fn(*jax.tree_util.tree_unflatten(treedef, packing.unpack(buffers, kept)))
@@ -198,14 +198,14 @@ class Packing:
     """How a call's leaves travel: the host leaves of each dtype (`_packed`: numpy, and on the CPU
     concrete jax arrays) raveled into one buffer, the others (on an accelerator, tracers) as they
     are, and back inside the compiled function. One transfer per dtype instead of one per leaf: a
-    P#b program has about 70 leaves, whose dispatch cost about 0.7 ms of a one-lane solve's 4 ms on
-    a 2-core CPU."""
+    P#b program has about 70 leaves, whose dispatch cost about 0.15 ms of a one-lane solve's 3 ms
+    on a 2-core CPU (session 30; fewer transfers matter more on an accelerator)."""
 
     def __init__(self, leaves, cpu: bool = False):
         self.host = tuple(_packed(a, cpu) for a in leaves)
-        self.dtypes = sorted({a.dtype.str for a, h in zip(leaves, self.host) if h})
+        dtypes = sorted({a.dtype.str for a, h in zip(leaves, self.host) if h})
         self.groups = [[i for i, (a, h) in enumerate(zip(leaves, self.host)) if h and a.dtype.str == d]
-                       for d in self.dtypes]
+                       for d in dtypes]
         """Per buffer, the indices of its leaves."""
         self.kept = [i for i, h in enumerate(self.host) if not h]
         self.places = [None] * len(leaves)  # per leaf: (buffer, start, stop, shape) or None (a device leaf)

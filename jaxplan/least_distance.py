@@ -305,6 +305,11 @@ def ldp_step(g, J, x, w, xbar, lo, hi, row_scale=None, row_ok=None, warm=None, r
                    idx=sol.idx, valid=sol.valid & ok, warm=sol.warm & ok)
 
 
+def relaxed_rows(g, row_ok):
+    """(m,) bool: the rows an elastic QP relaxes, those that count (row_ok) and are violated (g < 0)."""
+    return row_ok & (g < 0.0)
+
+
 def elastic_step(g, J, x, w, xbar, lo, hi, row_scale=None, row_ok=None, radius: float = ELASTIC_RADIUS,
                  rho: float = ELASTIC_RHO, warm=None, slots: int = ELASTIC_SLOTS) -> LdpStep:
     """The elastic QP at x: min Σ w (x' − x̄)² + ρ Σ_v e_v² s.t. c(g + J(x' − x)) + e ≥ 0 (e only on
@@ -316,7 +321,7 @@ def elastic_step(g, J, x, w, xbar, lo, hi, row_scale=None, row_ok=None, radius: 
     g, x = jnp.asarray(g), jnp.asarray(x)
     m, n = g.shape[0], x.shape[0]
     ok_rows = jnp.ones(m, bool) if row_ok is None else jnp.asarray(row_ok, bool)
-    relax = jnp.where(ok_rows & (g < 0.0), 1.0 / rho, 0.0)
+    relax = jnp.where(relaxed_rows(g, ok_rows), 1.0 / rho, 0.0)
     lo_t, hi_t = jnp.maximum(lo, x - radius), jnp.minimum(hi, x + radius)
     K = n + 1 + slots
     warm = (jnp.zeros(K, int), jnp.zeros(K, bool)) if warm is None else warm
@@ -431,7 +436,7 @@ def steps(linearize, x0, w, xbar, lo, hi, row_scale=None, row_ok=None, cfg: LdpC
         def elastic(_):  # the step, and the reduction of φ its QP predicts (its relaxed rows: those violated at x)
             e = elastic_step(g, J, x, w, xbar, lo, hi, row_scale, row_ok, radius, cfg.rho,
                              (st["eidx"], st["evalid"] & (st["elastic"] > 0)), cfg.elastic_slots)
-            return e, phi - elastic_objective(e.x, c * (g + J @ (e.x - x)), counts & (g < 0.0))
+            return e, phi - elastic_objective(e.x, c * (g + J @ (e.x - x)), relaxed_rows(g, counts))
 
         def none(_):
             return LdpStep(x=x, mult_g=jnp.zeros(m), mult_lo=jnp.zeros(n), mult_hi=jnp.zeros(n), ok=jnp.asarray(True),
