@@ -154,14 +154,17 @@ multi_start_ik_jit = jax.jit(multi_start_ik, static_argnames=("num_random", "ste
 KKT_STEPS = 12  # Newton steps of `hand_kkt`
 KKT_TOL = 1e-9  # max |KKT residual| of `hand_kkt` below which its point counts as converged
 KKT_BACKTRACKS = 5  # step lengths 1, 1/2, …, 1/16 tried per Newton step (then it stops: far from a KKT point)
-KKT_WEIGHTED_STEPS = 20
+KKT_WEIGHTED_STEPS = 14
 KKT_WEIGHTED_ROUNDS = 2
 """`hand_kkt`'s second start: KKT_WEIGHTED_ROUNDS rounds of KKT_WEIGHTED_STEPS damped least-squares
 steps (`hand_pose_ik`) on Σ λ (θ − θ_ref)²/z_o + ‖e‖² z_p/z_o + ‖o‖², whose minimizer is stationary
 for P#a's hand-row Lagrangian at the multipliers z, z updated by (c/b)^½ between rounds (c the
 rows' ‖e‖², ‖o‖² there, b = β, δ). Task 2's P1a1: Newton from the first-order start stalls 0.3 rad
 from the KKT point, from one round it converges; 5 of the first 32 perturbed P1a1 of
-benchmarks/throughput.py with a converged IK needed the second round (a joint at its bound)."""
+benchmarks/throughput.py with a converged IK needed the second round (a joint at its bound). Since
+the IK's gain-ratio damping (session 31) 14 steps per round reach the points of 20 (to 2e-14 rad)
+on Task 2's P#a and on the 30 of the first 40 perturbed P1a1 with a converged IK; with 10 steps 12
+of those 30 end without a KKT point."""
 
 
 def _arm_predicted(resid, q0, q_ref, lam, beta, delta, lo, hi):
