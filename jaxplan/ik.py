@@ -77,7 +77,8 @@ def hand_pose_ik(robot, q_start, q_ref, goal_pos, goal_x, goal_z, d_ho, lo, hi, 
     The damping μ follows the gain ratio ρ of the actual to the model's reduction (Nielsen's rule:
     μ·max(1/3, 1 − (2ρ − 1)³) after a decrease, else μ·ν with ν doubling per rejection); the fixed
     factors it replaced (×0.3 after a decrease, ×10 after a rejection) held μ near 1 in a curved
-    valley (Task 2's P2a1 from home: a residual of 0.28 after 60 steps, 2e-5 with this rule).
+    valley (Task 2's P2a1 of a dry plan, from its θ_ref: a residual of 0.28 after 60 steps, 2e-5
+    with this rule).
     Returns (θ (2, 7), residual norms (2,)).
     """
     sides = jnp.arange(q_start.shape[0])
