@@ -74,11 +74,6 @@ def hand_pose_ik(robot, q_start, q_ref, goal_pos, goal_x, goal_z, d_ho, lo, hi, 
     and one that the step takes out of the box stops at its bound while the others are solved again
     (`_box_newton`); a step that only clipped the Newton step at the box stalled at a bound (Task 2's
     P1a2 from the home posture: a residual of 1.02 after 60 steps, 0.03 rad from P#a's optimum).
-    The damping μ follows the gain ratio ρ of the actual to the model's reduction (Nielsen's rule:
-    μ·max(1/3, 1 − (2ρ − 1)³) after a decrease, else μ·ν with ν doubling per rejection); the fixed
-    factors it replaced (×0.3 after a decrease, ×10 after a rejection) held μ near 1 in a curved
-    valley (Task 2's P2a1 of a dry plan, from its θ_ref: a residual of 0.28 after 60 steps, 2e-5
-    with this rule).
     Returns (θ (2, 7), residual norms (2,)).
     """
     sides = jnp.arange(q_start.shape[0])
@@ -97,7 +92,7 @@ def hand_pose_ik(robot, q_start, q_ref, goal_pos, goal_x, goal_z, d_ho, lo, hi, 
     weights = [jnp.broadcast_to(jnp.asarray(v, q_start.dtype), q_start.shape) for v in (weight, final_weight)]
 
     def step(i, carry):
-        q, damp, nu, r = carry  # r = res(q), carried from the step that chose q
+        q, damp, r = carry  # r = res(q), carried from the step that chose q
         w = jnp.where(i < steps // 2, *weights)
         J = jax.vmap(jax.jacfwd(arm_res, argnums=1))(sides, q)  # (2, 9, 7): each hand on its own arm
         A = jnp.einsum("sri,srj->sij", J, J) + (w[:, :, None] + damp[:, None, None]) * eye
@@ -106,20 +101,13 @@ def hand_pose_ik(robot, q_start, q_ref, goal_pos, goal_x, goal_z, d_ho, lo, hi, 
         dq, _ = jax.vmap(_box_newton)(A, -b, q, lo, hi, fixed)
         q_new = jnp.clip(q + dq, lo, hi)
         r_new = res(q_new)
-        h, c = q_new - q, cost(r, q, w)
-        reduction = c - cost(r_new, q_new, w)
-        Jh = jnp.einsum("sri,si->sr", J, h)  # the model's reduction c − ‖r + J h‖² − w ‖θ + h − θ_ref‖²
-        predicted = -(2.0 * jnp.sum(b * h, axis=1) + jnp.sum(Jh * Jh, axis=1) + jnp.sum(w * h * h, axis=1))
-        rho = reduction / jnp.maximum(predicted, jnp.finfo(q.dtype).tiny)
-        better = reduction > 0
+        better = cost(r_new, q_new, w) < cost(r, q, w)
         q, r = jnp.where(better[:, None], q_new, q), jnp.where(better[:, None], r_new, r)
-        damp = jnp.clip(jnp.where(better, damp * jnp.maximum(1.0 / 3.0, 1.0 - (2.0 * rho - 1.0) ** 3), damp * nu),
-                        1e-9, 1e6)
-        return q, damp, jnp.where(better, 2.0, 2.0 * nu), r
+        damp = jnp.clip(jnp.where(better, damp * 0.3, damp * 10.0), 1e-9, 1e6)
+        return q, damp, r
 
     q0 = jnp.clip(q_start, lo, hi)
-    damp0 = jnp.full(q_start.shape[0], 1e-2, q_start.dtype)
-    q, _, _, r = jax.lax.fori_loop(0, steps, step, (q0, damp0, jnp.full_like(damp0, 2.0), res(q0)))
+    q, _, r = jax.lax.fori_loop(0, steps, step, (q0, jnp.full(q_start.shape[0], 1e-2, q_start.dtype), res(q0)))
     return q, jnp.linalg.norm(r, axis=1)
 
 
@@ -155,17 +143,14 @@ multi_start_ik_jit = jax.jit(multi_start_ik, static_argnames=("num_random", "ste
 KKT_STEPS = 12  # Newton steps of `hand_kkt`
 KKT_TOL = 1e-9  # max |KKT residual| of `hand_kkt` below which its point counts as converged
 KKT_BACKTRACKS = 5  # step lengths 1, 1/2, …, 1/16 tried per Newton step (then it stops: far from a KKT point)
-KKT_WEIGHTED_STEPS = 14
+KKT_WEIGHTED_STEPS = 20
 KKT_WEIGHTED_ROUNDS = 2
 """`hand_kkt`'s second start: KKT_WEIGHTED_ROUNDS rounds of KKT_WEIGHTED_STEPS damped least-squares
 steps (`hand_pose_ik`) on Σ λ (θ − θ_ref)²/z_o + ‖e‖² z_p/z_o + ‖o‖², whose minimizer is stationary
 for P#a's hand-row Lagrangian at the multipliers z, z updated by (c/b)^½ between rounds (c the
 rows' ‖e‖², ‖o‖² there, b = β, δ). Task 2's P1a1: Newton from the first-order start stalls 0.3 rad
 from the KKT point, from one round it converges; 5 of the first 32 perturbed P1a1 of
-benchmarks/throughput.py with a converged IK needed the second round (a joint at its bound). Since
-the IK's gain-ratio damping (session 31) 14 steps per round reach the points of 20 (to 2e-14 rad)
-on Task 2's P#a and on the 30 of the first 40 perturbed P1a1 with a converged IK; with 10 steps 12
-of those 30 end without a KKT point."""
+benchmarks/throughput.py with a converged IK needed the second round (a joint at its bound)."""
 
 
 def _arm_predicted(resid, q0, q_ref, lam, beta, delta, lo, hi):

@@ -190,13 +190,13 @@ def test_hand_kkt_is_the_kkt_point_of_p_a_with_its_hand_rows_alone():
 def test_multi_start_after_the_first_ik_equals_every_start_solved():
     """Where a P#a's start is its θ_ref (the planner's), `strategies.ik_start` solves only the
     multi-start's random draws after its first IK (`ik.multi_start_ik`'s `first`): the same point as
-    the multi-start with both given starts solved again (Task 2's P1a2 of a dry plan, whose first IK
-    from θ_ref stalls at a residual of 0.23); a start away from θ_ref takes the whole multi-start."""
+    the multi-start with both given starts solved again (Task 2's P1a1, whose first IK from home does
+    not converge); a start away from θ_ref takes the whole multi-start."""
     from jaxplan.tasks import TaskPlanner
 
     planner = TaskPlanner("task2", movements=1, dry=True)
     planner.plan()
-    posed = next(p for p in planner.posed if p.name == "P1a2")
+    posed = next(p for p in planner.posed if p.name == "P1a1")
     p = posed.program
     rng = onp.random.default_rng(3)
     for x0 in (posed.x0, onp.clip(posed.x0 + rng.normal(0.0, 0.05, 14), p.lower, p.upper)):
@@ -276,11 +276,10 @@ def test_ik_and_hand_kkt_hold_joints_at_their_bounds():
 
 
 def test_hand_kkt_second_round_reaches_a_kkt_point_with_a_joint_at_its_bound(monkeypatch):
-    """A perturbed Task 2 P1a1 (benchmarks/throughput.py's case 7: columns and targets moved by up to
-    30 mm) whose hand-row KKT point holds a joint of the right arm at its bound: after one round of
-    the weighted least squares Newton still finds no KKT point on that arm, after the second
-    (multipliers updated) it reaches IPOPT's solution of the hand rows alone (2 of the first 40
-    cases with a converged IK need the second round: 7 and 14)."""
+    """A perturbed Task 2 P1a1 (benchmarks/throughput.py's case 0: columns and targets moved by up to
+    30 mm) whose hand-row KKT point holds a joint of the right arm at its bound: one round of the
+    weighted least squares leaves Newton 0.75 rad away on that arm, the second (multipliers
+    updated) reaches IPOPT's solution of the hand rows alone."""
     import jax
 
     from jaxplan import problems
@@ -288,7 +287,7 @@ def test_hand_kkt_second_round_reaches_a_kkt_point_with_a_joint_at_its_bound(mon
     from jaxplan.tasks import TaskPlanner
 
     scene = load_scene("task2")
-    rng = onp.random.default_rng([2, 7])
+    rng = onp.random.default_rng([2, 0])
     offsets = {}
     for h in scene.hands:
         d = onp.round(rng.uniform(-30.0, 30.0, 3), 3)
