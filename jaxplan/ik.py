@@ -252,7 +252,8 @@ def _arm_kkt(robot, side: int, q0, q_ref, lam, goal_pos, goal_x, goal_z, d_ho, b
     return q, z, jnp.where(fixed & (gL > 0), gL, 0.0), jnp.where(fixed & (gL < 0), -gL, 0.0), ok
 
 
-def hand_kkt(robot, q, q_ref, lam, goal_pos, goal_x, goal_z, d_ho, beta, delta, lo, hi, steps: int = KKT_STEPS):
+def hand_kkt(robot, q, q_ref, lam, goal_pos, goal_x, goal_z, d_ho, beta, delta, lo, hi, steps=KKT_STEPS,
+             rounds=KKT_WEIGHTED_ROUNDS):
     """The KKT point of P#a with its hand rows alone (β − ‖e‖² ≥ 0, δ − ‖x_H − x_t‖² − ‖z_H − z_t‖² ≥ 0
     per arm, both taken active) and the joint bounds, near an IK point q: a primal–dual start for P#a,
     whose other rows are inactive at its optimum where the hand has room.
@@ -264,33 +265,46 @@ def hand_kkt(robot, q, q_ref, lam, goal_pos, goal_x, goal_z, d_ho, beta, delta, 
     or a step finds no decrease. Where an arm's Newton steps end without a KKT point, they run again
     from the minimizer of Σ λ (θ − θ_ref)²/z_o + ‖e‖² z_p/z_o + ‖o‖² at the predicted multipliers
     (stationary where the Lagrangian is: far from q the first-order point misses, Newton backtracks
-    to a halt; KKT_WEIGHTED_ROUNDS).
+    to a halt): `rounds` rounds (KKT_WEIGHTED_ROUNDS; 0: Newton again from q). steps and rounds may be
+    traced (one compiled program for every count); the arms' Newton steps are one vmapped copy, run
+    once or twice (Task 2's P1a1, nothing cached: traced and compiled in 22–25 s, against 38–45 s
+    with a copy per arm and per round; README, "Start-up").
     q, q_ref, lam, lo, hi (2, 7) rad (lam: P#a's λ); goal_* (2, 3); d_ho (2,) mm; beta (2,) mm²; delta (2,).
     Returns (q (2, 7), z (2, 2) the rows' multipliers [position, orientation], z_l, z_u (2, 7) the
     bounds', ok (2,): |KKT residual| ≤ KKT_TOL, z ≥ 0 and ∇²L positive definite on the null space).
     """
-    sides = range(q.shape[0])
+    sides = jnp.arange(q.shape[0])
+    per_arm = (q_ref, lam, goal_pos, goal_x, goal_z, d_ho, beta, delta, lo, hi)
 
-    def newton(q):
-        outs = [_arm_kkt(robot, s, q[s], q_ref[s], lam[s], goal_pos[s], goal_x[s], goal_z[s], d_ho[s], beta[s],
-                         delta[s], lo[s], hi[s], steps) for s in sides]
-        return tuple(jnp.stack(a) for a in zip(*outs))
+    def newton(q0):  # both arms' Newton steps, one compiled copy (vmapped over the arms)
+        return jax.vmap(lambda s, q_s, *a: _arm_kkt(robot, s, q_s, *a, steps))(sides, q0, *per_arm)
 
-    def weighted(_):  # the weighted least squares of the predicted multipliers, then Newton again
-        z = jnp.stack([_arm_predicted(_arm_resid(robot, s, goal_pos[s], goal_x[s], goal_z[s], d_ho[s]), q[s],
-                                      q_ref[s], lam[s], beta[s], delta[s], lo[s], hi[s])[1] for s in sides])
+    def weighted(_):  # the weighted least squares of the predicted multipliers: the second round's start
+        z = jax.vmap(lambda s, q_s, qr, lm, gp, gx, gz, dh, b, d, l, h: _arm_predicted(
+            _arm_resid(robot, s, gp, gx, gz, dh), q_s, qr, lm, b, d, l, h)[1])(sides, q, *per_arm)
         bounds = jnp.stack([beta, delta], axis=1)
-        q_w = q
-        for k in range(KKT_WEIGHTED_ROUNDS):
-            if k:  # a row the minimizer leaves beyond its bound weighs more: z ← z (c/b)^½
-                r = hand_residuals(robot, q_w, goal_pos, goal_x, goal_z, d_ho, 1.0, 1.0)
-                c = jnp.stack([jnp.sum(r[:, :3] ** 2, axis=1), jnp.sum(r[:, 3:] ** 2, axis=1)], axis=1)
-                z = z * jnp.sqrt(jnp.clip(c / bounds, 0.1, 10.0))
+
+        def one(k, qz):  # a round; after the first, a row left beyond its bound weighs more: z ← z (c/b)^½
+            q_w, z = qz
+            r = hand_residuals(robot, q_w, goal_pos, goal_x, goal_z, d_ho, 1.0, 1.0)
+            c = jnp.stack([jnp.sum(r[:, :3] ** 2, axis=1), jnp.sum(r[:, 3:] ** 2, axis=1)], axis=1)
+            z = jnp.where(k > 0, z * jnp.sqrt(jnp.clip(c / bounds, 0.1, 10.0)), z)
             zp, zo = (jnp.maximum(z[:, i:i + 1], 1e-12) for i in (0, 1))
             q_w, _ = hand_pose_ik(robot, q_w, q_ref, goal_pos, goal_x, goal_z, d_ho, lo, hi, KKT_WEIGHTED_STEPS,
                                   lam / zo, lam / zo, jnp.sqrt(zo / zp), 1.0)
-        second = newton(q_w)
-        return tuple(jnp.where(first[4].reshape((-1,) + (1,) * (a.ndim - 1)), a, b) for a, b in zip(first, second))
+            return q_w, z
 
-    first = newton(q)
-    return jax.lax.cond(jnp.all(first[4]), lambda _: first, weighted, None)
+        q_w, _ = jax.lax.fori_loop(0, rounds, one, (q, z))
+        return q_w
+
+    def round_(carry):  # Newton from q_in; an arm without a KKT point in round 0 takes round 1's
+        q_in, out, k, _ = carry
+        res = newton(q_in)
+        keep = (k > 0) & out[4]
+        out = tuple(jnp.where(keep.reshape((-1,) + (1,) * (a.ndim - 1)), a, b) for a, b in zip(out, res))
+        again = (k == 0) & ~jnp.all(res[4])
+        return jax.lax.cond(again, weighted, lambda _: q_in, None), out, k + 1, again
+
+    zeros = jnp.zeros_like(q)
+    none = (zeros, jnp.zeros((q.shape[0], 2), q.dtype), zeros, zeros, jnp.zeros(q.shape[0], bool))
+    return jax.lax.while_loop(lambda c: c[3], round_, (q, none, 0, jnp.asarray(True)))[1]

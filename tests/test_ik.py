@@ -163,11 +163,11 @@ def test_hand_kkt_is_the_kkt_point_of_p_a_with_its_hand_rows_alone():
     d = p.data
     robot, _, qref, gp, gx, gz, dho, lo, hi = strategies._ik_args(p, x_ik)
     lam = onp.reshape(onp.asarray(d.lam), (2, 7))
-    run = jax.jit(ik.hand_kkt, static_argnames=("steps",))
+    run = jax.jit(ik.hand_kkt)  # steps and rounds traced: one compilation
 
-    def kkt(x, steps=ik.KKT_STEPS):
+    def kkt(x, steps=ik.KKT_STEPS, rounds=ik.KKT_WEIGHTED_ROUNDS):
         return [onp.asarray(a) for a in run(robot, onp.reshape(x, (2, 7)), qref, lam, gp, gx, gz, dho, d.beta,
-                                            d.delta, lo, hi, steps=steps)]
+                                            d.delta, lo, hi, steps=steps, rounds=rounds)]
 
     q, z, zl, zu, ok = kkt(onp.clip(sol.x + rng.normal(0, 1e-3, 14), p.lower, p.upper))
     assert ok.all()
@@ -177,10 +177,8 @@ def test_hand_kkt_is_the_kkt_point_of_p_a_with_its_hand_rows_alone():
     onp.testing.assert_allclose(zl.ravel(), sol.mult_lower, atol=1e-3 * max(1.0, sol.mult_lower.max()))
     assert not kkt(x_ik, steps=0)[4].any()
     # from the (multi-start) IK point itself the first-order start's Newton steps stall 0.2–0.3 rad
-    # from the KKT point; the second start, the weighted least squares, reaches it
-    assert not all(bool(ik._arm_kkt(robot, s, *[a[s] for a in (x_ik.reshape(2, 7), qref, lam, gp, gx, gz, dho,
-                                                                 d.beta, d.delta, lo, hi)], ik.KKT_STEPS)[4])
-                   for s in (0, 1))
+    # from the KKT point (rounds=0: Newton again from the IK point); the weighted least squares reach it
+    assert not kkt(x_ik, rounds=0)[4].all()
     q, z, zl, zu, ok = kkt(x_ik)
     assert ok.all()
     onp.testing.assert_allclose(q.ravel(), sol.x, atol=1e-5)
@@ -275,7 +273,7 @@ def test_ik_and_hand_kkt_hold_joints_at_their_bounds():
     onp.testing.assert_allclose(zu.ravel(), sol.mult_upper, atol=1e-3 * max(1.0, sol.mult_upper.max()))
 
 
-def test_hand_kkt_second_round_reaches_a_kkt_point_with_a_joint_at_its_bound(monkeypatch):
+def test_hand_kkt_second_round_reaches_a_kkt_point_with_a_joint_at_its_bound():
     """A perturbed Task 2 P1a1 (benchmarks/throughput.py's case 0: columns and targets moved by up to
     30 mm) whose hand-row KKT point holds a joint of the right arm at its bound: one round of the
     weighted least squares leaves Newton 0.75 rad away on that arm, the second (multipliers
@@ -303,10 +301,9 @@ def test_hand_kkt_second_round_reaches_a_kkt_point_with_a_joint_at_its_bound(mon
     d = p.data
     robot, q, qref, gp, gx, gz, dho, lo, hi = strategies._ik_args(p, x_ik)
     args = (robot, q, qref, onp.reshape(onp.asarray(d.lam), (2, 7)), gp, gx, gz, dho, d.beta, d.delta, lo, hi)
-    monkeypatch.setattr(ik, "KKT_WEIGHTED_ROUNDS", 1)  # a new function per setting: a new trace
-    assert not bool(jax.jit(lambda *a: ik.hand_kkt(*a))(*args)[4][0])
-    monkeypatch.setattr(ik, "KKT_WEIGHTED_ROUNDS", 2)
-    q, z, zl, zu, ok = (onp.asarray(a) for a in jax.jit(lambda *a: ik.hand_kkt(*a))(*args))
+    run = jax.jit(ik.hand_kkt)  # rounds traced: one compilation for both counts
+    assert not bool(run(*args, rounds=1)[4][0])
+    q, z, zl, zu, ok = (onp.asarray(a) for a in run(*args, rounds=2))
     assert ok.all()
     onp.testing.assert_allclose(q.ravel(), sol.x, atol=1e-5)
     onp.testing.assert_allclose(onp.concatenate([z[:, 0], z[:, 1]]), sol.mult_g, rtol=1e-3)
