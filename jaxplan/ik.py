@@ -208,12 +208,13 @@ def _arm_kkt(robot, side: int, q0, q_ref, lam, goal_pos, goal_x, goal_z, d_ho, b
             gt, ct = jax.grad(lagr)(qt, zt), c(qt)
             return gt, ct, jnp.linalg.norm(held_at(gt, ct, qt, fx)[0]) < (1.0 - 1e-4 * a) * n0
 
-        def halve(c_):  # backtracking while the trial's ‖F‖ has not decreased enough
+        def halve(c_):  # step lengths 1, 1/2, … while the trial's ‖F‖ has not decreased enough (one traced copy)
             a, k = 0.5 * c_[0], c_[1] + 1
             return (a, k) + at(a)
 
-        one = jnp.asarray(1.0, q.dtype)
-        a, k, gt, ct, _ = jax.lax.while_loop(lambda c_: (c_[1] < KKT_BACKTRACKS) & ~c_[4], halve, (one, 0) + at(one))
+        two = jnp.asarray(2.0, q.dtype)
+        a, k, gt, ct, _ = jax.lax.while_loop(lambda c_: (c_[1] < KKT_BACKTRACKS) & ~c_[4], halve,
+                                             (two, -1, jnp.zeros_like(gL), jnp.zeros_like(cq), jnp.asarray(False)))
         q2, z2 = trial(a)
         good = k < KKT_BACKTRACKS
         q, z = jnp.where(good, q2, q), jnp.where(good, z2, z)
@@ -267,8 +268,8 @@ def hand_kkt(robot, q, q_ref, lam, goal_pos, goal_x, goal_z, d_ho, beta, delta, 
     (stationary where the Lagrangian is: far from q the first-order point misses, Newton backtracks
     to a halt): `rounds` rounds (KKT_WEIGHTED_ROUNDS; 0: Newton again from q). steps and rounds may be
     traced (one compiled program for every count); the arms' Newton steps are one vmapped copy, run
-    once or twice (Task 2's P1a1, nothing cached: traced and compiled in 22–25 s, against 38–45 s
-    with a copy per arm and per round; README, "Start-up").
+    once or twice, its backtracking one traced copy (Task 2's P1a1, nothing cached: traced and
+    compiled in 17–19 s, against 38–45 s with a copy per arm and per round; README, "Start-up").
     q, q_ref, lam, lo, hi (2, 7) rad (lam: P#a's λ); goal_* (2, 3); d_ho (2,) mm; beta (2,) mm²; delta (2,).
     Returns (q (2, 7), z (2, 2) the rows' multipliers [position, orientation], z_l, z_u (2, 7) the
     bounds', ok (2,): |KKT residual| ≤ KKT_TOL, z ≥ 0 and ∇²L positive definite on the null space).
