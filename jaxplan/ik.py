@@ -269,7 +269,7 @@ def hand_kkt(robot, q, q_ref, lam, goal_pos, goal_x, goal_z, d_ho, beta, delta, 
     to a halt): `rounds` rounds (KKT_WEIGHTED_ROUNDS; 0: Newton again from q). steps and rounds may be
     traced (one compiled program for every count); the arms' Newton steps are one vmapped copy, run
     once or twice, its backtracking one traced copy (Task 2's P1a1, nothing cached: traced and
-    compiled in 17–19 s, against 38–45 s with a copy per arm and per round; README, "Start-up").
+    compiled in 17–19 s, against 38–48 s with a copy per arm and per round; README, "Start-up").
     q, q_ref, lam, lo, hi (2, 7) rad (lam: P#a's λ); goal_* (2, 3); d_ho (2,) mm; beta (2,) mm²; delta (2,).
     Returns (q (2, 7), z (2, 2) the rows' multipliers [position, orientation], z_l, z_u (2, 7) the
     bounds', ok (2,): |KKT residual| ≤ KKT_TOL, z ≥ 0 and ∇²L positive definite on the null space).
