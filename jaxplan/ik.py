@@ -176,9 +176,9 @@ def _arm_resid(robot, side: int, goal_pos, goal_x, goal_z, d_ho):
     return resid
 
 
-def _arm_kkt(robot, side: int, q0, q_ref, lam, goal_pos, goal_x, goal_z, d_ho, beta, delta, lo, hi, steps):
-    """`hand_kkt`'s Newton steps for one arm from q0: q0, q_ref, lam, lo, hi (7,); goal_* (3,); d_ho,
-    beta, delta scalars."""
+def _arm_kkt(robot, side: int, q, z, q_ref, lam, goal_pos, goal_x, goal_z, d_ho, beta, delta, lo, hi, steps):
+    """`hand_kkt`'s Newton steps for one arm from (q, z) (`_arm_predicted`'s point): q, q_ref, lam, lo,
+    hi (7,); z (2,); goal_* (3,); d_ho, beta, delta scalars."""
     resid = _arm_resid(robot, side, goal_pos, goal_x, goal_z, d_ho)
 
     def c(q):  # ‖e‖² − β, ‖o‖² − δ: P#a's hand rows, negated
@@ -188,7 +188,6 @@ def _arm_kkt(robot, side: int, q0, q_ref, lam, goal_pos, goal_x, goal_z, d_ho, b
     def lagr(q, z):
         return jnp.sum(lam * (q - q_ref) ** 2) + z @ c(q)
 
-    q, z = _arm_predicted(resid, q0, q_ref, lam, beta, delta, lo, hi)
     def held_at(gL, cq, q, held):
         """(F with the joints in `held` at their bounds, held joints whose multiplier ∇_q L has the
         wrong sign: lower bound ∇L < 0, upper ∇L > 0) from ∇_q L = gL and c = cq at q."""
@@ -196,9 +195,12 @@ def _arm_kkt(robot, side: int, q0, q_ref, lam, goal_pos, goal_x, goal_z, d_ho, b
         return jnp.concatenate([jnp.where(held, 0.0, gL), cq]), wrong
 
     def step(carry):
-        q, z, held, i, _, F, _, gL, cq = carry  # gL = ∇_q L(q, z), cq = c(q): carried from the last step
-        G = jax.jacfwd(c)(q)
-        A0 = jnp.block([[jax.hessian(lagr)(q, z), G.T], [G, jnp.zeros((2, 2), q.dtype)]])
+        """A Newton step from q while `running`; otherwise the last pass: ∇c and ∇²L at the final q
+        (the ones the steps use, one traced copy) kept for the second-order check."""
+        q, z, held, i, moved, F, wrong, gL, cq, _, _, _ = carry
+        go = (i < steps) & moved & ((jnp.max(jnp.abs(F)) > 0.1 * KKT_TOL) | jnp.any(wrong))
+        G, H = jax.jacfwd(c)(q), jax.hessian(lagr)(q, z)
+        A0 = jnp.block([[H, G.T], [G, jnp.zeros((2, 2), q.dtype)]])
         du, fx = _box_newton(A0, -jnp.concatenate([gL, cq]), q, lo, hi, held)
         n0 = jnp.linalg.norm(held_at(gL, cq, q, fx)[0])
         trial = lambda a: (jnp.clip(q + a * du[:7], lo, hi), z + a * du[7:])  # noqa: E731
@@ -214,35 +216,34 @@ def _arm_kkt(robot, side: int, q0, q_ref, lam, goal_pos, goal_x, goal_z, d_ho, b
 
         two = jnp.asarray(2.0, q.dtype)
         a, k, gt, ct, _ = jax.lax.while_loop(lambda c_: (c_[1] < KKT_BACKTRACKS) & ~c_[4], halve,
-                                             (two, -1, jnp.zeros_like(gL), jnp.zeros_like(cq), jnp.asarray(False)))
+                                             (two, -1, jnp.zeros_like(gL), jnp.zeros_like(cq), ~go))
         q2, z2 = trial(a)
-        good = k < KKT_BACKTRACKS
-        q, z = jnp.where(good, q2, q), jnp.where(good, z2, z)
-        gL, cq = jnp.where(good, gt, gL), jnp.where(good, ct, cq)
-        held = jnp.where(good, fx & ((q <= lo) | (q >= hi)), held)
-        F, wrong = held_at(gL, cq, q, held)
+        good = go & (k < KKT_BACKTRACKS)
+        q2, z2 = jnp.where(good, q2, q), jnp.where(good, z2, z)
+        gL2, cq2 = jnp.where(good, gt, gL), jnp.where(good, ct, cq)
+        held2 = jnp.where(good, fx & ((q2 <= lo) | (q2 >= hi)), held)
+        F2, wrong2 = held_at(gL2, cq2, q2, held2)
         # solved with these joints held: let go of those whose bound pulls (then step again)
-        let_go = wrong & (jnp.max(jnp.abs(F)) <= 0.1 * KKT_TOL)
-        F = jnp.where(jnp.concatenate([let_go, jnp.zeros(2, bool)]), jnp.concatenate([gL, F[7:]]), F)
-        return q, z, held & ~let_go, i + 1, good, F, wrong & ~let_go, gL, cq
-
-    def running(carry):
-        _, _, _, i, moved, F, wrong, _, _ = carry
-        return (i < steps) & moved & ((jnp.max(jnp.abs(F)) > 0.1 * KKT_TOL) | jnp.any(wrong))
+        let_go = wrong2 & (jnp.max(jnp.abs(F2)) <= 0.1 * KKT_TOL)
+        F2 = jnp.where(jnp.concatenate([let_go, jnp.zeros(2, bool)]), jnp.concatenate([gL2, F2[7:]]), F2)
+        stepped = (q2, z2, held2 & ~let_go, i + 1, good, F2, wrong2 & ~let_go, gL2, cq2)
+        last = (q, z, held, i, moved, F, wrong, gL, cq)
+        return tuple(jnp.where(go, u, v) for u, v in zip(stepped, last)) + (G, H, ~go)
 
     # every joint at a bound is held there first; one whose multiplier has the wrong sign at the
     # solution of the held system is let go (an active-set Newton method on the bounds)
     held = (q <= lo) | (q >= hi)
     gL0, c0 = jax.grad(lagr)(q, z), c(q)
-    start = (q, z, held, 0, jnp.asarray(True)) + held_at(gL0, c0, q, held) + (gL0, c0)
-    q, z, _, _, _, _, _, gL, cq = jax.lax.while_loop(running, step, start)
+    start = ((q, z, held, 0, jnp.asarray(True)) + held_at(gL0, c0, q, held) + (gL0, c0)
+             + (jnp.zeros((2, 7), q.dtype), jnp.zeros((7, 7), q.dtype), jnp.asarray(False)))
+    q, z, _, _, _, _, _, gL, cq, G, H, _ = jax.lax.while_loop(lambda c_: ~c_[11], step, start)
     # the KKT residual F (∇L on the free joints, c); fixed: the joints at a bound that ∇L pushes out
     fixed = ((q <= lo) & (gL > 0)) | ((q >= hi) & (gL < 0))
     F = held_at(gL, cq, q, fixed)[0]
     # second-order sufficiency: ∇²L positive definite on the free joints' null space of ∇c
     free = (~fixed).astype(q.dtype)
-    G = jax.jacfwd(c)(q) * free
-    H = jax.hessian(lagr)(q, z) * free[:, None] * free[None, :] + jnp.diag(1.0 - free)
+    G = G * free
+    H = H * free[:, None] * free[None, :] + jnp.diag(1.0 - free)
     # left singular vectors (7, 7) of [∇c; fixed joints]ᵀ: those past its rank span its null space
     u, sv, _ = jnp.linalg.svd(jnp.concatenate([G, jnp.diag(1.0 - free)]).T)
     rank = jnp.sum(sv > 1e-10 * jnp.maximum(sv[0], 1e-300))
@@ -268,8 +269,7 @@ def hand_kkt(robot, q, q_ref, lam, goal_pos, goal_x, goal_z, d_ho, beta, delta, 
     (stationary where the Lagrangian is: far from q the first-order point misses, Newton backtracks
     to a halt): `rounds` rounds (KKT_WEIGHTED_ROUNDS; 0: Newton again from q). steps and rounds may be
     traced (one compiled program for every count); the arms' Newton steps are one vmapped copy, run
-    once or twice, its backtracking one traced copy (Task 2's P1a1, nothing cached: traced and
-    compiled in 17–19 s, against 38–48 s with a copy per arm and per round; README, "Start-up").
+    once or twice.
     q, q_ref, lam, lo, hi (2, 7) rad (lam: P#a's λ); goal_* (2, 3); d_ho (2,) mm; beta (2,) mm²; delta (2,).
     Returns (q (2, 7), z (2, 2) the rows' multipliers [position, orientation], z_l, z_u (2, 7) the
     bounds', ok (2,): |KKT residual| ≤ KKT_TOL, z ≥ 0 and ∇²L positive definite on the null space).
@@ -277,34 +277,37 @@ def hand_kkt(robot, q, q_ref, lam, goal_pos, goal_x, goal_z, d_ho, beta, delta, 
     sides = jnp.arange(q.shape[0])
     per_arm = (q_ref, lam, goal_pos, goal_x, goal_z, d_ho, beta, delta, lo, hi)
 
-    def newton(q0):  # both arms' Newton steps, one compiled copy (vmapped over the arms)
-        return jax.vmap(lambda s, q_s, *a: _arm_kkt(robot, s, q_s, *a, steps))(sides, q0, *per_arm)
+    def newton(q0):  # both arms' predicted points and Newton steps, one compiled copy (vmapped over the arms)
+        def arm(s, q_s, qr, lm, gp, gx, gz, dh, b, d, l, h):
+            q_p, z_p = _arm_predicted(_arm_resid(robot, s, gp, gx, gz, dh), q_s, qr, lm, b, d, l, h)
+            return _arm_kkt(robot, s, q_p, z_p, qr, lm, gp, gx, gz, dh, b, d, l, h, steps), z_p
+        return jax.vmap(arm)(sides, q0, *per_arm)
 
-    def weighted(_):  # the weighted least squares of the predicted multipliers: the second round's start
-        z = jax.vmap(lambda s, q_s, qr, lm, gp, gx, gz, dh, b, d, l, h: _arm_predicted(
-            _arm_resid(robot, s, gp, gx, gz, dh), q_s, qr, lm, b, d, l, h)[1])(sides, q, *per_arm)
+    def weighted(z):  # the weighted least squares at round 0's predicted multipliers z: the second round's start
         bounds = jnp.stack([beta, delta], axis=1)
 
-        def one(k, qz):  # a round; after the first, a row left beyond its bound weighs more: z ← z (c/b)^½
-            q_w, z = qz
+        def grow(q_w, z):  # a row left beyond its bound weighs more: z ← z (c/b)^½
             r = hand_residuals(robot, q_w, goal_pos, goal_x, goal_z, d_ho, 1.0, 1.0)
             c = jnp.stack([jnp.sum(r[:, :3] ** 2, axis=1), jnp.sum(r[:, 3:] ** 2, axis=1)], axis=1)
-            z = jnp.where(k > 0, z * jnp.sqrt(jnp.clip(c / bounds, 0.1, 10.0)), z)
+            return z * jnp.sqrt(jnp.clip(c / bounds, 0.1, 10.0))
+
+        def one(k, qz):  # a round; after the first, z grown first
+            q_w, z = qz
+            z = jax.lax.cond(k > 0, grow, lambda _, z_: z_, q_w, z)
             zp, zo = (jnp.maximum(z[:, i:i + 1], 1e-12) for i in (0, 1))
             q_w, _ = hand_pose_ik(robot, q_w, q_ref, goal_pos, goal_x, goal_z, d_ho, lo, hi, KKT_WEIGHTED_STEPS,
                                   lam / zo, lam / zo, jnp.sqrt(zo / zp), 1.0)
             return q_w, z
 
-        q_w, _ = jax.lax.fori_loop(0, rounds, one, (q, z))
-        return q_w
+        return jax.lax.fori_loop(0, rounds, one, (q, z))[0]
 
     def round_(carry):  # Newton from q_in; an arm without a KKT point in round 0 takes round 1's
         q_in, out, k, _ = carry
-        res = newton(q_in)
+        res, z_p = newton(q_in)
         keep = (k > 0) & out[4]
         out = tuple(jnp.where(keep.reshape((-1,) + (1,) * (a.ndim - 1)), a, b) for a, b in zip(out, res))
         again = (k == 0) & ~jnp.all(res[4])
-        return jax.lax.cond(again, weighted, lambda _: q_in, None), out, k + 1, again
+        return jax.lax.cond(again, weighted, lambda _: q_in, z_p), out, k + 1, again
 
     zeros = jnp.zeros_like(q)
     none = (zeros, jnp.zeros((q.shape[0], 2), q.dtype), zeros, zeros, jnp.zeros(q.shape[0], bool))
