@@ -110,7 +110,8 @@ def finger_points(hand: BarrettHand, T_world_hand, q_hand):
 # ω_e × e − ν_e with ω_e = Σ_{j∈A(e)} w_j z_j, ν_e = Σ_{j∈A(e)} w_j z_j × o_j (ν only for points).
 # `chain_elements` has this as its custom JVP rule, in terms of its own outputs, so every derivative
 # order of the forward kinematics is these cross products instead of forward mode through the 4×4
-# products (the rule's own derivative calls the rule again).
+# products (the rule's own derivative calls the rule again). Given the arm's joints alone (q (7,)),
+# the chain is the arm's: its first _FINGER elements and 7 joints.
 
 _Z, _O, _POINTS, _AXES, _FINGER = 0, 7, 14, 18, 21
 """Element offsets: arm axes, arm joint points, (shoulder, elbow, wrist, hand), hand axes (x, y, z),
@@ -119,9 +120,10 @@ NUM_ELEMENTS = _FINGER + 18
 
 
 @functools.lru_cache(maxsize=None)
-def _element_tables(point_frames):
+def _element_tables(point_frames, fingers: bool = True):
     """Static tables: joint axis and point elements (16,), joint variable index (16,) into
-    (q_arm, q_hand), carried-by matrix A (39, 16) and the points' mask (39,)."""
+    (q_arm, q_hand), carried-by matrix A (39, 16) and the points' mask (39,); without the fingers
+    the arm's: (7,), (7,), (_FINGER, 7), (_FINGER,)."""
     axis = list(range(_Z, _Z + 7)) + [_AXES + 2] * 3 + [_FINGER + 6 * k + 1 for k in range(3)] \
         + [_FINGER + 6 * k + 3 for k in range(3)]
     origin = list(range(_O, _O + 7)) + [_FINGER + 6 * k for k in range(3)] + [_FINGER + 6 * k + 2 for k in range(3)] \
@@ -143,41 +145,50 @@ def _element_tables(point_frames):
     is_point[_O:_O + 7] = is_point[_POINTS:_POINTS + 4] = 1.0
     for k in range(3):
         is_point[[_FINGER + 6 * k, _FINGER + 6 * k + 2, _FINGER + 6 * k + 4, _FINGER + 6 * k + 5]] = 1.0
+    if not fingers:
+        return onp.array(axis[:7]), onp.array(origin[:7]), onp.array(var[:7]), A[:_FINGER, :7], is_point[:_FINGER]
     return onp.array(axis), onp.array(origin), onp.array(var), A, is_point
 
 
 def _elements(point_frames, q, dh, T_world_base, hand: BarrettHand):
-    """E (39, 3) by the 4×4 products (see above); q = (q_arm (7,), q_hand (4,)) rad."""
+    """E (39, 3) by the 4×4 products (see above); q = (q_arm (7,), q_hand (4,)) rad, or q_arm (7,)
+    alone: the arm's E (_FINGER, 3)."""
     frames = _frames(dh, T_world_base, q[:7])
     h = frames[point_frames[3]]
+    arm = [jnp.stack([T[:3, 2] for T in frames[1:]]), jnp.stack([T[:3, 3] for T in frames[1:]]),
+           jnp.stack([frames[f][:3, 3] for f in point_frames]), h[:3, :3].T]
+    if q.shape[0] == ARM_DOF:
+        return jnp.concatenate(arm)
     fing = _finger_frames(hand, h, q[7:])  # (3, 4, 4, 4)
     per_finger = jnp.stack([fing[:, 0, :3, 3], fing[:, 1, :3, 2], fing[:, 1, :3, 3], fing[:, 2, :3, 2],
                             fing[:, 2, :3, 3], fing[:, 3, :3, 3]], axis=1)  # (3, 6, 3)
-    return jnp.concatenate([
-        jnp.stack([T[:3, 2] for T in frames[1:]]), jnp.stack([T[:3, 3] for T in frames[1:]]),
-        jnp.stack([frames[f][:3, 3] for f in point_frames]), h[:3, :3].T, per_finger.reshape(18, 3)])
+    return jnp.concatenate(arm + [per_finger.reshape(18, 3)])
 
 
 def _chain_tangent(E, q, tq, point_frames, dh, T_world_base, hand: BarrettHand):
-    """dE (39, 3) for the joint rates tq (11,): ω_e × e − ν_e (see above)."""
-    axis, origin, var, A, is_point = _element_tables(point_frames)
+    """dE (39, 3) for the joint rates tq (11,) (the arm's (_FINGER, 3) for tq (7,)): ω_e × e − ν_e (see above)."""
+    fingers = q.shape[0] > ARM_DOF
+    axis, origin, var, A, is_point = _element_tables(point_frames, fingers)
     rate = jnp.concatenate([jnp.ones(7, E.dtype), hand.r_k, jnp.ones(3, E.dtype),
-                            jnp.broadcast_to(hand.distal_ratio, (3,))])
+                            jnp.broadcast_to(hand.distal_ratio, (3,))]) if fingers else jnp.ones(7, E.dtype)
     W = (rate * tq[var])[:, None] * E[axis]
     return jnp.cross(A @ W, E) - is_point[:, None] * (A @ jnp.cross(W, E[origin]))
 
 
 chain_elements = variable_rule(_elements, _chain_tangent, static=1)
 """chain_elements(point_frames, q, dh, T_world_base, hand): the chain elements E (39, 3) of one
-arm-hand at q = (q_arm (7,), q_hand (4,)) rad, differentiated in q by the twist rule (see above)."""
+arm-hand at q = (q_arm (7,), q_hand (4,)) rad (the arm's, (_FINGER, 3), at q_arm (7,) alone),
+differentiated in q by the twist rule (see above)."""
 
 
-def _arm_elements(robot: Robot, dh, T_world_base, q_arm, q_hand):
-    return chain_elements(robot.point_frames, jnp.concatenate([q_arm, q_hand]), dh, T_world_base, robot.hand)
+def _arm_elements(robot: Robot, dh, T_world_base, q_arm, q_hand=None):
+    """E of one arm-hand at (q_arm (7,), q_hand (4,)); the arm's alone where q_hand is None."""
+    q = q_arm if q_hand is None else jnp.concatenate([q_arm, q_hand])
+    return chain_elements(robot.point_frames, q, dh, T_world_base, robot.hand)
 
 
-def _both_elements(robot: Robot, q_arms, q_hands):
-    """E (2, 39, 3) of both arms; q_arms (2, 7), q_hands (2, 4)."""
+def _both_elements(robot: Robot, q_arms, q_hands=None):
+    """E (2, 39, 3) of both arms; q_arms (2, 7), q_hands (2, 4) (None: the arms' alone, (2, _FINGER, 3))."""
     return jax.vmap(lambda dh, T0, qa, qh: _arm_elements(robot, dh, T0, qa, qh))(robot.dh, robot.T_world_base,
                                                                                 q_arms, q_hands)
 
@@ -195,8 +206,7 @@ def _fingers_of(E):
 def arm_points(robot: Robot, side: int, q_arm) -> ArmPoints:
     """Shoulder, elbow, wrist and hand points and hand axes of arm `side` at q_arm (7,) rad."""
     q_arm = jnp.asarray(q_arm)
-    return _points_of(_arm_elements(robot, robot.dh[side], robot.T_world_base[side], q_arm,
-                                    jnp.zeros(4, q_arm.dtype)))
+    return _points_of(_arm_elements(robot, robot.dh[side], robot.T_world_base[side], q_arm))
 
 
 def hand_pose_error(pts: ArmPoints, goal_pos, goal_x, goal_z, d_ho):
@@ -241,7 +251,7 @@ def _spheres(pts: ArmPoints, fing, radii: SphereRadii):
 def both_arm_points(robot: Robot, q_arms) -> ArmPoints:
     """ArmPoints of both arms at once (leaves with a leading axis 2); q_arms (2, 7) rad."""
     q_arms = jnp.asarray(q_arms)
-    return jax.vmap(_points_of)(_both_elements(robot, q_arms, jnp.zeros((2, 4), q_arms.dtype)))
+    return jax.vmap(_points_of)(_both_elements(robot, q_arms))
 
 
 def both_arm_spheres(robot: Robot, q_arms, q_hands, radii: SphereRadii):

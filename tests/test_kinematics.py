@@ -131,20 +131,26 @@ def test_point_and_sphere_jacobians(robot, seed):
 
 
 @pytest.mark.parametrize("seed", [0, 1])
-def test_chain_elements_rule_equals_forward_mode(robot, seed):
+@pytest.mark.parametrize("fingers", [True, False])
+def test_chain_elements_rule_equals_forward_mode(robot, seed, fingers):
     """The twist JVP rule of `chain_elements` gives the derivatives of the 4×4 products (`_elements`
     differentiated by JAX itself): Jacobian both ways, the Hessian of a weighted sum (the rule's own
-    derivative), and the derivative in a DH length (the constants' path), at random postures."""
+    derivative), and the derivative in a DH length (the constants' path), at random postures; for
+    the arm-hand chain (q (11,)) and the arm's alone (q (7,): the arm-hand's first rows)."""
     import jax
 
     q = random_postures(robot, 1, 30 + seed)[0]
-    w = jnp.asarray(onp.random.default_rng(seed).normal(size=(K.NUM_ELEMENTS, 3)))
     for side in (0, 1):
         x = jnp.asarray(onp.concatenate([q[arm_slice(side)], q[hand_slice(side)]]))
         dh, T0 = robot.dh[side], robot.T_world_base[side]
+        full = K.chain_elements(robot.point_frames, x, dh, T0, robot.hand)
+        x = x if fingers else x[:7]
         rule = lambda z: K.chain_elements(robot.point_frames, z, dh, T0, robot.hand)  # noqa: E731
         plain = lambda z: K._elements(robot.point_frames, z, dh, T0, robot.hand)  # noqa: E731
         assert onp.array_equal(rule(x), plain(x))
+        assert rule(x).shape == ((K.NUM_ELEMENTS if fingers else K._FINGER), 3)
+        assert onp.array_equal(rule(x), full[:rule(x).shape[0]])
+        w = jnp.asarray(onp.random.default_rng(seed).normal(size=rule(x).shape))
         J = onp.asarray(jax.jacfwd(plain)(x))
         scale = onp.abs(J).max()
         for jac in (jax.jacfwd, jax.jacrev):
