@@ -241,6 +241,11 @@ def relaxed(p, factor):
 
 
 def _merit(p, x, s, n, resto, mu, mu_main, x_ref, rho):
+    """`_merit_of` f and g at x."""
+    return _merit_of(p, *nlp.objective_and_rows(p, x), x, s, n, resto, mu, mu_main, x_ref, rho)
+
+
+def _merit_of(p, f, g, x, s, n, resto, mu, mu_main, x_ref, rho):
     """(θ, φ) of the problem the lane solves (the main one or, with `resto`, restoration's), and
     (θ_o, φ_o, s_o) of the main problem at the same point with the main phase's μ, and c∘g + r there:
     θ = ‖c∘g + n − s‖₁ over the masked rows (n = 0 outside restoration), φ = f − μ (Σ ln s +
@@ -249,8 +254,7 @@ def _merit(p, x, s, n, resto, mu, mu_main, x_ref, rho):
     restoration, max(c∘g, ε·max(1, |c∘g|)) in it (ε = RESTO_SLACK: n ≥ μ/ρ keeps every row's
     c∘g − s ≠ 0, so restoration's own slacks would leave m·μ/ρ of θ on rows that hold);
     θ_o = ‖c∘g − s_o‖₁, φ_o as φ with f, s_o and μ_main. Values are inf where a log argument is not
-    positive or a value is not finite."""
-    f, g = nlp.objective_and_rows(p, x)
+    positive or a value is not finite; f, g (m,) the objective and rows at x."""
     m = p.row_mask
     el = m & resto
     bl, bu = _bound_masks(p)
@@ -586,7 +590,7 @@ def _iteration(p, st: IpmState, cfg: IpmConfig) -> IpmState:
         def merit(x_, s_, n_):
             return _merit(p, x_, s_, n_, resto, mu, mu_main, st.x_ref, rho)
 
-        theta0, phi0 = merit(st.x, s, n)[:2]
+        theta0, phi0 = _merit_of(p, f, g, st.x, s, n, resto, mu, mu_main, st.x_ref, rho)[:2]  # f, g at st.x
         grad_phi = grad - mu * jnp.where(bl, 1.0 / dl, 0.0) + mu * jnp.where(bu, 1.0 / du, 0.0)
         dphi = grad_phi @ dx - mu * jnp.sum(jnp.where(m, ds / s, 0.0)) \
             + jnp.sum(jnp.where(el, rho * dn - mu * dn / jnp.where(el, n, 1.0), 0.0))
@@ -608,45 +612,43 @@ def _iteration(p, st: IpmState, cfg: IpmConfig) -> IpmState:
 
         # the full step first; rejected with θ not decreased, up to max_soc second-order corrections
         # (IPOPT's: c_soc ← α_soc c_soc + (c∘g + n − s)(trial), the same factorization), until one is
-        # accepted or θ falls by less than κ_soc; then backtracking along the Newton step
-        ok1, arm1, theta1, tho1, pho1, so1, rp1 = acceptable(a_p, d0, a_p)
+        # accepted or θ falls by less than κ_soc; then backtracking along the Newton step. One loop
+        # of trials (the program's rows traced once): phase FULL, SOC, BACKTRACK, then DONE.
+        FULL, SOC, BACK, DONE = 0, 1, 2, 3
 
-        def soc_cond(c_):
-            k, done = c_[:2]
-            return (~done) & (k < cfg.max_soc)
-
-        def soc_body(c_):
-            k, _, theta_prev, c_soc, a_soc, rp_t, _, _, _ = c_[:9]
-            c_new = a_soc * c_soc + rp_t
-            d2, a2, ad2 = newton(c_new)
-            ok2, arm2, theta2, tho2, pho2, so2, rp2 = acceptable(a2, d2, a_p)
-            done = ok2 | (theta2 > cfg.kappa_soc * theta_prev)
-            return k + 1, done, theta2, c_new, a2, rp2, ok2, d2, ad2, arm2, tho2, pho2, so2
+        def trial_body(c_):
+            phase, k = c_["phase"], c_["k"]
+            in_soc = phase == SOC
+            c_new = c_["a_soc"] * c_["c_soc"] + c_["rp"]
+            # the trial's direction: a correction's in SOC, else the Newton step's
+            d, a2, ad2 = jax.lax.cond(in_soc, lambda: newton(c_new), lambda: (d0, a_p, a_d0))
+            alpha = jnp.where(phase == BACK, c_["alpha"], a2)
+            ok, arm, theta_t, tho, pho, so, rp_t = acceptable(alpha, d, jnp.where(phase == BACK, alpha, a_p))
+            # rejected: FULL → corrections where θ did not fall; SOC → another while θ fell by κ_soc
+            # and corrections are left; else backtracking (from α_p/2 after FULL and SOC)
+            soc_next = jnp.where(in_soc, (theta_t <= cfg.kappa_soc * c_["theta_prev"]) & (k + 1 < cfg.max_soc),
+                                 (phase == FULL) & (theta_t >= theta0) & (cfg.max_soc > 0))
+            a_next = 0.5 * jnp.where(phase == BACK, alpha, a_p)
+            k_back = jnp.where(phase == BACK, k + 1, 1)
+            back = (k_back < cfg.max_backtracks) & (a_next >= alpha_min)
+            nxt = jnp.where(ok, DONE, jnp.where(soc_next, SOC, jnp.where(back, BACK, DONE)))
+            return dict(phase=nxt.astype(phase.dtype), accepted=ok, soc=in_soc & ok,
+                        k=jnp.where(soc_next, jnp.where(in_soc, k + 1, 0), k_back).astype(k.dtype),
+                        alpha=jnp.where(ok, alpha, a_next), theta_prev=theta_t,
+                        c_soc=jnp.where(in_soc, c_new, r_p), a_soc=alpha, rp=rp_t, d=d,
+                        a_d=ad2, armijo=arm, theta_o=tho, phi_o=pho, s_o=so)
 
         inf = jnp.asarray(jnp.inf, jnp.float64)
-        try_soc = ~ok1 & (theta1 >= theta0)
-        (_, _, _, _, a_soc, _, soc_ok, d_soc, a_d_soc, arm_soc, tho_soc, pho_soc, so_soc) = jax.lax.while_loop(
-            soc_cond, soc_body, (jnp.asarray(0), ~try_soc, theta1, r_p, a_p, rp1, jnp.asarray(False), d0, a_d0,
-                                 jnp.asarray(False), inf, inf, s))
-
-        def ls_cond(c_):
-            alpha, k, accepted = c_[:3]
-            return (~accepted) & (k < cfg.max_backtracks) & (alpha >= alpha_min)
-
-        def ls_body(c_):
-            alpha, k = c_[:2]
-            ok, armijo_step, _, theta_o, phi_o, s_o, _ = acceptable(alpha, d0, alpha)
-            return jnp.where(ok, alpha, 0.5 * alpha), k + 1, ok, armijo_step, theta_o, phi_o, s_o
-
-        alpha, _, accepted, armijo_step, theta_o, phi_o, s_o = jax.lax.while_loop(
-            ls_cond, ls_body, (jnp.where(ok1 | soc_ok, a_p, 0.5 * a_p), jnp.asarray(1), ok1 | soc_ok, arm1, tho1, pho1,
-                               so1))
+        start = dict(phase=jnp.asarray(FULL, jnp.int32), accepted=jnp.asarray(False), soc=jnp.asarray(False),
+                     k=jnp.asarray(0, jnp.int32), alpha=a_p, theta_prev=inf, c_soc=r_p, a_soc=a_p,
+                     rp=jnp.zeros_like(r_p), d=d0, a_d=a_d0, armijo=jnp.asarray(False), theta_o=inf, phi_o=inf,
+                     s_o=s)
+        t = jax.lax.while_loop(lambda c_: c_["phase"] != DONE, trial_body, start)
+        accepted, soc_ok = t["accepted"], t["soc"]
         # a corrected step (only tried where the full step was rejected): its direction, its step lengths
-        d = jax.tree_util.tree_map(lambda a, b: jnp.where(soc_ok, a, b), d_soc, d0)
-        alpha, a_d = jnp.where(soc_ok, a_soc, alpha), jnp.where(soc_ok, a_d_soc, a_d0)
-        armijo_step, theta_o, phi_o, s_o = (jnp.where(soc_ok, a, b) for a, b in ((arm_soc, armijo_step),
-                                                                                 (tho_soc, theta_o), (pho_soc, phi_o),
-                                                                                 (so_soc, s_o)))
+        d = jax.tree_util.tree_map(lambda u, v: jnp.where(soc_ok, u, v), t["d"], d0)
+        alpha, a_d = t["alpha"], jnp.where(soc_ok, t["a_d"], a_d0)
+        armijo_step, theta_o, phi_o, s_o = t["armijo"], t["theta_o"], t["phi_o"], t["s_o"]
         dx, ds, dn, dy, dz, dw, dzl, dzu = d.dx, d.ds, d.dn, d.dy, d.dz, d.dw, d.dzl, d.dzu
         augment = accepted & ~armijo_step
         slot = jnp.where(resto, st.rfilter_next, st.filter_next) % FILTER
