@@ -50,16 +50,18 @@ def _box_newton(A, rhs, q, lo, hi, held):
         return jnp.linalg.solve(jnp.where(rows[:, None], eye, A),
                                 jnp.where(rows, jnp.concatenate([target, jnp.zeros(k - n, A.dtype)]), rhs))
 
-    def bound_round(cr):  # a round that stops no joint changes nothing after it: the rounds end there
-        fx, target, k, _ = cr
-        qn = q + solve(fx, target)[:n]
+    def bound_round(cr):  # solve; the joints it takes out of the box stop at their bounds for the next solve
+        fx, target, r, _, _ = cr
+        du = solve(fx, target)
+        qn = q + du[:n]
         below, above = ~fx & (qn < lo), ~fx & (qn > hi)
-        return (fx | below | above, jnp.where(below, lo - q, jnp.where(above, hi - q, target)), k + 1,
-                jnp.any(below | above))
+        out = (below | above) & (r < BOUND_ROUNDS)  # after BOUND_ROUNDS re-solves the last solve stands
+        return (fx | out, jnp.where(out & below, lo - q, jnp.where(out & above, hi - q, target)), r + 1,
+                jnp.any(out), du)
 
-    fx, target, _, _ = jax.lax.while_loop(lambda c: (c[2] < BOUND_ROUNDS) & c[3], bound_round,
-                                          (held, jnp.zeros_like(q), 0, jnp.asarray(True)))
-    return solve(fx, target), fx
+    fx, _, _, _, du = jax.lax.while_loop(lambda c: c[3], bound_round,
+                                         (held, jnp.zeros_like(q), 0, jnp.asarray(True), jnp.zeros_like(rhs)))
+    return du, fx
 
 
 def hand_pose_ik(robot, q_start, q_ref, goal_pos, goal_x, goal_z, d_ho, lo, hi, steps: int = 60,

@@ -307,3 +307,59 @@ def test_hand_kkt_second_round_reaches_a_kkt_point_with_a_joint_at_its_bound():
     assert ok.all()
     onp.testing.assert_allclose(q.ravel(), sol.x, atol=1e-5)
     onp.testing.assert_allclose(onp.concatenate([z[:, 0], z[:, 1]]), sol.mult_g, rtol=1e-3)
+
+
+def _box_newton_reference(A, rhs, q, lo, hi, held):
+    """`ik._box_newton` as its docstring says it, in numpy: solve with the held joints fixed; the
+    joints the step takes out of the box stop at their bounds and the rest is solved again, at most
+    BOUND_ROUNDS times."""
+    n = q.shape[0]
+    fx, target = held.copy(), onp.zeros(n)
+
+    def solve():
+        rows = onp.concatenate([fx, onp.zeros(A.shape[0] - n, bool)])
+        M = onp.where(rows[:, None], onp.eye(A.shape[0]), A)
+        return onp.linalg.solve(M, onp.where(rows, onp.concatenate([target, onp.zeros(A.shape[0] - n)]), rhs))
+
+    du, rounds = solve(), 0
+    for _ in range(ik.BOUND_ROUNDS):
+        qn = q + du[:n]
+        below, above = ~fx & (qn < lo), ~fx & (qn > hi)
+        if not (below | above).any():
+            break
+        target = onp.where(below, lo - q, onp.where(above, hi - q, target))
+        fx = fx | below | above
+        du, rounds = solve(), rounds + 1
+    return du, fx, rounds
+
+
+def test_box_newton_stops_joints_at_their_bounds_and_solves_the_rest_again():
+    """`ik._box_newton` on random systems (SPD 7 × 7 and KKT-like 9 × 9) whose Newton step leaves
+    the box: the same step and stopped joints as the reference loop; the free rows' equations hold,
+    a stopped joint lands on its bound, a held one does not move."""
+    import jax
+
+    rng = onp.random.default_rng(5)
+    run = jax.jit(ik._box_newton)
+    stopped, rounds = 0, []
+    for trial in range(200):
+        k = 7 if trial % 2 == 0 else 9
+        B = rng.normal(size=(k, k))
+        A = B @ B.T + 0.1 * onp.eye(k) if k == 7 else B + B.T
+        rhs = rng.normal(size=k) * 3.0
+        q = rng.uniform(-1.0, 1.0, 7)
+        lo, hi = q - rng.uniform(0.01, 0.5, 7), q + rng.uniform(0.01, 0.5, 7)
+        held = rng.uniform(size=7) < 0.2
+        du, fx = (onp.asarray(v) for v in run(A, rhs, q, lo, hi, held))
+        du_ref, fx_ref, r = _box_newton_reference(A, rhs, q, lo, hi, held)
+        rounds.append(r)
+        assert onp.array_equal(fx, fx_ref)
+        assert onp.abs(du - du_ref).max() <= 1e-9 * max(1.0, onp.abs(du_ref).max())
+        free = onp.concatenate([~fx, onp.ones(k - 7, bool)])
+        assert onp.abs((A @ du - rhs)[free]).max(initial=0.0) <= 1e-8 * max(1.0, onp.abs(rhs).max() + onp.abs(A).max())
+        assert onp.all(onp.abs(du[:7][held]) <= 1e-12)
+        moved = fx & ~held
+        on_bound = onp.isclose(q + du[:7], lo, atol=1e-12) | onp.isclose(q + du[:7], hi, atol=1e-12)
+        assert onp.all(on_bound[moved])
+        stopped += int(moved.any())
+    assert stopped >= 10 and rounds.count(ik.BOUND_ROUNDS) >= 2  # the bound rounds exercised, to their limit
