@@ -412,15 +412,26 @@ def init_state(p, start: Start, cfg: IpmConfig) -> IpmState:
     bound_mult_init_val; mu-based: z = min(μ/s, mult_init_max), z_l = μ/(x − lower), z_u =
     μ/(upper − x)) or, for a primal–dual start, z = max(z0/c, mult_push·μ/s), z_l = max(zl0,
     mult_push·μ/(x − lower)), z_u = max(zu0, mult_push·μ/(upper − x))."""
-    mu = start.mu
+    x = _pushed_start(p, start)
+    return _init_at(p, start, x, nlp.first_order(p, x), cfg)
+
+
+def _pushed_start(p, start: Start):
+    """x0 pushed into the bounds' interior (IPOPT's bound_push / bound_frac)."""
     lo, up = p.lower, p.upper
     bl, bu = _bound_masks(p)
     lo0, up0 = jnp.where(bl, lo, -1e300), jnp.where(bu, up, 1e300)
     width = jnp.where(bl & bu, up0 - lo0, jnp.inf)
     pl = jnp.minimum(start.bound_push * jnp.maximum(1.0, jnp.abs(jnp.where(bl, lo, 0.0))), start.bound_frac * width)
     pu = jnp.minimum(start.bound_push * jnp.maximum(1.0, jnp.abs(jnp.where(bu, up, 0.0))), start.bound_frac * width)
-    x = jnp.clip(start.x, jnp.where(bl, lo0 + pl, -jnp.inf), jnp.where(bu, up0 - pu, jnp.inf))
-    f, grad, g, J = nlp.first_order(p, x)
+    return jnp.clip(start.x, jnp.where(bl, lo0 + pl, -jnp.inf), jnp.where(bu, up0 - pu, jnp.inf))
+
+
+def _init_at(p, start: Start, x, first_order, cfg: IpmConfig) -> IpmState:
+    """`init_state` at the pushed x with nlp.first_order's (f, ∇f, g, J) there."""
+    mu = start.mu
+    bl, bu = _bound_masks(p)
+    f, grad, g, J = first_order
     gt, Jt, finite = _scaled_first_order(p, f, grad, g, J)
     m = p.row_mask
     s = _pushed_slacks(p, gt, start.bound_push)
@@ -512,13 +523,14 @@ def _scaled_first_order(p, f, grad_f, g, J):
     return jnp.where(m, gt, 0.0), jnp.where(m[:, None], Jt, 0.0), finite
 
 
-def _iteration(p, st: IpmState, cfg: IpmConfig) -> IpmState:
+def _iteration(p, st: IpmState, cfg: IpmConfig, first_order=None) -> IpmState:
+    """One iteration from st (first_order: nlp.first_order's (f, ∇f, g, J) at st.x, else evaluated)."""
     m = p.row_mask
     resto = st.resto
     el = m & resto
     rho = cfg.resto_penalty
     bl, bu = _bound_masks(p)
-    f, grad_f, g, J = nlp.first_order(p, st.x)
+    f, grad_f, g, J = nlp.first_order(p, st.x) if first_order is None else first_order
     c = p.row_scale
     gt, Jt, finite = _scaled_first_order(p, f, grad_f, g, J)
     d_ref2 = _resto_scaling(st.x_ref) ** 2
@@ -765,13 +777,34 @@ def _finish_batch(programs, states) -> Solution:
     return jax.vmap(solution)(programs, _finished(states))
 
 
+def _run_from(p, start: Start, limit, cfg: IpmConfig) -> IpmState:
+    """`init_state` and `_run` of one unbatched lane in one loop: its first pass initializes, the
+    others iterate, each from the pass's own nlp.first_order (traced once; a lax.cond picks the
+    pass, which under vmap would compute both: for lanes one after another)."""
+    q = relaxed(p, cfg.bound_relax_factor)
+    x = _pushed_start(q, start)
+    n, m = x.shape[0], q.layout.m
+    shapes = (jax.ShapeDtypeStruct((), x.dtype), jax.ShapeDtypeStruct((n,), x.dtype),
+              jax.ShapeDtypeStruct((m,), x.dtype), jax.ShapeDtypeStruct((m, n), x.dtype))
+    blank = jax.tree_util.tree_map(lambda a: jnp.zeros(a.shape, a.dtype),
+                                   jax.eval_shape(lambda fo: _init_at(q, start, x, fo, cfg), shapes))
+
+    def body(c):
+        st, first = c
+        fo = nlp.first_order(q, st.x)
+        return jax.lax.cond(first, lambda: _init_at(q, start, st.x, fo, cfg), lambda: _iteration(q, st, cfg, fo)), False
+
+    st, _ = jax.lax.while_loop(lambda c: c[1] | ((c[0].status == RUNNING) & (c[0].it < limit)), body,
+                               (dataclasses.replace(blank, x=x), True))
+    return st
+
+
 def _solve_batch(programs, starts, limits, cfg: IpmConfig) -> Solution:
     """Lanes one after another (unbatched), each from its Start to its end or `limits` iterations:
     init, iterations and Solution in one call (vector width 1)."""
     def one(a):
         p, start, limit = a
-        st = init_state(relaxed(p, cfg.bound_relax_factor), start, cfg)
-        return solution(p, _finished(_run(p, st, limit, cfg)))
+        return solution(p, _finished(_run_from(p, start, limit, cfg)))
 
     return jax.lax.map(one, (programs, starts, limits))
 
