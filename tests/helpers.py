@@ -21,12 +21,17 @@ def relative_error(a, b):
     return float(onp.linalg.norm(a - b) / max(onp.linalg.norm(b), 1.0))
 
 
-def check_jacobians(f, x, tol=1e-6, h=1e-6):
-    """Assert jacfwd and jacrev of f at x equal central differences (relative error <= tol)."""
+def check_jacobians(f, x, tol=1e-6, h=1e-6, blocks=(slice(None),)):
+    """Assert jacfwd and jacrev of f at x equal central differences (relative error <= tol, in each
+    block of f's rows on its own). f and its Jacobians are compiled (jit): op by op, the 2n
+    evaluations and the Jacobians dispatched and compiled each primitive alone."""
+    f = jax.jit(f)
     fd = central_jacobian(f, x, h)
-    for name, jac in (("jacfwd", jax.jacfwd(f)), ("jacrev", jax.jacrev(f))):
-        err = relative_error(jac(x), fd)
-        assert err <= tol, f"{name}: relative error {err:.3g} > {tol}"
+    for name, jac in (("jacfwd", jax.jit(jax.jacfwd(f))), ("jacrev", jax.jit(jax.jacrev(f)))):
+        J = onp.asarray(jac(x))
+        for i in blocks:
+            err = relative_error(J[i], fd[i])
+            assert err <= tol, f"{name}: relative error {err:.3g} > {tol} (block {i})"
 
 
 def random_postures(robot, n, seed=0):

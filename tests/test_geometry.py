@@ -76,7 +76,7 @@ def test_enclosing_clearance_guarantees_true_distance(task2, name, eps):
     s = 1.0 / onp.sqrt(onp.sum((d / semi) ** 2, axis=1)) * RNG.uniform(1.0, 1.05, size=n)
     centres = box.position + (d * s[:, None]) @ box.rotation.T
     spheres = onp.column_stack([centres, radii])
-    clear = onp.array([float(G.sphere_ellipsoid_clearance(jnp.asarray(x), ell, eps)) for x in spheres])
+    clear = onp.asarray(jax.jit(jax.vmap(lambda x: G.sphere_ellipsoid_clearance(x, ell, eps)))(jnp.asarray(spheres)))
     ok = clear >= 0
     assert ok.sum() > 0.95 * n
     dist = sphere_box_distance(spheres[ok], box)

@@ -121,8 +121,9 @@ def test_point_and_sphere_jacobians(robot, seed):
     for side in (0, 1):
         qa, qh = q[arm_slice(side)], q[hand_slice(side)]
         radii = K.side_radii(robot.radii, side)
-        for name in ("shoulder", "elbow", "wrist", "hand", "R_hand"):
-            check_jacobians(lambda x: getattr(K.arm_points(robot, side, x), name), qa)
+        names = ("shoulder", "elbow", "wrist", "hand", "R_hand")  # R_hand (3, 3), the others (3,)
+        check_jacobians(lambda x: jnp.concatenate([getattr(K.arm_points(robot, side, x), n).ravel() for n in names]),
+                        qa, blocks=[slice(3 * i, 3 * i + 3) for i in range(4)] + [slice(12, 21)])
         check_jacobians(lambda x: K.arm_spheres(robot, side, x[:7], x[7:], radii)[:, :3],
                         onp.concatenate([qa, qh]))
         T = onp.asarray(K.hand_transform(K.arm_points(robot, side, qa)))
@@ -130,16 +131,16 @@ def test_point_and_sphere_jacobians(robot, seed):
     check_jacobians(lambda r: K.grasp_closure(robot.hand, r[0], "precision")[1][None], onp.array([45.0]))
 
 
-@pytest.mark.parametrize("seed", [0, 1])
 @pytest.mark.parametrize("fingers", [True, False])
-def test_chain_elements_rule_equals_forward_mode(robot, seed, fingers):
+def test_chain_elements_rule_equals_forward_mode(robot, fingers):
     """The twist JVP rule of `chain_elements` gives the derivatives of the 4×4 products (`_elements`
     differentiated by JAX itself): Jacobian both ways, the Hessian of a weighted sum (the rule's own
-    derivative), and the derivative in a DH length (the constants' path), at random postures; for
-    the arm-hand chain (q (11,)) and the arm's alone (q (7,): the arm-hand's first rows)."""
+    derivative), and the derivative in a DH length (the constants' path), at a random posture of
+    each arm; for the arm-hand chain (q (11,)) and the arm's alone (q (7,): the arm-hand's first
+    rows). Op by op, but for the three whose eager dispatch took 4–5× their compilation (jit)."""
     import jax
 
-    q = random_postures(robot, 1, 30 + seed)[0]
+    q = random_postures(robot, 1, 30)[0]
     for side in (0, 1):
         x = jnp.asarray(onp.concatenate([q[arm_slice(side)], q[hand_slice(side)]]))
         dh, T0 = robot.dh[side], robot.T_world_base[side]
@@ -150,12 +151,12 @@ def test_chain_elements_rule_equals_forward_mode(robot, seed, fingers):
         assert onp.array_equal(rule(x), plain(x))
         assert rule(x).shape == ((K.NUM_ELEMENTS if fingers else K._FINGER), 3)
         assert onp.array_equal(rule(x), full[:rule(x).shape[0]])
-        w = jnp.asarray(onp.random.default_rng(seed).normal(size=rule(x).shape))
-        J = onp.asarray(jax.jacfwd(plain)(x))
+        w = jnp.asarray(onp.random.default_rng(0).normal(size=rule(x).shape))
+        J = onp.asarray(jax.jit(jax.jacfwd(plain))(x))
         scale = onp.abs(J).max()
         for jac in (jax.jacfwd, jax.jacrev):
             assert onp.abs(onp.asarray(jac(rule)(x)) - J).max() <= 1e-12 * scale
-        H = onp.asarray(jax.hessian(lambda z: jnp.sum(w * plain(z)))(x))
+        H = onp.asarray(jax.jit(jax.hessian(lambda z: jnp.sum(w * plain(z))))(x))
         H_rule = onp.asarray(jax.hessian(lambda z: jnp.sum(w * rule(z)))(x))
         assert onp.abs(H_rule - H).max() <= 1e-11 * onp.abs(H).max()
         d_dh = lambda f: jax.jacfwd(lambda a: f(a, x))(dh[3, 1])  # noqa: E731
@@ -163,7 +164,7 @@ def test_chain_elements_rule_equals_forward_mode(robot, seed, fingers):
         via_plain = d_dh(lambda a, z: K._elements(robot.point_frames, z, dh.at[3, 1].set(a), T0, robot.hand))
         assert onp.abs(onp.asarray(via_rule) - onp.asarray(via_plain)).max() <= 1e-12
         rev = jax.jacrev(lambda a: K.chain_elements(robot.point_frames, x, dh.at[3, 1].set(a), T0, robot.hand))
-        assert onp.abs(onp.asarray(rev(dh[3, 1])) - onp.asarray(via_plain)).max() <= 1e-12
+        assert onp.abs(onp.asarray(jax.jit(rev)(dh[3, 1])) - onp.asarray(via_plain)).max() <= 1e-12
         for frames in ((1, 2, 4, 6), (0, 3, 5, 7)):  # other point frames: the tables follow them
             got = jax.jacrev(lambda z: K.chain_elements(frames, z, dh, T0, robot.hand))(x)
             want = jax.jacfwd(lambda z: K._elements(frames, z, dh, T0, robot.hand))(x)

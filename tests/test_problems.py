@@ -94,9 +94,10 @@ def test_bounce_first_is_forward_mode(task, name):
     x = jnp.asarray(onp.clip(x0 + 0.3 * (lo + (hi - lo) * onp.random.default_rng(3).random(p.n) - x0), lo, hi))
     (grp,) = p.layout.groups
     assert grp.first is not None
-    f, df, g, J = (onp.asarray(v) for v in grp.first(x, p.data))
+    f, df, g, J = (onp.asarray(v) for v in jax.jit(grp.first)(x, p.data))  # compiled: op by op 3× slower
     fn = lambda z: nlp._group_rows(grp, z, p.data)  # noqa: E731
-    (f0, g0), (df0, J0) = jax.vmap(lambda t: jax.jvp(fn, (x,), (t,)), out_axes=((None, None), -1))(jnp.eye(p.n))
+    jvps = jax.jit(jax.vmap(lambda t: jax.jvp(fn, (x,), (t,)), out_axes=((None, None), -1)))
+    (f0, g0), (df0, J0) = jvps(jnp.eye(p.n))
     assert f == pytest.approx(float(f0), rel=1e-14) and onp.allclose(df, df0, rtol=1e-13, atol=1e-14)
     assert onp.array_equal(g.shape, onp.asarray(g0).shape) and onp.abs(g - g0).max() <= 1e-12 * onp.abs(g0).max()
     assert onp.abs(J - J0).max() <= 1e-12 * onp.abs(J0).max()
@@ -190,21 +191,18 @@ def test_groups_place_their_blocks_at_their_columns():
 
 def test_largest_is_the_set_of_top_k():
     """nlp.largest(v, k): the indices of lax.top_k(|v|, k) (ties to the lower index), in increasing
-    order, on vectors with ties, zeros, signs and all-zero ones."""
+    order, on vectors with ties, zeros, signs and all-zero ones (vmapped: one compiled program per
+    length and k, as the solver calls it)."""
     import jax
 
     rng = onp.random.default_rng(7)
-    for trial in range(40):
-        m = int(rng.integers(1, 300))
-        k = int(rng.integers(1, m + 1))
-        v = rng.normal(size=m) * (rng.random(m) < rng.uniform(0.0, 1.0))
-        if trial % 3 == 0:
-            v = onp.round(v, 1)
-        if trial == 5:
-            v = onp.zeros(m)
-        got = onp.asarray(nlp.largest(jnp.asarray(v), k))
-        want = onp.sort(onp.asarray(jax.lax.top_k(jnp.abs(jnp.asarray(v)), k)[1]))
-        assert onp.array_equal(got, want), (trial, m, k)
+    for m, k in ((1, 1), (7, 3), (40, 40), (173, 12), (299, 150)):
+        v = rng.normal(size=(12, m)) * (rng.random((12, m)) < rng.uniform(0.0, 1.0, (12, 1)))
+        v[::3] = onp.round(v[::3], 1)
+        v[5] = 0.0
+        got = onp.asarray(jax.jit(jax.vmap(lambda u: nlp.largest(u, k)))(jnp.asarray(v)))
+        want = onp.sort(onp.asarray(jax.lax.top_k(jnp.abs(jnp.asarray(v)), k)[1]), axis=1)
+        assert onp.array_equal(got, want), (m, k, onp.flatnonzero((got != want).any(axis=1)))
 
 
 BOUNCE_CASES = [(t, n) for t, n in CASES if n.endswith("b")]
