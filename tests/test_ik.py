@@ -1,5 +1,6 @@
 """The hand-pose IK start of P#a and the known-optimum shortcut of P#b."""
 
+import jax
 import jax.numpy as jnp
 import numpy as onp
 
@@ -7,6 +8,17 @@ from jaxplan import ik, ipopt, strategies
 from jaxplan import kinematics as K
 from jaxplan.nlp import Group, program
 from jaxplan.robot import arm_slice, load_robot
+
+
+_HAND_KKT = jax.jit(ik.hand_kkt)
+
+
+def hand_kkt(*args, steps=ik.KKT_STEPS, rounds=ik.KKT_WEIGHTED_ROUNDS):
+    """ik.hand_kkt, compiled once for this file: steps and rounds always passed (traced) and the
+    arrays float64, so every call has the same argument types (its three callers had compiled a
+    program each)."""
+    args = [a if i == 0 else jnp.asarray(a, jnp.float64) for i, a in enumerate(args)]
+    return [onp.asarray(a) for a in _HAND_KKT(*args, steps=int(steps), rounds=int(rounds))]
 
 
 def _arm_bounds(robot):
@@ -46,8 +58,6 @@ def test_ik_weights_per_joint_minimize_their_least_squares():
     """hand_pose_ik with a weight per joint (2, 7) ends where ‖r‖² + Σ w (θ − θ_ref)² is stationary
     (its gradient, by jax.grad, vanishes on the joints inside their bounds), and the constant array
     gives the scalar weight's point."""
-    import jax
-
     robot = load_robot("aros")
     lo, hi = _arm_bounds(robot)
     rng = onp.random.default_rng(5)
@@ -140,7 +150,6 @@ def test_hand_kkt_is_the_kkt_point_of_p_a_with_its_hand_rows_alone():
     """problems.hand_program carries P#a's hand rows by P#a's formulas (Task 2's P1a1, posed by a dry
     plan); ik.hand_kkt from near IPOPT's solution of it converges to that solution and its
     multipliers, and reports no convergence where it takes no Newton step from the IK point."""
-    import jax
 
     from jaxplan import nlp, problems
     from jaxplan.tasks import TaskPlanner
@@ -163,11 +172,10 @@ def test_hand_kkt_is_the_kkt_point_of_p_a_with_its_hand_rows_alone():
     d = p.data
     robot, _, qref, gp, gx, gz, dho, lo, hi = strategies._ik_args(p, x_ik)
     lam = onp.reshape(onp.asarray(d.lam), (2, 7))
-    run = jax.jit(ik.hand_kkt)  # steps and rounds traced: one compilation
 
     def kkt(x, steps=ik.KKT_STEPS, rounds=ik.KKT_WEIGHTED_ROUNDS):
-        return [onp.asarray(a) for a in run(robot, onp.reshape(x, (2, 7)), qref, lam, gp, gx, gz, dho, d.beta,
-                                            d.delta, lo, hi, steps=steps, rounds=rounds)]
+        return hand_kkt(robot, onp.reshape(x, (2, 7)), qref, lam, gp, gx, gz, dho, d.beta, d.delta, lo, hi,
+                        steps=steps, rounds=rounds)
 
     q, z, zl, zu, ok = kkt(onp.clip(sol.x + rng.normal(0, 1e-3, 14), p.lower, p.upper))
     assert ok.all()
@@ -242,7 +250,6 @@ def test_ik_and_hand_kkt_hold_joints_at_their_bounds():
     joint at its bound held there until the held system is solved) converges to IPOPT's solution of
     the hand rows alone, bound multipliers included; an unclipped step had stalled at a residual of
     1.02, and a Newton step that let the bound go at once stopped 0.02 rad from the solution."""
-    import jax
 
     from jaxplan import problems
     from jaxplan.tasks import TaskPlanner
@@ -263,9 +270,8 @@ def test_ik_and_hand_kkt_hold_joints_at_their_bounds():
     assert onp.abs(x_ik - sol.x).max() > 1e-2  # the IK point is not the solution already
     d = p.data
     robot, q, qref, gp, gx, gz, dho, lo, hi = strategies._ik_args(p, x_ik)
-    out = jax.jit(ik.hand_kkt)(robot, q, qref, onp.reshape(onp.asarray(d.lam), (2, 7)), gp, gx, gz, dho, d.beta,
-                               d.delta, lo, hi)
-    q, z, zl, zu, ok = (onp.asarray(a) for a in out)
+    q, z, zl, zu, ok = hand_kkt(robot, q, qref, onp.reshape(onp.asarray(d.lam), (2, 7)), gp, gx, gz, dho, d.beta,
+                                d.delta, lo, hi)
     assert ok.all()
     onp.testing.assert_allclose(q.ravel(), sol.x, atol=1e-5)
     onp.testing.assert_allclose(onp.concatenate([z[:, 0], z[:, 1]]), sol.mult_g, rtol=1e-3)
@@ -278,7 +284,6 @@ def test_hand_kkt_second_round_reaches_a_kkt_point_with_a_joint_at_its_bound():
     30 mm) whose hand-row KKT point holds a joint of the right arm at its bound: one round of the
     weighted least squares leaves Newton 0.75 rad away on that arm, the second (multipliers
     updated) reaches IPOPT's solution of the hand rows alone."""
-    import jax
 
     from jaxplan import problems
     from jaxplan.scene import load_scene, with_offsets
@@ -301,9 +306,8 @@ def test_hand_kkt_second_round_reaches_a_kkt_point_with_a_joint_at_its_bound():
     d = p.data
     robot, q, qref, gp, gx, gz, dho, lo, hi = strategies._ik_args(p, x_ik)
     args = (robot, q, qref, onp.reshape(onp.asarray(d.lam), (2, 7)), gp, gx, gz, dho, d.beta, d.delta, lo, hi)
-    run = jax.jit(ik.hand_kkt)  # rounds traced: one compilation for both counts
-    assert not bool(run(*args, rounds=1)[4][0])
-    q, z, zl, zu, ok = (onp.asarray(a) for a in run(*args, rounds=2))
+    assert not bool(hand_kkt(*args, rounds=1)[4][0])
+    q, z, zl, zu, ok = hand_kkt(*args, rounds=2)
     assert ok.all()
     onp.testing.assert_allclose(q.ravel(), sol.x, atol=1e-5)
     onp.testing.assert_allclose(onp.concatenate([z[:, 0], z[:, 1]]), sol.mult_g, rtol=1e-3)
@@ -337,8 +341,6 @@ def test_box_newton_stops_joints_at_their_bounds_and_solves_the_rest_again():
     """`ik._box_newton` on random systems (SPD 7 × 7 and KKT-like 9 × 9) whose Newton step leaves
     the box: the same step and stopped joints as the reference loop; the free rows' equations hold,
     a stopped joint lands on its bound, a held one does not move."""
-    import jax
-
     rng = onp.random.default_rng(5)
     run = jax.jit(ik._box_newton)
     stopped, rounds = 0, []
