@@ -191,8 +191,8 @@ def test_groups_place_their_blocks_at_their_columns():
 
 def test_largest_is_the_set_of_top_k():
     """nlp.largest(v, k): the indices of lax.top_k(|v|, k) (ties to the lower index), in increasing
-    order, on vectors with ties, zeros, signs and all-zero ones (vmapped: one compiled program per
-    length and k, as the solver calls it)."""
+    order, on vectors with ties, zeros, signs and all-zero ones (vmapped, as the vmapped IPM calls
+    it: one compiled program per length and k)."""
     import jax
 
     rng = onp.random.default_rng(7)
