@@ -718,8 +718,12 @@ def _run(p, st: IpmState, limit, cfg: IpmConfig) -> IpmState:
     """st iterated on p (the original program; relaxed here) until it stops or reaches `limit`
     iterations."""
     q = relaxed(p, cfg.bound_relax_factor)
-    return jax.lax.while_loop(lambda s_: (s_.status == RUNNING) & (s_.it < limit),
-                              lambda s_: _iteration(q, s_, cfg), st)
+    return jax.lax.while_loop(lambda s_: _going(s_, limit), lambda s_: _iteration(q, s_, cfg), st)
+
+
+def _going(st: IpmState, limit):
+    """Whether a lane iterates on: still running and below `limit` iterations (jax or numpy)."""
+    return (st.status == RUNNING) & (st.it < limit)
 
 
 def _finished(st: IpmState) -> IpmState:
@@ -794,7 +798,7 @@ def _run_from(p, start: Start, limit, cfg: IpmConfig) -> IpmState:
         fo = nlp.first_order(q, st.x)
         return jax.lax.cond(first, lambda: _init_at(q, start, st.x, fo, cfg), lambda: _iteration(q, st, cfg, fo)), False
 
-    st, _ = jax.lax.while_loop(lambda c: c[1] | ((c[0].status == RUNNING) & (c[0].it < limit)), body,
+    st, _ = jax.lax.while_loop(lambda c: c[1] | _going(c[0], limit), body,
                                (dataclasses.replace(blank, x=x), True))
     return st
 
@@ -917,7 +921,7 @@ def solve_lanes(programs, starts, cfg: IpmConfig, segment: int = 40, width: int 
         S = jax.tree_util.tree_map(onp.asarray, advance_batch(_take(P, sel), S, limits, cfg, width))
         for a, b in zip(jax.tree_util.tree_leaves(states), jax.tree_util.tree_leaves(S)):
             a[running] = b[:k]
-        keep = (S.status[:k] == RUNNING) & (S.it[:k] < cfg.max_iter)
+        keep = _going(S, cfg.max_iter)[:k]
         running = running[keep]
     return jax.tree_util.tree_map(onp.asarray, finish_batch(P, states))
 
