@@ -915,8 +915,7 @@ def solve_lanes(programs, starts, cfg: IpmConfig, segment: int = 40, width: int 
         sel = nlp.padded(running)
         S = _take(states, sel)
         k = len(running)
-        limits = onp.full_like(S.it, cfg.max_iter if width == 1 else
-                               min(segment_limit(int(S.it.max()), segment), cfg.max_iter))
+        limits = onp.full_like(S.it, min(segment_limit(int(S.it.max()), segment), cfg.max_iter))
         limits[k:] = S.it[k:]  # the padding lanes: no iteration (where lanes are not vectorized)
         S = jax.tree_util.tree_map(onp.asarray, advance_batch(_take(P, sel), S, limits, cfg, width))
         for a, b in zip(jax.tree_util.tree_leaves(states), jax.tree_util.tree_leaves(S)):
