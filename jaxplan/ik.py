@@ -8,6 +8,8 @@ IPOPT restores them. Pure JAX (fixed number of steps, no host callbacks), so it 
 Units: mm, rad.
 """
 
+import functools
+
 import jax
 import jax.numpy as jnp
 
@@ -20,22 +22,25 @@ CONVERGED = 1e-3  # residual norm (`hand_residuals` units) below which an IK sol
 
 
 def _arm_residuals(robot, s, q_arm, goal_pos, goal_x, goal_z, d_ho, pos_scale, ori_scale):
-    """(9,) residuals of arm s (traced) at q_arm (7,); goal_* (2, 3), d_ho (2,), scales (2, 1)."""
-    e, ex, ez = K.hand_pose_error(K.arm_points(robot, s, q_arm), goal_pos[s], goal_x[s], goal_z[s], d_ho[s])
-    return jnp.concatenate([e / pos_scale[s], ex / ori_scale[s], ez / ori_scale[s]])
+    """(9,) residuals [e/s, (x_H − x_t)/o, (z_H − z_t)/o] of arm s (may be traced) at q_arm (7,);
+    goal_* (3,), d_ho scalar mm, scales scalars or (1,)."""
+    e, ex, ez = K.hand_pose_error(K.arm_points(robot, s, q_arm), goal_pos, goal_x, goal_z, d_ho)
+    return jnp.concatenate([e / pos_scale, ex / ori_scale, ez / ori_scale])
 
 
 def _per_arm(v, q_arms):
-    return jnp.broadcast_to(jnp.asarray(v, q_arms.dtype), (q_arms.shape[0], 1))
+    """v as one row per arm of q_arms (2, 7): a scalar or (1,) as (2, 1), (2, k) as it is."""
+    v = jnp.asarray(v, q_arms.dtype)
+    return jnp.broadcast_to(v, (q_arms.shape[0],) + (v.shape[1:] if v.ndim == 2 else (1,)))
 
 
 def hand_residuals(robot, q_arms, goal_pos, goal_x, goal_z, d_ho, pos_scale=POSITION_SCALE, ori_scale=1.0):
     """(2, 9) residuals [e/s, (x_H − x_t)/o, (z_H − z_t)/o] of both hands; q_arms (2, 7) rad;
     s = pos_scale mm, o = ori_scale (scalars or (2, 1))."""
     q_arms = jnp.asarray(q_arms)
-    ps, os_ = _per_arm(pos_scale, q_arms), _per_arm(ori_scale, q_arms)
-    return jax.vmap(lambda s, q: _arm_residuals(robot, s, q, goal_pos, goal_x, goal_z, d_ho, ps, os_))(
-        jnp.arange(q_arms.shape[0]), q_arms)
+    return jax.vmap(functools.partial(_arm_residuals, robot))(
+        jnp.arange(q_arms.shape[0]), q_arms, goal_pos, goal_x, goal_z, d_ho, _per_arm(pos_scale, q_arms),
+        _per_arm(ori_scale, q_arms))
 
 
 def _box_newton(A, rhs, q, lo, hi, held):
@@ -64,78 +69,101 @@ def _box_newton(A, rhs, q, lo, hi, held):
     return du, fx
 
 
-def hand_pose_ik(robot, q_start, q_ref, goal_pos, goal_x, goal_z, d_ho, lo, hi, steps: int = 60,
-                 weight=1e-3, final_weight=1e-7, pos_scale=POSITION_SCALE, ori_scale=1.0):
-    """Both arms' postures (2, 7) that put each hand on its goal, near q_ref.
-
-    q_start, q_ref, lo, hi: (2, 7) rad; goal_pos (2, 3) mm; goal_x, goal_z (2, 3); d_ho (2,) mm.
-    The weight w of Σ w (θ − θ_ref)² is `weight` for the first half of the steps and `final_weight`
-    after (the hand error then shrinks to what the bounds allow); scalars or per joint, (2, 7).
-    pos_scale, ori_scale: the residuals' scales (hand_residuals). Each step is a damped Gauss–Newton
-    step on the joints that are free: a joint at a bound that the gradient pushes out stays there,
-    and one that the step takes out of the box stops at its bound while the others are solved again
-    (`_box_newton`); a step that only clipped the Newton step at the box stalled at a bound (Task 2's
-    P1a2 from the home posture: a residual of 1.02 after 60 steps, 0.03 rad from P#a's optimum).
-    Returns (θ (2, 7), residual norms (2,)).
-    """
-    sides = jnp.arange(q_start.shape[0])
-    ps, os_ = _per_arm(pos_scale, q_start), _per_arm(ori_scale, q_start)
-
-    def arm_res(s, q_arm):
-        return _arm_residuals(robot, s, q_arm, goal_pos, goal_x, goal_z, d_ho, ps, os_)
-
+def arm_pose_ik(robot, side, q_start, q_ref, goal_pos, goal_x, goal_z, d_ho, lo, hi, steps: int = 60,
+                weight=1e-3, final_weight=1e-7, pos_scale=POSITION_SCALE, ori_scale=1.0):
+    """Arm `side`'s posture (7,) that puts its hand on its goal, near q_ref: `hand_pose_ik` of one
+    arm (side may be traced). q_start, q_ref, lo, hi (7,) rad; goal_pos (3,) mm; goal_x, goal_z (3,);
+    d_ho mm; weight, final_weight scalars or (7,); pos_scale, ori_scale scalars or (1,).
+    Returns (θ (7,), residual norm)."""
     def res(q):
-        return hand_residuals(robot, q, goal_pos, goal_x, goal_z, d_ho, ps, os_)
+        return _arm_residuals(robot, side, q, goal_pos, goal_x, goal_z, d_ho, pos_scale, ori_scale)
 
     def cost(r, q, w):
-        return jnp.sum(r * r, axis=1) + jnp.sum(w * (q - q_ref) ** 2, axis=1)
+        return jnp.sum(r * r) + jnp.sum(w * (q - q_ref) ** 2)
 
-    eye = jnp.eye(q_start.shape[1], dtype=q_start.dtype)
+    eye = jnp.eye(q_start.shape[0], dtype=q_start.dtype)
     weights = [jnp.broadcast_to(jnp.asarray(v, q_start.dtype), q_start.shape) for v in (weight, final_weight)]
 
     def step(i, carry):
         q, damp, r = carry  # r = res(q), carried from the step that chose q
         w = jnp.where(i < steps // 2, *weights)
-        J = jax.vmap(jax.jacfwd(arm_res, argnums=1))(sides, q)  # (2, 9, 7): each hand on its own arm
-        A = jnp.einsum("sri,srj->sij", J, J) + (w[:, :, None] + damp[:, None, None]) * eye
-        b = jnp.einsum("sri,sr->si", J, r) + w * (q - q_ref)
+        J = jax.jacfwd(res)(q)  # (9, 7)
+        A = J.T @ J + (w[:, None] + damp) * eye
+        b = J.T @ r + w * (q - q_ref)
         fixed = ((q <= lo) & (b > 0)) | ((q >= hi) & (b < 0))
-        dq, _ = jax.vmap(_box_newton)(A, -b, q, lo, hi, fixed)
+        dq, _ = _box_newton(A, -b, q, lo, hi, fixed)
         q_new = jnp.clip(q + dq, lo, hi)
         r_new = res(q_new)
         better = cost(r_new, q_new, w) < cost(r, q, w)
-        q, r = jnp.where(better[:, None], q_new, q), jnp.where(better[:, None], r_new, r)
+        q, r = jnp.where(better, q_new, q), jnp.where(better, r_new, r)
         damp = jnp.clip(jnp.where(better, damp * 0.3, damp * 10.0), 1e-9, 1e6)
         return q, damp, r
 
     q0 = jnp.clip(q_start, lo, hi)
-    q, _, r = jax.lax.fori_loop(0, steps, step, (q0, jnp.full(q_start.shape[0], 1e-2, q_start.dtype), res(q0)))
-    return q, jnp.linalg.norm(r, axis=1)
+    q, _, r = jax.lax.fori_loop(0, steps, step, (q0, jnp.asarray(1e-2, q_start.dtype), res(q0)))
+    return q, jnp.linalg.norm(r)
+
+
+def hand_pose_ik(robot, q_start, q_ref, goal_pos, goal_x, goal_z, d_ho, lo, hi, steps: int = 60,
+                 weight=1e-3, final_weight=1e-7, pos_scale=POSITION_SCALE, ori_scale=1.0):
+    """Both arms' postures (2, 7) that put each hand on its goal, near q_ref (`arm_pose_ik` per arm).
+
+    q_start, q_ref, lo, hi: (2, 7) rad; goal_pos (2, 3) mm; goal_x, goal_z (2, 3); d_ho (2,) mm.
+    The weight w of Σ w (θ − θ_ref)² is `weight` for the first half of the steps and `final_weight`
+    after (the hand error then shrinks to what the bounds allow); scalars or per joint, (2, 7).
+    pos_scale, ori_scale: the residuals' scales (hand_residuals; scalars or (2, 1)). Each step is a
+    damped Gauss–Newton step on the joints that are free: a joint at a bound that the gradient
+    pushes out stays there, and one that the step takes out of the box stops at its bound while the
+    others are solved again (`_box_newton`); a step that only clipped the Newton step at the box
+    stalled at a bound (Task 2's P1a2 from the home posture: a residual of 1.02 after 60 steps, 0.03
+    rad from P#a's optimum). Returns (θ (2, 7), residual norms (2,)).
+    """
+    per_arm = [_per_arm(v, q_start) for v in (weight, final_weight, pos_scale, ori_scale)]
+    return jax.vmap(lambda s, q0, qr, gp, gx, gz, dh, l, h, w, wf, ps, os_: arm_pose_ik(
+        robot, s, q0, qr, gp, gx, gz, dh, l, h, steps, w, wf, ps, os_))(
+        jnp.arange(q_start.shape[0]), q_start, q_ref, goal_pos, goal_x, goal_z, d_ho, lo, hi, *per_arm)
+
+
+def random_unit(num_random: int, seed: int = 0, dtype=jnp.float64):
+    """The multi-start's uniform draws u (num_random, 2, 7) in [0, 1) for `seed`: its random starts
+    are lo + (hi − lo)·u."""
+    return jax.random.uniform(jax.random.PRNGKey(seed), (num_random, 2, 7), dtype)
+
+
+def arm_seeds(u, is_ref, q_ref, lo, hi):
+    """One arm's multi-start seeds (k, 7): q_ref where is_ref (k,), else lo + (hi − lo)·u (u (k, 7))."""
+    return jnp.where(is_ref[:, None], q_ref, lo + (hi - lo) * u)
+
+
+def arm_multi_start(robot, side, seeds, q_ref, goal_pos, goal_x, goal_z, d_ho, lo, hi, steps: int = 60,
+                    weight=1e-3, tol=CONVERGED, pos_scale=POSITION_SCALE, ori_scale=1.0, first=None):
+    """`arm_pose_ik` of arm `side` from each of seeds (k, 7) (batched): the solution with a residual
+    below `tol` nearest θ_ref, else the one with the least residual (ties: the earlier one). first:
+    (θ (7,), residual) of a start solved already, the first candidate. Returns (θ (7,), residual norm)."""
+    Q, R = jax.vmap(lambda q0: arm_pose_ik(robot, side, q0, q_ref, goal_pos, goal_x, goal_z, d_ho, lo, hi,
+                                           steps, weight, pos_scale=pos_scale, ori_scale=ori_scale))(seeds)
+    if first is not None:
+        Q, R = jnp.concatenate([first[0][None], Q]), jnp.concatenate([jnp.reshape(first[1], (1,)), R])
+    score = jnp.where(R < tol, jnp.sum((Q - q_ref) ** 2, axis=1), 1e6 + R)
+    best = jnp.argmin(score)
+    return Q[best], R[best]
 
 
 def multi_start_ik(robot, q_start, q_ref, goal_pos, goal_x, goal_z, d_ho, lo, hi,
                    num_random: int = MULTI_START_RANDOM,
                    steps: int = 60, weight=1e-3, tol=CONVERGED, seed=0, pos_scale=POSITION_SCALE,
-                   ori_scale=1.0, first=None):
-    """`hand_pose_ik` from q_start, q_ref and `num_random` uniform draws in [lo, hi] (batched); per arm
-    the solution with a residual below `tol` nearest θ_ref, else the one with the least residual.
-    first: (θ (2, 7), residuals (2,)) of `hand_pose_ik` from q_start (same steps and weight), found
-    by the caller where q_start = q_ref: then only the random draws are solved (the planner's case:
-    its two given starts and its first IK were one computation three times).
-    Returns (θ (2, 7), residual norms (2,))."""
-    u = jax.random.uniform(jax.random.PRNGKey(seed), (num_random,) + q_start.shape, q_start.dtype)
-    draws = lo + (hi - lo) * u
-    seeds = draws if first is not None else jnp.concatenate([q_start[None], q_ref[None], draws])
-    solve = lambda q0: hand_pose_ik(robot, q0, q_ref, goal_pos, goal_x, goal_z, d_ho, lo, hi,  # noqa: E731
-                                    steps, weight, pos_scale=pos_scale, ori_scale=ori_scale)
-    Q, R = jax.vmap(solve)(seeds)  # (S, 2, 7), (S, 2)
-    if first is not None:
-        Q, R = jnp.concatenate([first[0][None], Q]), jnp.concatenate([first[1][None], R])
-    dist = jnp.sum((Q - q_ref) ** 2, axis=2)
-    score = jnp.where(R < tol, dist, 1e6 + R)
-    best = jnp.argmin(score, axis=0)  # (2,)
-    sides = jnp.arange(q_start.shape[0])
-    return Q[best, sides], R[best, sides]
+                   ori_scale=1.0):
+    """`hand_pose_ik` from q_start, q_ref and `num_random` uniform draws in [lo, hi] (`random_unit`);
+    per arm the solution with a residual below `tol` nearest θ_ref, else the one with the least
+    residual (`arm_multi_start`). Returns (θ (2, 7), residual norms (2,))."""
+    u = jnp.moveaxis(random_unit(num_random, seed, q_start.dtype), 1, 0)  # (2, num_random, 7)
+    per_arm = [_per_arm(v, q_start) for v in (weight, pos_scale, ori_scale)]
+
+    def arm(s, uk, q0, qr, gp, gx, gz, dh, l, h, w, ps, os_):
+        seeds = jnp.concatenate([q0[None], qr[None], l + (h - l) * uk])
+        return arm_multi_start(robot, s, seeds, qr, gp, gx, gz, dh, l, h, steps, w, tol, ps, os_)
+    return jax.vmap(arm)(jnp.arange(q_start.shape[0]), u, q_start, q_ref, goal_pos, goal_x, goal_z, d_ho, lo, hi,
+                         *per_arm)
 
 
 hand_pose_ik_jit = jax.jit(hand_pose_ik, static_argnames=("steps",))
@@ -172,10 +200,7 @@ def _arm_predicted(resid, q0, q_ref, lam, beta, delta, lo, hi):
 
 def _arm_resid(robot, side: int, goal_pos, goal_x, goal_z, d_ho):
     """q (7,) -> arm `side`'s hand residuals (6,) [e (mm), x_H − x_t, z_H − z_t]; goal_* (3,), d_ho scalar."""
-    def resid(q):
-        e, ex, ez = K.hand_pose_error(K.arm_points(robot, side, q), goal_pos, goal_x, goal_z, d_ho)
-        return jnp.concatenate([e, ex, ez])
-    return resid
+    return lambda q: _arm_residuals(robot, side, q, goal_pos, goal_x, goal_z, d_ho, 1.0, 1.0)
 
 
 def _arm_kkt(robot, side: int, q, z, q_ref, lam, goal_pos, goal_x, goal_z, d_ho, beta, delta, lo, hi, steps):

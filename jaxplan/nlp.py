@@ -413,7 +413,11 @@ def timed(fn, *args, **kwargs):
 
 
 def _x(x):
-    return jnp.asarray(x, dtype=jnp.float64)
+    """x as float64: a jax array (or tracer) as jnp.asarray makes it, anything else as a numpy array
+    (the compiled functions take host arrays as they are: no device copy first)."""
+    if isinstance(x, jax.Array):
+        return jnp.asarray(x, dtype=jnp.float64)
+    return onp.asarray(x, dtype=onp.float64)
 
 
 def values(p: Program, x):

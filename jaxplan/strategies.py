@@ -15,6 +15,7 @@ One frozen `SolvePolicy` holds the choices; the outcome is a `Solved` record.
 """
 
 import dataclasses
+import functools
 import time
 
 import jax
@@ -133,13 +134,15 @@ def known_optimum(program, x) -> tuple | None:
                            rows_passed=0, solves=0)
 
 
-def primal_dual_start(program, x, rows, mult, zl, zu) -> Solution:
+def primal_dual_start(program, x, rows, mult, zl, zu, g=None) -> Solution:
     """A primal–dual start (a Solution-shaped estimate, status NOT_SOLVED): x, the multipliers `mult`
-    of the rows `rows` (indices into the program's m rows, or a slice; 0 for the others), the bounds' zl, zu."""
+    of the rows `rows` (indices into the program's m rows, or a slice; 0 for the others), the bounds'
+    zl, zu; g: the rows (m,) at x where they were evaluated (else none, (0,))."""
     mult_g = onp.zeros(program.layout.m)
     mult_g[rows] = mult
-    return Solution(x=onp.asarray(x, float), f=0.0, g=onp.zeros(0), mult_g=mult_g, mult_lower=onp.asarray(zl, float),
-                    mult_upper=onp.asarray(zu, float), status=NOT_SOLVED, iterations=0, max_violation=0.0)
+    return Solution(x=onp.asarray(x, float), f=0.0, g=onp.zeros(0) if g is None else onp.asarray(g, float),
+                    mult_g=mult_g, mult_lower=onp.asarray(zl, float), mult_upper=onp.asarray(zu, float),
+                    status=NOT_SOLVED, iterations=0, max_violation=0.0)
 
 
 def least_distance_start_many(programs, xs, row_scales) -> list:
@@ -177,45 +180,79 @@ def _ik_args(program, x0):
 
 _IK_FIRST = Exported("ik-first", jax.vmap(lambda a: ik.hand_pose_ik(*a)))
 _IK_MULTI = Exported("ik-multi", jax.vmap(lambda a, seed: ik.multi_start_ik(*a, seed=seed), (0, None)))
-_IK_DRAWS = Exported("ik-draws", jax.vmap(lambda lane: ik.multi_start_ik(*lane[0], first=lane[1])))
-"""The multi-start IK after `_IK_FIRST` where a lane's start is its θ_ref: only the random draws
-solved, the first IK's point one of the candidates (ik.multi_start_ik's `first`)."""
+
+
+def _arm_multi_start(lane):
+    """`ik.arm_multi_start` of one arm-lane ((robot, side, u, is_ref, q_ref, goal_pos, goal_x, goal_z,
+    d_ho, lo, hi), (θ, residual) of its first IK)."""
+    (robot, side, u, is_ref, q_ref, gp, gx, gz, dho, lo, hi), first = lane
+    return ik.arm_multi_start(robot, side, ik.arm_seeds(u, is_ref, q_ref, lo, hi), q_ref, gp, gx, gz, dho, lo, hi,
+                              first=first)
+
+
+_IK_ARMS = Exported("ik-arm-starts", jax.vmap(_arm_multi_start))
+"""The multi-start IK of the arms whose first IK (`_IK_FIRST`) did not converge, one arm per lane:
+its random draws (and θ_ref where the start was not θ_ref) solved, the first IK's point a candidate."""
+
+
+@functools.cache
+def _random_unit(seed: int) -> onp.ndarray:
+    """ik.random_unit(MULTI_START_RANDOM, seed) on the host, (MULTI_START_RANDOM, 2, 7)."""
+    return onp.asarray(ik.random_unit(ik.MULTI_START_RANDOM, seed))
 
 
 def ik_start_many(programs, x0s, seed: int = 0) -> list:
-    """Hand-pose IK of posed P#a from their x0, all lanes in one vmapped call (then the multi-start
-    IK, vmapped, for the lanes that did not converge): [(x (14,), info), ...] with the residuals,
-    whether they are below ik.CONVERGED, and each lane's share of the time. seed > 0: the
-    multi-start IK alone, with that seed's random starts (a retry)."""
+    """Hand-pose IK of posed P#a from their x0, all lanes in one vmapped call; then per arm whose IK
+    did not converge the multi-start IK of that arm (its start, θ_ref and ik.MULTI_START_RANDOM
+    random draws; the arms are independent problems, so an arm that converged keeps its point), all
+    such arms in one vmapped call: [(x (14,), info), ...] with the residuals, whether they are
+    below ik.CONVERGED, the arms that took the multi-start, and each lane's share of the time.
+    seed > 0: the multi-start IK of both arms alone, with that seed's random starts (a retry)."""
     args = [_ik_args(p, x) for p, x in zip(programs, x0s)]
     infos = [{"method": "ik", "starts": 1, "time_s": 0.0, "compile_time_s": 0.0} for _ in args]
-    qs, firsts = [None] * len(args), [None] * len(args)
+    qs, res = [None] * len(args), [None] * len(args)
 
-    def run(fn, todo, lanes, *extra):
-        outs, t, tc = nlp.map_lanes(fn, lanes, *extra)
-        for k, (i, (q, res)) in enumerate(zip(todo, outs)):
-            info = infos[i]
-            info["time_s"] += t / len(todo)
-            info["compile_time_s"] += tc if k == 0 else 0.0
-            qs[i], firsts[i] = q.ravel(), (q, res)
-            info["residuals"] = res.tolist()
-            info["converged"] = bool(onp.all(res < ik.CONVERGED))
-            if fn is not _IK_FIRST:
-                info["starts"] = 2 + ik.MULTI_START_RANDOM
-        return [i for i in todo if not infos[i]["converged"]]
+    def share(info, t, tc, n, k):
+        info["time_s"] += t / n
+        info["compile_time_s"] += tc if k == 0 else 0.0
 
     if seed:
-        run(_IK_MULTI, list(range(len(args))), args, seed)
-        return list(zip(qs, infos))
-    left = run(_IK_FIRST, list(range(len(args))), args)
-    # a lane whose start is its θ_ref has solved two of the multi-start's starts already
-    same = [i for i in left if onp.array_equal(args[i][1], args[i][2])]
-    other = [i for i in left if i not in same]
-    if same:
-        run(_IK_DRAWS, same, [(args[i], firsts[i]) for i in same])
-    if other:
-        run(_IK_MULTI, other, [args[i] for i in other], 0)
-    return list(zip(qs, infos))
+        outs, t, tc = nlp.map_lanes(_IK_MULTI, args, seed)
+        for i, (q, r) in enumerate(outs):
+            share(infos[i], t, tc, len(args), i)
+            qs[i], res[i] = q, r
+            infos[i].update(starts=2 + ik.MULTI_START_RANDOM, multi_start_arms=[0, 1])
+    else:
+        outs, t, tc = nlp.map_lanes(_IK_FIRST, args)
+        for i, (q, r) in enumerate(outs):
+            share(infos[i], t, tc, len(args), i)
+            qs[i], res[i] = onp.array(q), onp.array(r)
+        arms = [(i, s) for i in range(len(args)) for s in (0, 1) if not res[i][s] < ik.CONVERGED]
+        if arms:
+            u = _random_unit(0)
+            lanes = []
+            for i, s in arms:
+                robot, q0, qref, gp, gx, gz, dho, lo, hi = args[i]
+                # a start at θ_ref has solved θ_ref's seed already (its first IK)
+                uk, is_ref = (u[:, s], onp.zeros(len(u), bool)) if onp.array_equal(q0[s], qref[s]) else \
+                    (onp.concatenate([onp.zeros((1, 7)), u[:, s]]), onp.arange(len(u) + 1) == 0)
+                lanes.append(((robot, onp.asarray(s), uk, is_ref, qref[s], gp[s], gx[s], gz[s], dho[s], lo[s], hi[s]),
+                              (qs[i][s], res[i][s])))
+            by_shape = {}
+            for k, lane in enumerate(lanes):
+                by_shape.setdefault(len(lane[0][2]), []).append(k)
+            for ks in by_shape.values():
+                outs, t, tc = nlp.map_lanes(_IK_ARMS, [lanes[k] for k in ks])
+                for n, (k, (q, r)) in enumerate(zip(ks, outs)):
+                    i, s = arms[k]
+                    share(infos[i], t, tc, len(ks), n)
+                    qs[i][s], res[i][s] = q, r
+                    infos[i]["starts"] = 2 + ik.MULTI_START_RANDOM
+                    infos[i].setdefault("multi_start_arms", []).append(s)
+    for i in range(len(args)):
+        infos[i]["residuals"] = onp.asarray(res[i]).tolist()
+        infos[i]["converged"] = bool(onp.all(onp.asarray(res[i]) < ik.CONVERGED))
+    return [(onp.asarray(q).ravel(), info) for q, info in zip(qs, infos)]
 
 
 def ik_start(program, x0, seed: int = 0):
@@ -236,10 +273,10 @@ _HAND_KKT = Exported("hand-kkt", _hand_kkt_lanes)
 HAND_ROW_TOL = 1e-7  # a start's hand rows may miss their bound by this, scaled (c·g ≥ −tol: the solvers' relaxation)
 
 
-def _holds(program, x) -> bool:
-    """Every masked row of a P#a holds at x, its hand rows to HAND_ROW_TOL scaled (a KKT point of
-    the hand rows lies on them)."""
-    g = onp.asarray(nlp.values(program, x)[1]) * onp.asarray(program.row_scale)
+def _holds(program, g) -> bool:
+    """Every masked row of a P#a holds at rows g (m,), its hand rows to HAND_ROW_TOL scaled (a KKT
+    point of the hand rows lies on them)."""
+    g = onp.asarray(g) * onp.asarray(program.row_scale)
     tol = onp.zeros_like(g)
     for name in HAND_FAMILIES:
         for a, b in program.layout.family_slices[name]:
@@ -267,9 +304,10 @@ def hand_start_many(solver, programs, xs) -> list:
     again = []
     for i, (p, (q, z, zl, zu, ok)) in enumerate(zip(programs, outs)):
         t0 = time.perf_counter()
-        if onp.all(ok) and _holds(p, q.ravel()):
+        g = onp.asarray(nlp.values(p, q.ravel())[1]) if onp.all(ok) else None
+        if g is not None and _holds(p, g):
             z_rows = onp.concatenate([z[:, 0], z[:, 1]])
-            starts[i] = primal_dual_start(p, q.ravel(), hand, z_rows, zl.ravel(), zu.ravel())
+            starts[i] = primal_dual_start(p, q.ravel(), hand, z_rows, zl.ravel(), zu.ravel(), g)
             infos[i]["method"] = "kkt"
         else:
             again.append(i)
@@ -279,8 +317,10 @@ def hand_start_many(solver, programs, xs) -> list:
         for i, (sol, stats) in zip(again, solved):
             t0 = time.perf_counter()
             infos[i]["hand_program"] = {"status": int(sol.status), "iterations": int(sol.iterations)}
-            if sol.success and _holds(programs[i], sol.x):
-                starts[i] = primal_dual_start(programs[i], sol.x, hand, sol.mult_g, sol.mult_lower, sol.mult_upper)
+            g = onp.asarray(nlp.values(programs[i], sol.x)[1]) if sol.success else None
+            if g is not None and _holds(programs[i], g):
+                starts[i] = primal_dual_start(programs[i], sol.x, hand, sol.mult_g, sol.mult_lower, sol.mult_upper,
+                                              g)
                 infos[i]["method"] = "hand_program"
             infos[i]["time_s"] += stats.solve_time + time.perf_counter() - t0
             infos[i]["compile_time_s"] += stats.compile_time
@@ -338,13 +378,14 @@ def _expanded(program, rows, sol, stats):
             dataclasses.replace(stats, solve_time=stats.solve_time + t, eval_time=stats.eval_time + t))
 
 
-def screened_rows(program, x, threshold, scale) -> onp.ndarray:
+def screened_rows(program, x, threshold, scale, g=None) -> onp.ndarray:
     """(m,) bool: the masked rows that screening passes at x, c·g(x) < threshold (c = `scale`, (m,);
-    threshold None: every masked row)."""
+    threshold None: every masked row); g: the rows at x where they are known."""
     mask = onp.asarray(program.row_mask, bool)
     if threshold is None:
         return mask.copy()
-    _, g = nlp.values(program, x)
+    if g is None:
+        _, g = nlp.values(program, x)
     return mask & (onp.asarray(g) * scale < threshold)
 
 
@@ -359,7 +400,11 @@ def screened_many(solver, programs, x0s, thresholds, scales, warms, least_distan
     masks = [onp.asarray(p.row_mask, bool) for p in programs]
     bounds = [(onp.asarray(p.lower, float), onp.asarray(p.upper, float)) for p in programs]
     x_start = [onp.clip(onp.asarray(x, dtype=onp.float64), lo, hi) for x, (lo, hi) in zip(x0s, bounds)]
-    passed = [screened_rows(p, x, th, c) for p, x, th, c in zip(programs, x_start, thresholds, scales)]
+    # a lane with a primal–dual start is screened where the solver starts: at the start's x
+    first = [None] * L if starts is None else list(starts)
+    passed = [screened_rows(p, x, th, c) if st is None else
+              screened_rows(p, st.x, th, c, st.g if len(st.g) == p.layout.m else None)
+              for p, x, th, c, st in zip(programs, x_start, thresholds, scales, first)]
     runs, iterations, result = [[] for _ in range(L)], [0] * L, [None] * L
     active = list(range(L))
     while active:

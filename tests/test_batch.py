@@ -158,3 +158,41 @@ def test_a_p_a_whose_ik_missed_its_goals_starts_from_the_ik_point_with_the_defau
         assert solved.solution.status == 0 and solved.start["converged"] is converged and solved.fallback is None
         onp.testing.assert_allclose(solver.calls[0][0], x_ik)
         assert solver.calls[0][1] == (solver.warm_options if converged else None)
+
+
+class _Recording:
+    """IPOPT that records the row mask and start of each solve."""
+
+    exact_hessian = True
+    retry_options = ()
+
+    def __init__(self):
+        from jaxplan.ipopt import IpoptSolver
+
+        self.inner, self.calls = IpoptSolver(), []
+
+    def solve(self, program, x0, start=None, warm=None):
+        self.calls.append((onp.asarray(program.row_mask, bool).copy(), start))
+        return self.inner.solve(program, x0, start=start, warm=warm)
+
+
+def test_a_lane_with_a_primal_dual_start_is_screened_at_the_start():
+    """strategies.screened_many: a lane's first round carries the rows that screening passes where
+    the solver begins, at its primal–dual start's x (with the start's rows g where it has them),
+    not at x0."""
+    pl = TaskPlanner("task1", movements=1, dry=True)
+    pl.plan()
+    p, x0 = pl.posed[0].program, pl.posed[0].x0
+    x_ik, _ = strategies.ik_start(p, x0)
+    scale, th = strategies._screen_vector(strategies.SolvePolicy(), p), 10.0
+    at_x0, at_ik = (strategies.screened_rows(p, x, th, scale) for x in (x0, x_ik))
+    assert (at_x0 != at_ik).any()  # the two points screen differently
+    zeros = onp.zeros(p.n)
+    for g in (None, onp.where(onp.arange(p.layout.m) % 2 == 0, -1.0, 1e9)):  # g: rows that pass every other
+        solver = _Recording()
+        start = strategies.primal_dual_start(p, x_ik, slice(None), onp.zeros(p.layout.m), zeros, zeros, g)
+        strategies.screened_many(solver, [p], [x0], [th], [scale], [None], restrict=False, starts=[start])
+        mask, used = solver.calls[0]
+        assert used is start
+        expected = at_ik if g is None else onp.asarray(p.row_mask, bool) & (g < 0)
+        onp.testing.assert_array_equal(mask, expected)

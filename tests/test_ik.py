@@ -193,11 +193,12 @@ def test_hand_kkt_is_the_kkt_point_of_p_a_with_its_hand_rows_alone():
     onp.testing.assert_allclose(onp.concatenate([z[:, 0], z[:, 1]]), sol.mult_g, rtol=1e-3)
 
 
-def test_multi_start_after_the_first_ik_equals_every_start_solved():
-    """Where a P#a's start is its θ_ref (the planner's), `strategies.ik_start` solves only the
-    multi-start's random draws after its first IK (`ik.multi_start_ik`'s `first`): the same point as
-    the multi-start with both given starts solved again (Task 2's P1a1, whose first IK from home does
-    not converge); a start away from θ_ref takes the whole multi-start."""
+def test_multi_start_runs_per_arm_after_the_first_ik_and_equals_every_start_solved():
+    """`strategies.ik_start`: the first IK of both arms; an arm that converged keeps its point, an
+    arm that did not takes the multi-start of that arm alone, without the starts its first IK solved
+    (θ_ref where the start is θ_ref): per arm the point of `ik.multi_start_ik` with every start
+    solved again. Task 2's P1a1 from θ_ref (its right arm's first IK does not converge, its left
+    arm's does) and from starts away from θ_ref (the whole multi-start where an arm fails)."""
     from jaxplan.tasks import TaskPlanner
 
     planner = TaskPlanner("task2", movements=1, dry=True)
@@ -205,14 +206,24 @@ def test_multi_start_after_the_first_ik_equals_every_start_solved():
     posed = next(p for p in planner.posed if p.name == "P1a1")
     p = posed.program
     rng = onp.random.default_rng(3)
-    for x0 in (posed.x0, onp.clip(posed.x0 + rng.normal(0.0, 0.05, 14), p.lower, p.upper)):
+    x0s = [posed.x0] + [onp.clip(posed.x0 + rng.normal(0.0, s, 14), p.lower, p.upper) for s in (0.05, 0.5, 0.5)]
+    drawn = set()
+    for x0 in x0s:
         args = strategies._ik_args(p, x0)
         assert onp.array_equal(args[1], args[2]) == (x0 is posed.x0)
         x_ik, info = strategies.ik_start(p, x0)
-        assert info["starts"] == 2 + ik.MULTI_START_RANDOM and info["converged"]
-        q, r = ik.multi_start_ik_jit(*args)
-        onp.testing.assert_allclose(x_ik, onp.asarray(q).ravel(), rtol=0, atol=1e-10)
-        onp.testing.assert_allclose(info["residuals"], onp.asarray(r), rtol=1e-6, atol=1e-12)
+        q1, r1 = (onp.asarray(v) for v in ik.hand_pose_ik_jit(*args))
+        qm, rm = (onp.asarray(v) for v in ik.multi_start_ik_jit(*args))
+        fails = [s for s in (0, 1) if not r1[s] < ik.CONVERGED]
+        assert info.get("multi_start_arms", []) == fails
+        assert info["starts"] == (2 + ik.MULTI_START_RANDOM if fails else 1)
+        for s in (0, 1):
+            q_ref, r_ref = (qm[s], rm[s]) if s in fails else (q1[s], r1[s])
+            onp.testing.assert_allclose(x_ik.reshape(2, 7)[s], q_ref, rtol=0, atol=1e-10)
+            onp.testing.assert_allclose(info["residuals"][s], r_ref, rtol=1e-6, atol=1e-12)
+        drawn.add((x0 is posed.x0, tuple(fails)))
+    assert (True, (0,)) in drawn  # θ_ref start, one arm's multi-start
+    assert any(not same and fails for same, fails in drawn)  # a start away from θ_ref with a multi-start
 
 
 def test_a_lane_that_fails_from_its_hand_start_is_solved_from_its_ik_point():
