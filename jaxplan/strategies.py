@@ -236,7 +236,8 @@ def ik_start_many(programs, x0s, seed: int = 0) -> list:
                 # a start at θ_ref has solved θ_ref's seed already (its first IK)
                 uk, is_ref = (u[:, s], onp.zeros(len(u), bool)) if onp.array_equal(q0[s], qref[s]) else \
                     (onp.concatenate([onp.zeros((1, 7)), u[:, s]]), onp.arange(len(u) + 1) == 0)
-                lanes.append(((robot, onp.asarray(s), uk, is_ref, qref[s], gp[s], gx[s], gz[s], dho[s], lo[s], hi[s]),
+                gp, gx, gz, dho = (onp.asarray(a)[s] for a in (gp, gx, gz, dho))  # host views: no device op per slice
+                lanes.append(((robot, onp.asarray(s), uk, is_ref, qref[s], gp, gx, gz, dho, lo[s], hi[s]),
                               (qs[i][s], res[i][s])))
             by_shape = {}
             for k, lane in enumerate(lanes):
