@@ -274,16 +274,17 @@ _HAND_KKT = Exported("hand-kkt", _hand_kkt_lanes)
 HAND_ROW_TOL = 1e-7  # a start's hand rows may miss their bound by this, scaled (c·g ≥ −tol: the solvers' relaxation)
 
 
-def _holds(program, g) -> bool:
-    """Every masked row of a P#a holds at rows g (m,), its hand rows to HAND_ROW_TOL scaled (a KKT
-    point of the hand rows lies on them)."""
-    g = onp.asarray(g) * onp.asarray(program.row_scale)
-    tol = onp.zeros_like(g)
+def _holding_rows(program, x):
+    """P#a's rows g (m,) at x where every masked row holds there, its hand rows to HAND_ROW_TOL
+    scaled (a KKT point of the hand rows lies on them); else None."""
+    g = onp.asarray(nlp.values(program, x)[1])
+    c = g * onp.asarray(program.row_scale)
+    tol = onp.zeros_like(c)
     for name in HAND_FAMILIES:
         for a, b in program.layout.family_slices[name]:
             tol[a:b] = HAND_ROW_TOL
     mask = onp.asarray(program.row_mask, bool)
-    return bool(onp.all(g[mask] >= -tol[mask]))
+    return g if onp.all(c[mask] >= -tol[mask]) else None
 
 
 def hand_start_many(solver, programs, xs) -> list:
@@ -305,8 +306,8 @@ def hand_start_many(solver, programs, xs) -> list:
     again = []
     for i, (p, (q, z, zl, zu, ok)) in enumerate(zip(programs, outs)):
         t0 = time.perf_counter()
-        g = onp.asarray(nlp.values(p, q.ravel())[1]) if onp.all(ok) else None
-        if g is not None and _holds(p, g):
+        g = _holding_rows(p, q.ravel()) if onp.all(ok) else None
+        if g is not None:
             z_rows = onp.concatenate([z[:, 0], z[:, 1]])
             starts[i] = primal_dual_start(p, q.ravel(), hand, z_rows, zl.ravel(), zu.ravel(), g)
             infos[i]["method"] = "kkt"
@@ -318,8 +319,8 @@ def hand_start_many(solver, programs, xs) -> list:
         for i, (sol, stats) in zip(again, solved):
             t0 = time.perf_counter()
             infos[i]["hand_program"] = {"status": int(sol.status), "iterations": int(sol.iterations)}
-            g = onp.asarray(nlp.values(programs[i], sol.x)[1]) if sol.success else None
-            if g is not None and _holds(programs[i], g):
+            g = _holding_rows(programs[i], sol.x) if sol.success else None
+            if g is not None:
                 starts[i] = primal_dual_start(programs[i], sol.x, hand, sol.mult_g, sol.mult_lower, sol.mult_upper,
                                               g)
                 infos[i]["method"] = "hand_program"

@@ -208,10 +208,11 @@ def test_multi_start_runs_per_arm_after_the_first_ik_and_equals_every_start_solv
     rng = onp.random.default_rng(3)
     x0s = [posed.x0] + [onp.clip(posed.x0 + rng.normal(0.0, s, 14), p.lower, p.upper) for s in (0.05, 0.5, 0.5)]
     drawn = set()
-    for x0 in x0s:
+    for k, x0 in enumerate(x0s):
         args = strategies._ik_args(p, x0)
         assert onp.array_equal(args[1], args[2]) == (x0 is posed.x0)
         x_ik, info = strategies.ik_start(p, x0)
+        assert info["converged"] or k >= 2  # θ_ref and the small perturbation reach their goals
         q1, r1 = (onp.asarray(v) for v in ik.hand_pose_ik_jit(*args))
         qm, rm = (onp.asarray(v) for v in ik.multi_start_ik_jit(*args))
         fails = [s for s in (0, 1) if not r1[s] < ik.CONVERGED]
