@@ -58,6 +58,11 @@ class Group:
     """first(z, data) -> (f_part, ∇f_part (k,), g, J (rows, k)) of fn at z (k,) by the same formulas,
     differentiated in a way that knows the rows' structure (`first_order`). None: forward mode
     through fn along every column."""
+    subset_hessian: Callable | None = None
+    """subset_hessian(z, data, lam, rows, sigma) -> (k, k): the Hessian of σ f_part + Σ_r lam_r g_{rows_r}
+    (lam, rows (R,): multipliers of some of this group's rows) by subset's formulas, differentiated
+    in a way that knows the rows' structure: `lagrangian_hessian`'s rule for the K rows of largest
+    |λ| and for a restricted program's subset of rows. None: jax.hessian through subset."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -206,6 +211,11 @@ class _PartFn:
         """The whole group's `Group.first`."""
         return self.group.first(z, data[self.k].data)
 
+    def subset_hessian(self, z, data, lam, rows, sigma):
+        """The group's `Group.subset_hessian` on rows (R,) of this subset (of its rows in the group)."""
+        part = data[self.k]
+        return self.group.subset_hessian(z, part.data, lam, part.rows[rows], sigma)
+
 
 RESTRICT_MIN = 32
 """A restricted group's rows are padded to the next power of two, at least this (fewer layouts)."""
@@ -240,7 +250,9 @@ def restrict(p: Program, keep, fraction: float | None = None):
         smaller = True
         pad = onp.concatenate([idx, onp.full(size - len(idx), idx[-1] if len(idx) else 0)])
         parts.append(_Part(p.data, jnp.asarray(pad, jnp.int32))), rows.append(a + pad)
-        groups.append(Group(grp.cols, _PartFn(grp, k, True, lay), ("subset",)))
+        part = _PartFn(grp, k, True, lay)
+        groups.append(Group(grp.cols, part, ("subset",),
+                            subset_hessian=None if grp.subset_hessian is None else part.subset_hessian))
     mask = jnp.asarray(keep)
     if not smaller:
         return dataclasses.replace(p, row_mask=mask), None
@@ -363,13 +375,22 @@ def largest(v, k: int):
 def lagrangian_hessian(p: Program, x, lam, sigma, rows: int | None = None):
     """The dense Hessian (n, n) of σ f + Σ λ_i g_i (every row; give masked rows λ = 0). rows = K:
     in each group that evaluates a subset of its rows (`Group.subset`) and has more than K, only
-    its K rows of largest |λ_i| (the others' terms left out: exact where their λ are 0)."""
+    its K rows of largest |λ_i| (the others' terms left out: exact where their λ are 0). Those K rows,
+    and a restricted program's subset of rows, by the group's rule (`Group.subset_hessian`) where
+    it has one; else, and every row of a whole group, by jax.hessian."""
     TRACES["hessian"] += 1
     n = p.layout.n
     H = jnp.zeros((n, n), dtype=x.dtype)
     for grp, (a, b) in zip(p.layout.groups, p.layout.group_rows):
         lk = lam[a:b]
-        if rows is not None and grp.subset is not None and rows < b - a:
+        top = rows is not None and grp.subset is not None and rows < b - a
+        part = grp.subset is None and grp.subset_hessian is not None  # a restricted program's subset part
+        if grp.subset_hessian is not None and (top or part):
+            idx = largest(lk, rows) if top else jnp.arange(b - a)
+            block = grp.subset_hessian(x[jnp.asarray(grp.cols)], p.data, lk[idx], idx, sigma)
+            H = H + placed(block, grp.cols, n, (0, 1))
+            continue
+        if top:
             idx = largest(lk, rows)
 
             def lagr(z, g=grp, lk=lk[idx], idx=idx):

@@ -403,10 +403,10 @@ def _bounce_postures(x, d: BounceData):
 def _arm_samples(z, d: BounceData, side: int):
     """Arm `side`'s postures (N, 11) (arm joints, hand) at the sample times from its P#b variables z
     (9 or 7,): `_bounce_postures`' columns of that arm."""
-    th0 = d.boundary.theta_0[11 * side:11 * side + 11]
+    th0 = d.boundary.theta_0.reshape(2, 11)[side]  # (side may be traced: an index, not a slice)
     hand = jnp.concatenate([th0[7:8], z[7:8], z[7:8], z[8:9]]) if d.free_hands else th0[7:11]
     m, b = _samples_min_jerk(d)
-    return m[:, 11 * side:11 * side + 11] + b[:, None] * (jnp.concatenate([z[:7], hand]) - th0)
+    return m.reshape(-1, 2, 11)[:, side] + b[:, None] * (jnp.concatenate([z[:7], hand]) - th0)
 
 
 def _arm_geometry(q, d: BounceData, side: int):
@@ -492,11 +492,19 @@ def _bounce_row_counts(d: BounceData, n_sel: int) -> tuple:
 
 def _bounce_subset(x, d: BounceData, rows):
     """(f, the rows `rows` (R,) of `_bounce_fn`'s g alone): the postures' spheres at every sample,
-    then one clearance per requested row (its family, sample and pair decoded from its index), the
-    same formulas as `_bounce_fn`'s (`nlp.Group.subset`)."""
+    then one clearance per requested row (`_subset_rows`), the same formulas as `_bounce_fn`'s
+    (`nlp.Group.subset`)."""
     f, Q = _bounce_postures(x, d)
-    S, body_p, body_r = jax.vmap(lambda q: posture_geometry(d.robot, q, d.arms)[:3])(Q)
-    ad, N, n = d.arms, Q.shape[0], d.arms.num_spheres
+    S, body_p, _ = jax.vmap(lambda q: posture_geometry(d.robot, q, d.arms)[:3])(Q)
+    return f, _subset_rows(S, body_p, d, rows)
+
+
+def _subset_rows(S, body_p, d: BounceData, rows):
+    """The rows `rows` (R,) of `_bounce_fn`'s g from the spheres S (N, 2, n, 4) and body points body_p
+    (N, 2, 3, 3) at the samples: one clearance per row, its family, sample and pair decoded from its
+    index."""
+    ad, N, n = d.arms, S.shape[0], d.arms.num_spheres
+    body_r = jnp.broadcast_to(ad.radii.arm[:, 1:4], (N, 2, 3))
     n_sel = arm_arm_last(n) - ARM_ARM_FIRST if d.arm_arm else 0
     per = _bounce_row_counts(d, n_sel)
     K = ad.obstacle_index.shape[1]
@@ -534,7 +542,45 @@ def _bounce_subset(x, d: BounceData, rows):
         aa = jax.vmap(sphere_sphere_clearance)(left, right, d.psi[i_s])
     else:
         aa = jnp.zeros(len(rows))
-    return f, jnp.where(fam <= 2, box_row, jnp.where(fam == 3, body, aa))
+    return jnp.where(fam <= 2, box_row, jnp.where(fam == 3, body, aa))
+
+
+def _bounce_hessian(x, d: BounceData, lam, rows, sigma):
+    """The Hessian (n, n) of σ f + Σ_r λ_r g_{rows_r} (`nlp.Group.subset_hessian`; lam, rows (R,)) by
+    arm: with G the arms' geometry (spheres, body points) at the samples and ℓ(G) = Σ_r λ_r g_{rows_r},
+    ∇²(ℓ∘G) = J_Gᵀ ∇²ℓ J_G + Σ (∂ℓ/∂G) ∇²G; each arm's G depends on its own variables (half of x),
+    so the second term is each arm's Hessian of ⟨∂ℓ/∂G, G⟩ along its own variables (forward over
+    reverse, the arm's J_G from the same pass; both arms in one vmapped pass), and the first couples
+    the arms through the arm–arm rows only. The same formulas as `_bounce_subset`'s (tested equal to
+    jax.hessian through it)."""
+    n = x.shape[0]
+    h = n // 2
+    H = sigma * jax.hessian(lambda z: _bounce_objective(z, d))(x)
+    Z, sides = x.reshape(2, h), jnp.arange(2)
+
+    def geometry(z, side):  # arm `side`'s spheres (N, n, 4) and body points (N, 3, 3)
+        return jax.vmap(lambda q: _arm_geometry(q, d, side))(_arm_samples(z, d, side))
+
+    def ell(G):  # G: both arms' (spheres (2, N, n, 4), body points (2, N, 3, 3))
+        S, bp = (jnp.swapaxes(a, 0, 1) for a in G)
+        return jnp.vdot(lam, _subset_rows(S, bp, d, rows))
+
+    G = jax.vmap(geometry)(Z, sides)
+    w = jax.grad(ell)(G)
+
+    def geo_and_pull(z, w_side, side):  # (G, J_Gᵀ w) of an arm at z, w held: tangents (J_G, Σ w ∇²G)
+        Gs, pull = jax.vjp(lambda v: geometry(v, side), z)
+        return Gs, pull(w_side)[0]
+
+    eye = jnp.eye(h, dtype=x.dtype)
+    _, (dG, curv) = jax.vmap(lambda z, ws, s: pushed(lambda v: geo_and_pull(v, ws, s), (z,), (eye,)))(Z, w, sides)
+    # J_Gᵀ ∇²ℓ J_G: ∇ℓ pushed along J_G's n columns (arm k's tangents in its columns, 0 in the other's)
+    T = jax.tree_util.tree_map(lambda t: jnp.concatenate([jnp.stack([t[0], jnp.zeros_like(t[1])]),
+                                                          jnp.stack([jnp.zeros_like(t[0]), t[1]])], axis=-1), dG)
+    _, HT = pushed(jax.grad(ell), (G,), (T,))
+    for t, ht in zip(jax.tree_util.tree_leaves(T), jax.tree_util.tree_leaves(HT)):
+        H = H + jnp.tensordot(t, ht, axes=(tuple(range(t.ndim - 1)), tuple(range(ht.ndim - 1))))
+    return H.at[:h, :h].add(curv[0]).at[h:, h:].add(curv[1])
 
 
 def x_from_theta_jnp(theta, free_hands: bool):
@@ -581,7 +627,8 @@ def bounce_row_mask(layout, ad: ArmsData, num_real: int, num_samples: int, own_r
     return mask
 
 
-BOUNCE_GROUPS = {n: Group(tuple(range(n)), _bounce_fn, BOUNCE_FAMILIES, _bounce_subset, _bounce_first)
+BOUNCE_GROUPS = {n: Group(tuple(range(n)), _bounce_fn, BOUNCE_FAMILIES, _bounce_subset, _bounce_first,
+                       _bounce_hessian)
                  for n in (14, 18)}
 
 

@@ -247,6 +247,42 @@ def test_restricted_rows_are_the_full_programs(task, name):
     assert relative_error(Js[on], Jfd[on]) <= 1e-6
 
 
+@pytest.mark.parametrize("task,name", [("task1", "P2b"), ("task2", "P1b")])
+def test_bounce_subset_hessian_is_jax_hessian(task, name):
+    """P#b's Hessian rule on a subset of rows (`Group.subset_hessian`: each arm's geometry and its
+    curvature along the arm's own variables, the rows' curvature through both arms) is jax.hessian
+    through `Group.subset` on the K rows of largest |λ| (rows of every family among them; hands free
+    and holding objects, arm–arm rows on), and its Lagrangian's gradient differences."""
+    import jax
+
+    b = built(task)[name]
+    p = b.program
+    lo, hi = onp.asarray(p.lower), onp.asarray(p.upper)
+    rng = onp.random.default_rng(zlib.crc32(name.encode()) % 1000)
+    x = jnp.asarray(onp.clip(b.x0 + 0.3 * (lo + (hi - lo) * rng.random(p.n) - b.x0), lo, hi))
+    lam = rng.uniform(0.0, 1.0, p.m)
+    for fam, ranges in p.layout.family_slices.items():
+        for a, c in ranges:
+            lam[rng.choice(onp.arange(a, c), size=min(8, c - a), replace=False)] += 2.0  # among the K largest
+    lam = jnp.asarray(onp.where(onp.asarray(p.row_mask), lam, 0.0))
+    (grp,) = p.layout.groups
+    K, sigma = 128, 0.7
+    H = onp.asarray(jax.jit(nlp.lagrangian_hessian, static_argnums=4)(p, x, lam, sigma, K))
+    idx = nlp.largest(lam, K)
+    assert all(onp.isin(onp.arange(a, c), onp.asarray(idx)).any() for r in p.layout.family_slices.values()
+               for a, c in r if c > a)
+
+    def lagrangian(z):
+        f, g = grp.subset(z, p.data, idx)
+        return sigma * f + jnp.dot(lam[idx], g)
+
+    H0 = onp.asarray(jax.jit(jax.hessian(lagrangian))(x))
+    assert onp.abs(H - H0).max() <= 1e-12 * onp.abs(H0).max()
+    grad = jax.jit(jax.grad(lagrangian))
+    Hfd = central_jacobian(lambda z: onp.asarray(grad(jnp.asarray(z))), onp.asarray(x))
+    assert relative_error(H, Hfd) <= 1e-6
+
+
 def test_restrict_whole_when_nothing_gets_smaller():
     """Programs without a subset (P#a), or whose kept rows would be more than RESTRICT_FRACTION of a
     group's rows, come back whole, on the mask; a quarter or less restricts."""
