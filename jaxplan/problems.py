@@ -440,26 +440,26 @@ def _arm_rows(S, bp, d: BounceData, side: int):
 
 def _bounce_first(x, d: BounceData):
     """(f, ∇f, g, J) of `_bounce_fn` (`nlp.Group.first`), J by arm: each arm's rows depend on its
-    own variables (half of x) only, so its geometry is differentiated along those alone, its rows
-    pushed from the geometry's tangents, and the arm–arm rows from both arms'; forward mode
-    through `_bounce_fn` differentiates both arms along every variable. The same formulas (tested
-    equal to forward mode)."""
+    own variables (half of x) only, so its geometry is differentiated along those alone (both arms
+    in one vmapped pass: the kinematics traced once), its rows pushed from the geometry's tangents,
+    and the arm–arm rows from both arms'; forward mode through `_bounce_fn` differentiates both arms
+    along every variable. The same formulas (tested equal to forward mode)."""
     n = x.shape[0]
     h = n // 2
     f, df = pushed(lambda z: _bounce_objective(z, d), (x,), (jnp.eye(n, dtype=x.dtype),))
-    geo, dgeo, fams, dfams = [], [], [], []
-    for side in (0, 1):
-        a, b = side * h, (side + 1) * h  # this arm's columns of x
-        (S, bp), (dS, dbp) = pushed(lambda z: jax.vmap(lambda q: _arm_geometry(q, d, side))(_arm_samples(z, d, side)),
-                                    (x[a:b],), (jnp.eye(h, dtype=x.dtype),))
-        rows, drows = pushed(lambda S_, b_: _arm_rows(S_, b_, d, side), (S, bp), (dS, dbp))
-        geo.append(S), dgeo.append(dS), fams.append(rows)
-        dfams.append([placed(J, tuple(range(a, b)), n, (J.ndim - 1,)) for J in drows])
 
+    def arm(z, side):  # the arm's spheres, their tangents, its rows' families and their tangents
+        (S, bp), (dS, dbp) = pushed(lambda v: jax.vmap(lambda q: _arm_geometry(q, d, side))(_arm_samples(v, d, side)),
+                                    (z,), (jnp.eye(h, dtype=x.dtype),))
+        rows, drows = pushed(lambda S_, b_: _arm_rows(S_, b_, d, side), (S, bp), (dS, dbp))
+        return S, dS, rows, drows
+
+    geo, dgeo, fams, dfams = jax.vmap(arm)(x.reshape(2, h), jnp.arange(2))  # leading axis: the arm
     gs, Js = [], []
     for k in range(4):  # per sample: the right arm's rows, then the left's
-        gs.append(jnp.stack([fams[0][k], fams[1][k]], axis=1).reshape(-1))
-        Js.append(jnp.stack([dfams[0][k], dfams[1][k]], axis=1).reshape(-1, n))
+        gs.append(jnp.stack([fams[k][0], fams[k][1]], axis=1).reshape(-1))
+        J = [placed(dfams[k][side], tuple(range(side * h, side * h + h)), n, (dfams[k].ndim - 2,)) for side in (0, 1)]
+        Js.append(jnp.stack(J, axis=1).reshape(-1, n))
     if d.arm_arm:
         aa = lambda S0, S1: jax.vmap(lambda a, b, p: arm_arm_rows(jnp.stack([a, b]), p).ravel())(S0, S1, d.psi)  # noqa: E731
         g_aa, d_right = pushed(lambda S_: aa(S_, geo[1]), (geo[0],), (dgeo[0],))
