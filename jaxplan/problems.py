@@ -421,6 +421,12 @@ def _arm_geometry(q, d: BounceData, side: int):
     return jnp.concatenate([sph, carried], axis=0), jnp.stack([pts.elbow, pts.wrist, pts.hand])
 
 
+def _arm_sample_geometry(z, d: BounceData, side: int):
+    """Arm `side`'s spheres (N, n, 4) and body points (N, 3, 3) at the sample times from its P#b
+    variables z: `_arm_geometry` of `_arm_samples`."""
+    return jax.vmap(lambda q: _arm_geometry(q, d, side))(_arm_samples(z, d, side))
+
+
 def _arm_rows(S, bp, d: BounceData, side: int):
     """Arm `side`'s rows at the samples from its spheres S (N, n, 4) and body points bp (N, 3, 3):
     (obstacles, other_target, own_target, body), each (N, rows of the family per arm)."""
@@ -449,8 +455,7 @@ def _bounce_first(x, d: BounceData):
     f, df = pushed(lambda z: _bounce_objective(z, d), (x,), (jnp.eye(n, dtype=x.dtype),))
 
     def arm(z, side):  # the arm's spheres, their tangents, its rows' families and their tangents
-        (S, bp), (dS, dbp) = pushed(lambda v: jax.vmap(lambda q: _arm_geometry(q, d, side))(_arm_samples(v, d, side)),
-                                    (z,), (jnp.eye(h, dtype=x.dtype),))
+        (S, bp), (dS, dbp) = pushed(lambda v: _arm_sample_geometry(v, d, side), (z,), (jnp.eye(h, dtype=x.dtype),))
         rows, drows = pushed(lambda S_, b_: _arm_rows(S_, b_, d, side), (S, bp), (dS, dbp))
         return S, dS, rows, drows
 
@@ -558,18 +563,15 @@ def _bounce_hessian(x, d: BounceData, lam, rows, sigma):
     H = sigma * jax.hessian(lambda z: _bounce_objective(z, d))(x)
     Z, sides = x.reshape(2, h), jnp.arange(2)
 
-    def geometry(z, side):  # arm `side`'s spheres (N, n, 4) and body points (N, 3, 3)
-        return jax.vmap(lambda q: _arm_geometry(q, d, side))(_arm_samples(z, d, side))
-
     def ell(G):  # G: both arms' (spheres (2, N, n, 4), body points (2, N, 3, 3))
         S, bp = (jnp.swapaxes(a, 0, 1) for a in G)
         return jnp.vdot(lam, _subset_rows(S, bp, d, rows))
 
-    G = jax.vmap(geometry)(Z, sides)
+    G = jax.vmap(lambda z, side: _arm_sample_geometry(z, d, side))(Z, sides)
     w = jax.grad(ell)(G)
 
     def geo_and_pull(z, w_side, side):  # (G, J_Gᵀ w) of an arm at z, w held: tangents (J_G, Σ w ∇²G)
-        Gs, pull = jax.vjp(lambda v: geometry(v, side), z)
+        Gs, pull = jax.vjp(lambda v: _arm_sample_geometry(v, d, side), z)
         return Gs, pull(w_side)[0]
 
     eye = jnp.eye(h, dtype=x.dtype)
