@@ -43,6 +43,7 @@ def check_start(start: str) -> str:
 
 
 SCREEN_ROUNDS = 10  # row screening: at most this many solves
+NO_SETTLED_START = "not solved: the least-distance steps found no start"
 KNOWN_OPTIMUM = "Solve_Succeeded: the start is feasible and a known global minimum (no solver run)"
 
 
@@ -66,6 +67,10 @@ class SolvePolicy:
     """Row screening threshold on c·g (None: every row carried)."""
     screen_scaling: tuple = ()
     """((family, c), ...) of the screening test (1 for the others)."""
+    other_starts: bool = True
+    """P#b: where the first solve and any retries failed, least-distance steps from each of the posed
+    problem's `other_starts`, the solver from those that settle (`least_distance` on); the
+    successful solve of least objective is kept."""
     retries: int = 0
     """P#a: after a failed solve and the reaching fallback, the solver again from the multi-start IK
     of up to this many further seed sets; P#b: from x0 with up to this many of the solver's retry_options."""
@@ -86,6 +91,8 @@ class Posed:
     known_optimum: bool = True
     """P#b: whether x̄ may satisfy every row (SolvePolicy.known_optimum's test). False where the
     planner knows a row breaks there: a refinement, whose added samples or earlier rows do."""
+    other_starts: tuple = ()
+    """P#b: further initial guesses (n,), tried after a failed first solve (SolvePolicy.other_starts)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -347,17 +354,22 @@ def solve_jobs(solver, jobs) -> list:
     return [solver.solve(p, x, start=s, warm=w) for p, x, s, w in jobs]
 
 
-def _solve_once_many(solver, programs, x0s, warms, least_distance, scales, starts=None):
+def _solve_once_many(solver, programs, x0s, warms, least_distance, scales, starts=None, settled_only=False):
     """One solve of each program on its rows: from least-distance steps when asked (and
     consistent), else from the given primal–dual `starts` (Solutions, None: none), else from x0
-    with its `warm` options."""
+    with its `warm` options. settled_only: a lane whose least-distance steps give no start is not
+    solved (`_dry`'s NOT_SOLVED at x0, no solver run)."""
     starts = [None] * len(programs) if starts is None else list(starts)
     if least_distance:  # each lane's share of the steps' time; their compilation to the first lane
         t0 = time.perf_counter()
         ldps, tc = least_distance_start_many(programs, x0s, scales)
         share = max(0.0, time.perf_counter() - t0 - tc) / len(programs)
         starts = [start for _, start in ldps]
-    outs = solve_jobs(solver, list(zip(programs, x0s, starts, warms)))
+    run = [i for i, st in enumerate(starts) if st is not None or not (least_distance and settled_only)]
+    outs = [None] * len(programs)
+    for i, out in zip(run, solve_jobs(solver, [(programs[i], x0s[i], starts[i], warms[i]) for i in run])):
+        outs[i] = out
+    outs = [out if out is not None else _unsolved(p, x, NO_SETTLED_START) for p, x, out in zip(programs, x0s, outs)]
     if not least_distance:
         return outs
     return [(sol, dataclasses.replace(stats, solve_time=stats.solve_time + share, eval_time=stats.eval_time + share,
@@ -392,12 +404,14 @@ def screened_rows(program, x, threshold, scale, g=None) -> onp.ndarray:
 
 
 def screened_many(solver, programs, x0s, thresholds, scales, warms, least_distance=False, restrict=True,
-                  starts=None) -> list:
+                  starts=None, settled_only=False) -> list:
     """`screened` of several programs together: each round solves every lane that needs another
     one in one `solve_jobs` call. thresholds, scales, warms: one per lane. `restrict`: the solver
     gets the program restricted to the passed rows (`nlp.restrict`: groups that can evaluate a
     subset of their rows compute only those), else all rows with the passed ones on the mask.
-    starts: primal–dual starts (Solutions of the full programs, or None) of the first round."""
+    starts: primal–dual starts (Solutions of the full programs, or None) of the first round.
+    settled_only (with least_distance): a lane whose first least-distance steps give no start is
+    not solved (status NOT_SOLVED, `_solve_once_many`)."""
     L = len(programs)
     masks = [onp.asarray(p.row_mask, bool) for p in programs]
     bounds = [(onp.asarray(p.lower, float), onp.asarray(p.upper, float)) for p in programs]
@@ -416,8 +430,9 @@ def screened_many(solver, programs, x0s, thresholds, scales, warms, least_distan
                                 [warms[i] for i in active], least_distance,
                                 [scales[i] if r is None else scales[i][r] for i, (_, r) in zip(active, posed)],
                                 None if starts is None else
-                                [starts[i] if r is None else None for i, (_, r) in zip(active, posed)])
-        starts = None  # the first round's only
+                                [starts[i] if r is None else None for i, (_, r) in zip(active, posed)],
+                                settled_only)
+        starts, settled_only = None, False  # the first round's only
         outs = [out if r is None else _expanded(programs[i], r, *out) for i, (_, r), out in zip(active, posed, outs)]
         again = []
         for i, (sol, stats) in zip(active, outs):
@@ -425,7 +440,7 @@ def screened_many(solver, programs, x0s, thresholds, scales, warms, least_distan
             iterations[i] += int(sol.iterations)
             result[i] = sol
             th, c = thresholds[i], scales[i]
-            if th is None:
+            if th is None or int(sol.status) == NOT_SOLVED:
                 continue
             g = onp.asarray(sol.g)
             left = masks[i] & ~passed[i]
@@ -449,14 +464,19 @@ def screened(solver, program, x0, threshold, scale, warm=None, least_distance=Fa
     return screened_many(solver, [program], [x0], [threshold], [scale], [warm], least_distance, restrict)[0]
 
 
-def _dry(program, x0):
+def _unsolved(program, x0, message):
+    """(Solution at x0 clipped to the bounds, status NOT_SOLVED, and its SolveStats): no solver ran."""
     lo, hi = onp.asarray(program.lower, float), onp.asarray(program.upper, float)
     x = onp.clip(onp.asarray(x0, float), lo, hi)
     f, g = nlp.values(program, x)
     n, m = len(x), program.layout.m
     sol = Solution(x=x, f=float(f), g=onp.asarray(g), mult_g=onp.zeros(m), mult_lower=onp.zeros(n),
                    mult_upper=onp.zeros(n), status=NOT_SOLVED, iterations=0, max_violation=float("nan"))
-    return Solved(sol, SolveStats(message="not solved (dry run)", solves=0), {"method": "dry"})
+    return sol, SolveStats(message=message, solves=0)
+
+
+def _dry(program, x0):
+    return Solved(*_unsolved(program, x0, "not solved (dry run)"), {"method": "dry"})
 
 
 # --------------------------------------------------------------------------- the problems
@@ -485,8 +505,10 @@ def solve_many(policy: SolvePolicy, solver, posed: list) -> list:
 def solve_bounce_many(policy: SolvePolicy, solver, posed: list) -> list:
     """P#b: θ_b = θ_0 when it satisfies every row (`known_optimum`), else the solver with screening,
     from the point and multipliers of least-distance QP steps (`least_distance`) or from x0 with
-    the solver's warm options; after a failure, up to `retries` more solves from x0 with its
-    retry_options."""
+    the solver's warm options; after a failure, up to `retries` more solves from x0 with the
+    solver's retry_options, then least-distance steps from each of the posed problem's
+    `other_starts` and the solver from those that settle (`SolvePolicy.other_starts`: the successful
+    solve of least objective is kept)."""
     out, todo = [None] * len(posed), []
     for i, ps in enumerate(posed):
         if policy.known_optimum and ps.known_optimum:
@@ -518,11 +540,14 @@ def solve_bounce_many(policy: SolvePolicy, solver, posed: list) -> list:
                                                 f"capacity (least_distance.ELASTIC_SLOTS)")
                 elif stats.elastic_steps:
                     start["least_distance"] += f"; {stats.elastic_steps} elastic steps found no settled start"
-        if sol.success or not policy.retries:
+        others = posed[i].other_starts if policy.other_starts and policy.least_distance else ()
+        if sol.success or not (policy.retries or len(others)):
             out[i] = Solved(sol, stats, start)
         else:
             lanes[k] = {"sol": sol, "runs": [stats], "it": int(sol.iterations), "start": start,
-                        "fallback": {"first_status": int(sol.status), "retries": []}}
+                        "fallback": {"first_status": int(sol.status)}}
+            if policy.retries:
+                lanes[k]["fallback"]["retries"] = []
     # Retries from x0 with other barrier strategies (a warm start near an infeasible region can
     # stall in local infeasibility; adaptive μ or the preset's μ_0 explore more)
     for options in solver.retry_options[:policy.retries]:
@@ -537,6 +562,30 @@ def solve_bounce_many(policy: SolvePolicy, solver, posed: list) -> list:
             v["sol"], v["it"] = sol, v["it"] + int(sol.iterations)
             v["runs"].append(stats)
             v["fallback"]["retries"].append({"options": options, "status": int(sol.status)})
+    # Then other starts: least-distance steps from each, the solver where they settle (a start whose
+    # steps do not settle is not solved: from such a point the solver is where the first one was)
+    others = policy.other_starts and policy.least_distance
+    jobs = [(k, j, x) for k, v in lanes.items() if others and not v["sol"].success  # (every one failed so far)
+            for j, x in enumerate(posed[todo[k]].other_starts)]
+    if jobs:
+        res = screened_many(solver, [progs[k] for k, _, _ in jobs], [x for _, _, x in jobs],
+                            [policy.screen] * len(jobs), [scales[k] for k, _, _ in jobs],
+                            [solver.warm_options] * len(jobs), True, policy.restrict_rows, settled_only=True)
+        tried = {}
+        for (k, j, _), solved in zip(jobs, res):
+            tried.setdefault(k, []).append((j, *solved))
+        for k, outs in tried.items():
+            v = lanes[k]
+            best = min((o for o in outs if o[1].success), key=lambda o: float(o[1].f), default=None)
+            v["fallback"]["other_starts"] = [{"start": j, "status": int(sol.status),
+                                              "objective": float(sol.f) if sol.success else None} for j, sol, _ in outs]
+            v["it"] += sum(int(sol.iterations) for _, sol, _ in outs)
+            others = [stats for j, _, stats in outs if best is None or j != best[0]]
+            if best is None:  # the first solve's stats stay the last (they describe its solution)
+                v["runs"] = others + v["runs"]
+            else:
+                v["sol"], v["fallback"]["kept"] = best[1], best[0]
+                v["runs"] += others + [best[2]]
     for k, v in lanes.items():
         out[todo[k]] = Solved(dataclasses.replace(v["sol"], iterations=v["it"]), v["runs"][0].plus(*v["runs"][1:]),
                               v["start"], v["fallback"])

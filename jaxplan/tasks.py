@@ -41,6 +41,15 @@ BOX_SCALING = {"ipopt": 0.02, "screen": 1.0 / 30.0}
 """Exact box rows (mm): IPOPT sees them in units of 50 mm (their gradient then has the size of the
 ellipsoid rows' near a column); screening carries those within 300 mm of their clearance at the
 threshold 10 (about where it carries a column's ellipsoid rows)."""
+OTHER_STARTS_ALONG = (1.0,)
+"""P#b's other starts (strategies.SolvePolicy.other_starts, after a failed first solve): the postures
+θ_0 + s (θ_f − θ_0) of the movement at these s, θ_f alone. Session 37, the first-set P1b of 64
+perturbed Task 2 cases (JAX backend): two failed from θ_0 (the least-distance steps did not settle;
+174 and 300 IPM iterations); from θ_f both settled and were solved (the cases then planned and
+verified, P1b 0.0078 and 0.0082). With s = 1, ½, ¼ the same two were solved, to the same optima;
+of the 11 lanes that do not settle from θ_0, 9 settled from θ_f, 4 from ½, 8 from ¼ (README, "The
+planner")."""
+
 MIN_SAMPLES = 8
 
 
@@ -196,7 +205,10 @@ class TaskPlanner:
                           onp.asarray(hi))
             prog = P.bounce_program(d, lo, hi, len(real), own_rows, self._row_scaling())
             # a refinement's x̄ breaks a row: the first set's, or (where x̄ solved it) an added sample's
-            posed = S.Posed(name, "P#b", prog, x0, known_optimum=attempt == 0)
+            q0a, qfa = onp.asarray(q0, float), onp.asarray(qf, float)
+            others = tuple(onp.clip(P.x_from_theta(q0a + s * (qfa - q0a), free_hands), onp.asarray(lo),
+                                    onp.asarray(hi)) for s in OTHER_STARTS_ALONG)
+            posed = S.Posed(name, "P#b", prog, x0, known_optimum=attempt == 0, other_starts=others)
             self.posed.append(posed)
             solved = yield posed
             fallback = solved.fallback or fallback
