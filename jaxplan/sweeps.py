@@ -348,11 +348,13 @@ class JaxBackend(_PlannerBackend):
     Verification at 10·N_t samples in JAX (`verify="jax"`: the model check and the exact sphere–box
     distances of `geometry`), or with trimesh per case (`verify="trimesh"`, the IPOPT backend's
     check), or none (False). A case that raises, or whose planner fails, is a row with its status, as
-    in IpoptBackend; a chunk's rows are yielded (and written) when the chunk finishes; each row's
-    plan_time_s is its share of the chunk's wall time. Cases are independent of their chunk (no warm
-    start between cases), so a resumed sweep gives the rows an uninterrupted one does, up to the
-    batched arithmetic's roundoff. `sensitivity=[parameters]`: the derivative columns of
-    `sensitivity_rows`, the solved lanes of a chunk differentiated in one vmapped call per layout.
+    in IpoptBackend (where a batched solve raises, the chunk's cases are planned again one at a time,
+    so only a case that raises alone is an error row); a chunk's rows are yielded (and written) when
+    the chunk finishes; each row's plan_time_s is its share of the chunk's wall time. Cases are
+    independent of their chunk (no warm start between cases), so a resumed sweep gives the rows an
+    uninterrupted one does, up to the batched arithmetic's roundoff. `sensitivity=[parameters]`: the
+    derivative columns of `sensitivity_rows`, the solved lanes of a chunk differentiated in one
+    vmapped call per layout.
     """
 
     name = "jax"
@@ -366,6 +368,22 @@ class JaxBackend(_PlannerBackend):
         self._configure(robot, {"chunk": chunk, "verify": verify}, sensitivity, preset=preset, bounce=bounce,
                         collision=collision, refine=refine, screen=screen, start=start,
                         known_optimum=known_optimum, least_distance=least_distance)
+
+    def _alone(self, target: Target, case: dict, index, planners: dict, solved: dict):
+        """The Plan of one case planned alone (a new planner, its own solver calls), or the exception
+        that stopped it; planners[index] and solved[index] become the new run's."""
+        from .strategies import solve_many
+        from .tasks import drive_many, recording
+
+        try:
+            pl = planners[index] = case_planner(self.robot, target, case, self.opts, solver="ipm")
+            solved[index] = (pl, {}, split_case(target, case)[1])
+            return drive_many([_guarded(recording(pl.steps(), solved[index][1]))],
+                              lambda batch: solve_many(pl.policy, pl.solver, batch))[0]
+        except KeyboardInterrupt:
+            raise
+        except Exception as err:
+            return err
 
     def run(self, target: Target, cases, scope: str = "plan"):
         """Yield (index, row) for each (index, case) of `cases`, a chunk at a time."""
@@ -393,8 +411,8 @@ class JaxBackend(_PlannerBackend):
                                        lambda batch: solve_many(first.policy, first.solver, batch))
                 except KeyboardInterrupt:
                     raise
-                except Exception as err:  # the batch itself failed: every lane is a row with why
-                    plans = [err] * len(order)
+                except Exception:  # a batched solve raised: each case again alone, so only those that raise fail
+                    plans = [self._alone(target, dict(chunk)[i], i, planners, solved) for i in order]
                 for index, plan in zip(order, plans):
                     try:
                         if isinstance(plan, Exception):

@@ -47,7 +47,7 @@ OTHER_STARTS_ALONG = (1.0,)
 perturbed Task 2 cases (JAX backend): two failed from θ_0 (the least-distance steps did not settle;
 174 and 300 IPM iterations); from θ_f both settled and were solved (the cases then planned and
 verified, P1b 0.0078 and 0.0082). With s = 1, ½, ¼ the same two were solved, to the same optima;
-of the 11 lanes that do not settle from θ_0, 9 settled from θ_f, 4 from ½, 8 from ¼ (README, "The
+of the 11 lanes that do not settle from θ_0, 9 settled from θ_f, 4 from ½, 7 from ¼ (README, "The
 planner")."""
 
 MIN_SAMPLES = 8

@@ -196,3 +196,21 @@ def test_a_lane_with_a_primal_dual_start_is_screened_at_the_start():
         assert used is start
         expected = at_ik if g is None else onp.asarray(p.row_mask, bool) & (g < 0)
         onp.testing.assert_array_equal(mask, expected)
+
+
+def test_a_batched_solve_that_raises_costs_only_the_case_that_raises_alone(tmp_path, monkeypatch):
+    """A solver call that raises for a batch holding case 1's P1b (T = 1.8): the chunk's cases are
+    planned again one at a time; case 0 is solved and verified as in a batch, case 1 is an error
+    row with the exception."""
+    real = strategies.solve_many
+
+    def raising(policy, solver, posed):
+        if any(p.kind == "P#b" and float(p.program.data.boundary.T) == 1.8 for p in posed):
+            raise RuntimeError("injected failure of case 1's P1b")
+        return real(policy, solver, posed)
+
+    monkeypatch.setattr(strategies, "solve_many", raising)
+    res = sweep("task1:m1", cases=[CASES[0], CASES[2]], out=tmp_path / "s", backend="jax", chunk=2, progress=False)
+    df = res.frame
+    assert list(df.status) == ["solved", "error"] and df.verification[0] == "passed"
+    assert "RuntimeError: injected failure of case 1's P1b" in df.error[1]
