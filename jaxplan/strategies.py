@@ -92,7 +92,8 @@ class Posed:
     """P#b: whether x̄ may satisfy every row (SolvePolicy.known_optimum's test). False where the
     planner knows a row breaks there: a refinement, whose added samples or earlier rows do."""
     other_starts: tuple = ()
-    """P#b: further initial guesses (n,), tried after a failed first solve (SolvePolicy.other_starts)."""
+    """P#b: further initial guesses (n,), tried where the first solve and any retries failed
+    (SolvePolicy.other_starts)."""
 
 
 @dataclasses.dataclass(frozen=True)
@@ -358,7 +359,7 @@ def _solve_once_many(solver, programs, x0s, warms, least_distance, scales, start
     """One solve of each program on its rows: from least-distance steps when asked (and
     consistent), else from the given primal–dual `starts` (Solutions, None: none), else from x0
     with its `warm` options. settled_only: a lane whose least-distance steps give no start is not
-    solved (`_dry`'s NOT_SOLVED at x0, no solver run)."""
+    solved (`_unsolved`: NOT_SOLVED at x0, no solver run)."""
     starts = [None] * len(programs) if starts is None else list(starts)
     if least_distance:  # each lane's share of the steps' time; their compilation to the first lane
         t0 = time.perf_counter()
