@@ -511,6 +511,7 @@ def solve_bounce_many(policy: SolvePolicy, solver, posed: list) -> list:
     `other_starts` and the solver from those that settle (`SolvePolicy.other_starts`: the successful
     solve of least objective is kept)."""
     out, todo = [None] * len(posed), []
+    use_others = policy.other_starts and policy.least_distance
     for i, ps in enumerate(posed):
         if policy.known_optimum and ps.known_optimum:
             # f is 0 only at x̄: if that satisfies every row, it is the optimum
@@ -541,8 +542,7 @@ def solve_bounce_many(policy: SolvePolicy, solver, posed: list) -> list:
                                                 f"capacity (least_distance.ELASTIC_SLOTS)")
                 elif stats.elastic_steps:
                     start["least_distance"] += f"; {stats.elastic_steps} elastic steps found no settled start"
-        others = posed[i].other_starts if policy.other_starts and policy.least_distance else ()
-        if sol.success or not (policy.retries or len(others)):
+        if sol.success or not (policy.retries or (use_others and len(posed[i].other_starts))):
             out[i] = Solved(sol, stats, start)
         else:
             lanes[k] = {"sol": sol, "runs": [stats], "it": int(sol.iterations), "start": start,
@@ -565,8 +565,7 @@ def solve_bounce_many(policy: SolvePolicy, solver, posed: list) -> list:
             v["fallback"]["retries"].append({"options": options, "status": int(sol.status)})
     # Then other starts: least-distance steps from each, the solver where they settle (a start whose
     # steps do not settle is not solved: from such a point the solver is where the first one was)
-    others = policy.other_starts and policy.least_distance
-    jobs = [(k, j, x) for k, v in lanes.items() if others and not v["sol"].success  # (every one failed so far)
+    jobs = [(k, j, x) for k, v in lanes.items() if use_others and not v["sol"].success  # (every one failed so far)
             for j, x in enumerate(posed[todo[k]].other_starts)]
     if jobs:
         res = screened_many(solver, [progs[k] for k, _, _ in jobs], [x for _, _, x in jobs],
@@ -581,12 +580,12 @@ def solve_bounce_many(policy: SolvePolicy, solver, posed: list) -> list:
             v["fallback"]["other_starts"] = [{"start": j, "status": int(sol.status),
                                               "objective": float(sol.f) if sol.success else None} for j, sol, _ in outs]
             v["it"] += sum(int(sol.iterations) for _, sol, _ in outs)
-            others = [stats for j, _, stats in outs if best is None or j != best[0]]
+            rest = [stats for j, _, stats in outs if best is None or j != best[0]]
             if best is None:  # the first solve's stats stay the last (they describe its solution)
-                v["runs"] = others + v["runs"]
+                v["runs"] = rest + v["runs"]
             else:
                 v["sol"], v["fallback"]["kept"] = best[1], best[0]
-                v["runs"] += others + [best[2]]
+                v["runs"] += rest + [best[2]]
     for k, v in lanes.items():
         out[todo[k]] = Solved(dataclasses.replace(v["sol"], iterations=v["it"]), v["runs"][0].plus(*v["runs"][1:]),
                               v["start"], v["fallback"])

@@ -369,17 +369,28 @@ class JaxBackend(_PlannerBackend):
                         collision=collision, refine=refine, screen=screen, start=start,
                         known_optimum=known_optimum, least_distance=least_distance)
 
-    def _alone(self, target: Target, case: dict, index, planners: dict, solved: dict):
-        """The Plan of one case planned alone (a new planner, its own solver calls), or the exception
-        that stopped it; planners[index] and solved[index] become the new run's."""
+    def _pose(self, target: Target, case: dict, index, planners: dict, solved: dict):
+        """A new planner of the case in planners[index], and in solved[index] (the planner, the
+        solutions it will record, the case's parameter overrides)."""
+        planners[index] = case_planner(self.robot, target, case, self.opts, solver="ipm")
+        solved[index] = (planners[index], {}, split_case(target, case)[1])
+
+    @staticmethod
+    def _drive(order, planners: dict, solved: dict) -> list:
+        """The Plans (or exceptions) of the planners of `order`, their problems solved together."""
         from .strategies import solve_many
         from .tasks import drive_many, recording
 
+        first = planners[order[0]]
+        return drive_many([_guarded(recording(planners[i].steps(), solved[i][1])) for i in order],
+                          lambda batch: solve_many(first.policy, first.solver, batch))
+
+    def _alone(self, target: Target, case: dict, index, planners: dict, solved: dict):
+        """The Plan of one case planned alone (a new planner, its own solver calls), or the exception
+        that stopped it; planners[index] and solved[index] become the new run's."""
         try:
-            pl = planners[index] = case_planner(self.robot, target, case, self.opts, solver="ipm")
-            solved[index] = (pl, {}, split_case(target, case)[1])
-            return drive_many([_guarded(recording(pl.steps(), solved[index][1]))],
-                              lambda batch: solve_many(pl.policy, pl.solver, batch))[0]
+            self._pose(target, case, index, planners, solved)
+            return self._drive([index], planners, solved)[0]
         except KeyboardInterrupt:
             raise
         except Exception as err:
@@ -387,8 +398,6 @@ class JaxBackend(_PlannerBackend):
 
     def run(self, target: Target, cases, scope: str = "plan"):
         """Yield (index, row) for each (index, case) of `cases`, a chunk at a time."""
-        from .strategies import solve_many
-        from .tasks import drive_many, recording
         from .verify import verify_plan
 
         o = self.opts
@@ -399,16 +408,13 @@ class JaxBackend(_PlannerBackend):
             rows, planners, solved = {}, {}, {}
             for index, case in chunk:
                 try:
-                    planners[index] = case_planner(self.robot, target, case, o, solver="ipm")
-                    solved[index] = (planners[index], {}, split_case(target, case)[1])
+                    self._pose(target, case, index, planners, solved)
                 except Exception as err:
                     rows[index] = {"status": "error", "error": f"{type(err).__name__}: {err}"}
             order = list(planners)
             if order:
-                first = planners[order[0]]
                 try:
-                    plans = drive_many([_guarded(recording(planners[i].steps(), solved[i][1])) for i in order],
-                                       lambda batch: solve_many(first.policy, first.solver, batch))
+                    plans = self._drive(order, planners, solved)
                 except KeyboardInterrupt:
                     raise
                 except Exception:  # a batched solve raised: each case again alone, so only those that raise fail

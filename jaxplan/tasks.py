@@ -42,9 +42,9 @@ BOX_SCALING = {"ipopt": 0.02, "screen": 1.0 / 30.0}
 ellipsoid rows' near a column); screening carries those within 300 mm of their clearance at the
 threshold 10 (about where it carries a column's ellipsoid rows)."""
 OTHER_STARTS_ALONG = (1.0,)
-"""P#b's other starts (strategies.SolvePolicy.other_starts, after a failed first solve): the postures
-θ_0 + s (θ_f − θ_0) of the movement at these s, θ_f alone. Session 37, the first-set P1b of 64
-perturbed Task 2 cases (JAX backend): two failed from θ_0 (the least-distance steps did not settle;
+"""P#b's other starts (strategies.SolvePolicy.other_starts, where the first solve and any retries
+failed): the postures θ_0 + s (θ_f − θ_0) of the movement at these s, θ_f alone. Session 37, the
+first-set P1b of 64 perturbed Task 2 cases (JAX backend): two failed from θ_0 (the least-distance steps did not settle;
 174 and 300 IPM iterations); from θ_f both settled and were solved (the cases then planned and
 verified, P1b 0.0078 and 0.0082). With s = 1, ½, ¼ the same two were solved, to the same optima;
 of the 11 lanes that do not settle from θ_0, 9 settled from θ_f, 4 from ½, 7 from ¼ (README, "The

@@ -1,17 +1,18 @@
 """Retries of the planner (TaskPlanner(retries=k)) on a perturbed case where a first solve fails."""
 
+import sys
+from pathlib import Path
+
 import jaxplan
 from jaxplan.tasks import TaskPlanner
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "benchmarks"))  # the benchmarks' cases
 
 
 def test_a_stalled_bounce_problem_is_retried_with_other_barrier_options(robot):
     """Task 2's reach-to-grasp with both columns moved (perturbation benchmark case 1): from θ_0
     with the warm-start options IPOPT stalls in local infeasibility in P1b (an obstacle row 11 mm
     short); `retries` re-solves it from θ_0 with adaptive μ, which solves it."""
-    import sys
-    from pathlib import Path
-
-    sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "benchmarks"))
     from perturb import case_scene
 
     scene, _ = case_scene(jaxplan.load_scene("task2"), 2, 1)
@@ -25,10 +26,6 @@ def test_a_bounce_problem_that_fails_from_theta_0_is_solved_from_its_other_start
     """Perturbed case 30 of benchmarks/throughput.py (each hand's column and target moved): P1b's
     least-distance steps from θ_0 do not settle and the IPM from θ_0 fails; its other start, θ_f
     (tasks.OTHER_STARTS_ALONG), settles, the IPM solves it from there and the plan verifies."""
-    import sys
-    from pathlib import Path
-
-    sys.path.insert(0, str(Path(__file__).resolve().parent.parent / "benchmarks"))
     from throughput import perturbed_cases
 
     from jaxplan.sweeps import Target, split_case
