@@ -939,6 +939,7 @@ class IpmSolver:
 
     exact_hessian = True
     warm_options = {"mu_init": 1e-3, "bound_push": 1e-6, "bound_frac": 1e-6}
+    local_options = {"mu_init": 1e-6, "bound_push": 1e-6, "bound_frac": 1e-6}
     retry_options = ({"mu_init": 1e-1}, {"mu_init": 1e-1, "bound_push": 1e-2, "bound_frac": 1e-2})
     primal_dual_options = {"mu_init": 1e-9, "bound_push": 1e-9, "bound_frac": 1e-9, "mult_push": 1e-6}
     """A start from a primal–dual estimate (the least-distance steps): μ_0 and the pushes below tol/10,

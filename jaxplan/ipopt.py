@@ -133,6 +133,7 @@ class IpoptSolver:
         self.preset, self.options = preset, dict(options or {})
 
     warm_options = WARM_START
+    local_options = WARM_START
     retry_options = RETRY_OPTIONS
 
     @property

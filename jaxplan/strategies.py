@@ -1,8 +1,10 @@
 """How a posed problem is solved: starts, row screening and retries, composed over any solver.
 
 A solver is any object with `solve(program, x0, start=None, warm=None) -> (Solution, SolveStats)`,
-`exact_hessian`, `warm_options` (its options for a start near a solution) and `retry_options` (a
-tuple of option sets to try after a failure), e.g. `ipopt.IpoptSolver`. The strategies here only
+`exact_hessian`, `warm_options` (its options for a start near a solution), `local_options` (for a
+start that is not near a solution but whose nearest local solution is wanted: a P#b's x0 where the
+least-distance steps give no start) and `retry_options` (a tuple of option sets to try after a
+failure), e.g. `ipopt.IpoptSolver`. The strategies here only
 read the program (its row mask, row scale, distance objective and data) and pass edited programs to
 the solver:
 - known optimum: a weighted-distance program whose x̄ satisfies every row is solved at x̄;
@@ -506,7 +508,7 @@ def solve_many(policy: SolvePolicy, solver, posed: list) -> list:
 def solve_bounce_many(policy: SolvePolicy, solver, posed: list) -> list:
     """P#b: θ_b = θ_0 when it satisfies every row (`known_optimum`), else the solver with screening,
     from the point and multipliers of least-distance QP steps (`least_distance`) or from x0 with
-    the solver's warm options; after a failure, up to `retries` more solves from x0 with the
+    the solver's local options; after a failure, up to `retries` more solves from x0 with the
     solver's retry_options, then least-distance steps from each of the posed problem's
     `other_starts` and the solver from those that settle (`SolvePolicy.other_starts`: the successful
     solve of least objective is kept)."""
@@ -526,7 +528,7 @@ def solve_bounce_many(policy: SolvePolicy, solver, posed: list) -> list:
     scales = [_screen_vector(policy, p) for p in progs]
     x0s = [posed[i].x0 for i in todo]
     first = screened_many(solver, progs, x0s, [policy.screen] * len(todo), scales,
-                          [solver.warm_options] * len(todo), policy.least_distance, policy.restrict_rows)
+                          [solver.local_options] * len(todo), policy.least_distance, policy.restrict_rows)
     lanes = {}
     for k, (i, (sol, stats)) in enumerate(zip(todo, first)):
         if stats.ldp_steps:

@@ -49,8 +49,28 @@ first-set P1b of 64 perturbed Task 2 cases (JAX backend): two failed from θ_0 (
 verified, P1b 0.0078 and 0.0082). With s = 1, ½, ¼ the same two were solved, to the same optima;
 of the 11 lanes that do not settle from θ_0, 9 settled from θ_f, 4 from ½, 7 from ¼ (README, "The
 planner")."""
+REFINE_NEIGHBOURS = 1
+"""A refinement adds each fine time where the model check failed; where that time lies within
+REFINE_RECUR fine steps of a sample an earlier refinement added (the contact moved by a step or
+two: it is chasing), also this many fine steps on each side of it (`added_samples`)."""
+REFINE_RECUR = 2
 
 MIN_SAMPLES = 8
+
+
+
+def added_samples(where, real, fine, added=()) -> list:
+    """The sample times a P#b refinement adds (sorted): each fine time τ of `where` (the model check's
+    failures), and τ ± k Δ (k ≤ REFINE_NEIGHBOURS, Δ the step of the fine times `fine`) where τ is
+    within REFINE_RECUR Δ of an earlier refinement's sample (`added`); those inside (0, 1) and not
+    among the samples `real`."""
+    step = float(fine[1] - fine[0])
+    added = onp.asarray(added, float)
+    near = set()
+    for t in map(float, where):
+        k = REFINE_NEIGHBOURS if added.size and onp.min(onp.abs(added - t)) <= REFINE_RECUR * step * (1 + 1e-9) else 0
+        near |= {round(t + j * step, 12) for j in range(-k, k + 1)}
+    return sorted(t for t in near if 0.0 < t < 1.0 and not onp.any(onp.isclose(real, t)))
 
 
 def padded_samples(k: int) -> int:
@@ -216,9 +236,10 @@ class TaskPlanner:
             runs.append(solved.stats)
             iterations += int(res.iterations)
             bd = P.bounce_boundary(d, res.x)
-            worst, where = model_check(self.robot, bd, self.bounce, check, fine_taus(N_t, self.fine_factor), N_t)
-            failing = sorted({float(t) for t in where if not onp.any(onp.isclose(real, t))})
-            if self.dry or not self.refine or not failing or not res.success:
+            fine = fine_taus(N_t, self.fine_factor)
+            worst, where = model_check(self.robot, bd, self.bounce, check, fine, N_t)
+            failing = added_samples(where, real, fine, extra)
+            if self.dry or not self.refine or not failing or not res.success or attempt == self.max_refinements:
                 break
             extra += failing
             x_start = res.x

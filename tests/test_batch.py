@@ -161,10 +161,11 @@ def test_a_p_a_whose_ik_missed_its_goals_starts_from_the_ik_point_with_the_defau
 
 
 class _Recording:
-    """IPOPT that records the row mask and start of each solve."""
+    """IPOPT that records the row mask, start and options of each solve."""
 
     exact_hessian = True
     retry_options = ()
+    warm_options, local_options = {"mu_init": 1e-3}, {"mu_init": 1e-5}
 
     def __init__(self):
         from jaxplan.ipopt import IpoptSolver
@@ -172,7 +173,7 @@ class _Recording:
         self.inner, self.calls = IpoptSolver(), []
 
     def solve(self, program, x0, start=None, warm=None):
-        self.calls.append((onp.asarray(program.row_mask, bool).copy(), start))
+        self.calls.append((onp.asarray(program.row_mask, bool).copy(), start, warm))
         return self.inner.solve(program, x0, start=start, warm=warm)
 
 
@@ -192,10 +193,24 @@ def test_a_lane_with_a_primal_dual_start_is_screened_at_the_start():
         solver = _Recording()
         start = strategies.primal_dual_start(p, x_ik, slice(None), onp.zeros(p.layout.m), zeros, zeros, g)
         strategies.screened_many(solver, [p], [x0], [th], [scale], [None], restrict=False, starts=[start])
-        mask, used = solver.calls[0]
+        mask, used, _ = solver.calls[0]
         assert used is start
         expected = at_ik if g is None else onp.asarray(p.row_mask, bool) & (g < 0)
         onp.testing.assert_array_equal(mask, expected)
+
+
+def test_a_bounce_problem_without_a_least_distance_start_is_solved_from_x0_with_the_local_options():
+    """strategies.solve_bounce_many: a P#b lane that starts from x0 (here the least-distance steps
+    are off) is solved with the solver's local_options, not its warm_options."""
+    pl = TaskPlanner("task1", movements=1, dry=True)
+    pl.plan()
+    posed = next(p for p in pl.posed if p.kind == "P#b")
+    solver = _Recording()
+    policy = strategies.SolvePolicy(known_optimum=False, least_distance=False, screen=None)
+    solved = strategies.solve(policy, solver, posed)
+    assert len(solver.calls) == 1 and solved.start == {"method": "previous"}
+    _, start, warm = solver.calls[0]
+    assert start is None and warm == solver.local_options
 
 
 def test_a_batched_solve_that_raises_costs_only_the_case_that_raises_alone(tmp_path, monkeypatch):

@@ -105,6 +105,27 @@ def test_refinement_catches_violations_between_samples():
     assert fails, "expected the fine check to catch violations between samples"
     for r in coarse.problems:
         assert r.added_samples == 0
+    # no refinement allowed: the fine check's failures after the one solve are not reported as added
+    none = planned("task2", max_refinements=0, movements=1)
+    assert [f for f in none.verification["failures"] if "violated" in f] == fails
+    assert not any(none.refinements.values()) and all(r.added_samples == 0 for r in none.problems)
+
+
+def test_a_refinement_adds_each_failing_fine_time_and_its_neighbours_where_a_contact_recurs():
+    from jaxplan.tasks import REFINE_NEIGHBOURS as k, REFINE_RECUR as r, added_samples
+    from jaxplan.verify import fine_taus
+
+    fine, real, step = fine_taus(20), onp.arange(1, 20) / 20, 0.005  # real: multiples of 0.05
+    close = lambda got, want: onp.testing.assert_allclose(got, sorted(want), atol=1e-12)
+    close(added_samples([0.345, 0.415, 0.35], real, fine), [0.345, 0.415])  # 0.35 is a sample already
+    # 0.345 within r fine steps of an added sample: with its neighbours (not 0.35); 0.415, far, alone
+    want = {round(0.345 + j * step, 12) for j in range(-k, k + 1)} | {0.415}
+    got = added_samples([0.345, 0.415], real, fine, [0.345 + r * step])
+    close(got, [t for t in want if not onp.isclose(real, t).any()])
+    close(added_samples([0.345], real, fine, [0.345 + (r + 1) * step]), [0.345])  # one step further: alone
+    real2 = onp.append(real, 0.99)  # an earlier refinement added 0.99; at 0.995 the contact recurs
+    want = [t for t in (round(0.995 + j * step, 12) for j in range(-k, k + 1)) if t < 1 and not onp.isclose(real2, t).any()]
+    close(added_samples([0.995], real2, fine, [0.99]), want)  # inside (0, 1) only
 
 
 def test_a_refined_bounce_posture_is_never_its_known_optimum():
