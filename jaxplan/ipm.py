@@ -940,6 +940,12 @@ class IpmSolver:
     exact_hessian = True
     warm_options = {"mu_init": 1e-3, "bound_push": 1e-6, "bound_frac": 1e-6}
     local_options = {"mu_init": 1e-6, "bound_push": 1e-6, "bound_frac": 1e-6}
+    """A start from x0 whose nearest minimum is wanted (a P#b's θ_0 where the least-distance steps give
+    no start): μ_0 = 1e-6. The 64 first-set P1b of benchmarks/throughput.py from θ_0 (every row
+    carried; AMD EPYC, session 38): μ_0 1e-3 (the warm options) 3955 iterations, 2 failures; 1e-4
+    2738, 0; 1e-5 2744, 1; 1e-6 2117, 0. On the 53 whose steps settle, 1e-6 ends at the steps' own
+    minimum on 42, a lower one on 11, never higher (1e-3: 11, 31 lower, 11 higher); on the 11 that do
+    not settle 726 iterations against 1552, none failing against 2."""
     retry_options = ({"mu_init": 1e-1}, {"mu_init": 1e-1, "bound_push": 1e-2, "bound_frac": 1e-2})
     primal_dual_options = {"mu_init": 1e-9, "bound_push": 1e-9, "bound_frac": 1e-9, "mult_push": 1e-6}
     """A start from a primal–dual estimate (the least-distance steps): μ_0 and the pushes below tol/10,

@@ -52,7 +52,13 @@ planner")."""
 REFINE_NEIGHBOURS = 1
 """A refinement adds each fine time where the model check failed; where that time lies within
 REFINE_RECUR fine steps of a sample an earlier refinement added (the contact moved by a step or
-two: it is chasing), also this many fine steps on each side of it (`added_samples`)."""
+two: it is chasing), also this many fine steps on each side of it (`added_samples`). Session 38,
+64 perturbed Task 2 cases (JAX backend, with the IPM's local options): case 35's P1b chased its
+contact through 10 refinements (0.36, 0.365, 0.38, 0.375, 0.355, 0.34, 0.345) and failed
+verification; with this rule it is solved: 43 → 44 solved, P1b iterations 1952 → 1831 in all.
+Against the session-start code (neither change), 14 of the 44 P1b objectives are higher with both
+(to 7.9 %, most under 2.5 %), 5 lower; neighbours at every refinement instead: 45 solved, 1360
+iterations, but 20 higher (to 22 %), 7 lower."""
 REFINE_RECUR = 2
 
 MIN_SAMPLES = 8
