@@ -124,7 +124,8 @@ def test_a_refinement_adds_each_failing_fine_time_and_its_neighbours_where_a_con
     close(got, [t for t in want if not onp.isclose(real, t).any()])
     close(added_samples([0.345], real, fine, [0.345 + (r + 1) * step]), [0.345])  # one step further: alone
     real2 = onp.append(real, 0.99)  # an earlier refinement added 0.99; at 0.995 the contact recurs
-    want = [t for t in (round(0.995 + j * step, 12) for j in range(-k, k + 1)) if t < 1 and not onp.isclose(real2, t).any()]
+    want = [t for t in (round(0.995 + j * step, 12) for j in range(-k, k + 1))
+            if t < 1 and not onp.isclose(real2, t).any()]
     close(added_samples([0.995], real2, fine, [0.99]), want)  # inside (0, 1) only
 
 
