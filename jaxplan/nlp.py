@@ -31,13 +31,12 @@ from .exported import Exported, function_name, kept_value, shape_key, stable_str
 def canonical(data):
     """The data pytree with every leaf a strongly typed array of its dtype, so that Python scalars
     and weakly typed values (e.g. `jnp.asarray(0.4)`) never cause a second trace."""
-    def leaf(a):
-        if isinstance(a, jax.Array) and not getattr(a, "weak_type", False):
-            return a
-        arr = onp.asarray(a)
-        return jnp.asarray(arr, dtype=arr.dtype)
-
-    return jax.tree_util.tree_map(leaf, data)
+    leaves, treedef = jax.tree_util.tree_flatten(data)
+    todo = [i for i, a in enumerate(leaves) if not isinstance(a, jax.Array) or getattr(a, "weak_type", False)]
+    # one device_put of every leaf to convert (a third of the time of a jnp.asarray per leaf)
+    for i, a in zip(todo, jax.device_put([onp.asarray(leaves[i]) for i in todo])):
+        leaves[i] = a
+    return jax.tree_util.tree_unflatten(treedef, leaves)
 
 
 @dataclasses.dataclass(frozen=True)

@@ -375,7 +375,7 @@ def theta_b_from_x(x, theta_0, free_hands: bool):
 
 def x_from_theta(theta, free_hands: bool):
     """P#b variables from a posture (22,) (host side): arm joints [and (F1, F3)] of each arm."""
-    return onp.asarray(x_from_theta_jnp(jnp.asarray(theta), free_hands))
+    return onp.asarray(theta, dtype=float)[_x_of_theta(free_hands)]
 
 
 def _samples_min_jerk(d: BounceData):
@@ -585,11 +585,14 @@ def _bounce_hessian(x, d: BounceData, lam, rows, sigma):
     return H.at[:h, :h].add(curv[0]).at[h:, h:].add(curv[1])
 
 
+def _x_of_theta(free_hands: bool) -> onp.ndarray:
+    """Indices into a posture (22,) of the P#b variables: arm joints [and (F1, F3)] of each arm."""
+    return onp.r_[0:7, 8, 10, 11:18, 19, 21] if free_hands else onp.r_[0:7, 11:18]
+
+
 def x_from_theta_jnp(theta, free_hands: bool):
     """P#b variables from a posture (22,): arm joints [and (F1, F3)] of each arm."""
-    if not free_hands:
-        return jnp.concatenate([theta[0:7], theta[11:18]])
-    return jnp.concatenate([theta[0:7], theta[8:9], theta[10:11], theta[11:18], theta[19:20], theta[21:22]])
+    return jnp.asarray(theta)[_x_of_theta(free_hands)]
 
 
 OWN_TARGET_SCHEDULE = (0.8, 0.95)  # ε_own: ζ until 80 % of the samples, ζ/100 until 95 %, 0 after
