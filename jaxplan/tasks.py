@@ -64,7 +64,6 @@ REFINE_RECUR = 2
 MIN_SAMPLES = 8
 
 
-
 def added_samples(where, real, fine, added=()) -> list:
     """The sample times a P#b refinement adds (sorted): each fine time τ of `where` (the model check's
     failures), and τ ± k Δ (k ≤ REFINE_NEIGHBOURS, Δ the step of the fine times `fine`) where τ is
