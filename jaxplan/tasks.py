@@ -216,6 +216,7 @@ class TaskPlanner:
         """
         N_t = p["N_t"]
         base = onp.arange(1, N_t) / N_t
+        fine = fine_taus(N_t, self.fine_factor)
         extra = []
         x_start = None
         fallback = None
@@ -241,7 +242,6 @@ class TaskPlanner:
             runs.append(solved.stats)
             iterations += int(res.iterations)
             bd = P.bounce_boundary(d, res.x)
-            fine = fine_taus(N_t, self.fine_factor)
             worst, where = model_check(self.robot, bd, self.bounce, check, fine, N_t)
             failing = added_samples(where, real, fine, extra)
             if self.dry or not self.refine or not failing or not res.success or attempt == self.max_refinements:
