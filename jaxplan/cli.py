@@ -221,6 +221,16 @@ def _cache(args) -> int:
     return 0
 
 
+def _screen(text: str):
+    """--screen: "auto" or a number (0: none)."""
+    if text == "auto":
+        return text
+    try:
+        return float(text)
+    except ValueError:
+        raise argparse.ArgumentTypeError(f"{text!r}: expected 'auto' or a number (0: none)") from None
+
+
 def main(argv=None) -> int:
     parser = argparse.ArgumentParser(prog="jaxplan", description=__doc__)
     parser.add_argument("--no-cache", action="store_true",
@@ -250,8 +260,9 @@ def main(argv=None) -> int:
                    help="boxes by their exact distance (default) or by the paper's inscribed ellipsoids "
                         "(reproduces its tables; leaves box corners uncovered) or enclosing ones")
     p.add_argument("--no-refine", action="store_true", help="no adaptive refinement of P#b samples")
-    p.add_argument("--screen", type=float, default=10.0,
-                   help="P#b row screening threshold (scaled row value); 0 disables")
+    p.add_argument("--screen", type=_screen, default="auto",
+                   help="row screening threshold (scaled row value); 0 disables; auto (default): the "
+                        "solver's own (10 on IPOPT, none on the IPM)")
     p.add_argument("--start", default="ik", choices=["ik", "previous"],
                    help="P#a initial guess: hand-pose IK (default) or the previous posture (as HUMP)")
     p.add_argument("--no-known-optimum", action="store_true",

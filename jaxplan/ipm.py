@@ -947,6 +947,15 @@ class IpmSolver:
     minimum on 42, a lower one on 11, never higher (1e-3: 11, 31 lower, 11 higher); on the 11 that do
     not settle 726 iterations against 1552, none failing against 2."""
     retry_options = ({"mu_init": 1e-1}, {"mu_init": 1e-1, "bound_push": 1e-2, "bound_frac": 1e-2})
+    screen = None
+    """The planner's row screening threshold with `screen="auto"` (its default): none, every row
+    carried. The IPM computes a program's masked rows anyway (a group is restricted to the rows passed
+    only below nlp.RESTRICT_FRACTION of them, which the planner's screen never is on Task 2's P#b), so
+    screening saves it no work, and each further screening round is another solve with its own
+    least-distance steps. The 64 perturbed cases of benchmarks/throughput.py through the JAX sweep
+    backend (AMD EPYC, session 39, alternated in one process, medians of 2 warm runs): 36.75 s per run
+    with the screen 10, 28.33 s without; the same 44 solved, P1b iterations 1831 → 1532, P1a1 and P1a2
+    objectives the same on all 64, P1b's on 61 (one 1.0 % lower, two 0.35 % and 1.3 % higher)."""
     primal_dual_options = {"mu_init": 1e-9, "bound_push": 1e-9, "bound_frac": 1e-9, "mult_push": 1e-6}
     """A start from a primal–dual estimate (the least-distance steps): μ_0 and the pushes below tol/10,
     so that a start at a KKT point can pass the first test. Task 2's P1b at t_b 0.3, 0.5, 0.7 took

@@ -135,6 +135,9 @@ class IpoptSolver:
     warm_options = WARM_START
     local_options = WARM_START
     retry_options = RETRY_OPTIONS
+    screen = 10.0
+    """The planner's row screening threshold with `screen="auto"` (its default): IPOPT's sparse
+    derivatives and linear algebra cost grows with the rows it carries."""
 
     @property
     def exact_hessian(self) -> bool:

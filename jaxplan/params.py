@@ -87,7 +87,7 @@ def validate_params(p: dict, where: str):
 
 def check_options(**opts):
     """Refuse a planner option outside its choices or range, naming it, before any work: preset,
-    bounce, collision, start (choices), screen (None or a finite threshold > 0), the flags (True or
+    bounce, collision, start (choices), screen ("auto", None or a finite threshold > 0), the flags (True or
     False) and max_refinements, fine_factor, retries (integers)."""
     choices = {"preset": check_preset, "bounce": check_bounce, "start": check_start,
                "collision": check_collision, "solver": check_solver}
@@ -95,10 +95,12 @@ def check_options(**opts):
         if name in choices:
             choices[name](value)
         elif name == "screen":
-            if value is not None and (isinstance(value, bool) or not isinstance(value, (int, float))
-                                      or not math.isfinite(value) or value <= 0):
-                raise ValueError(f"screen = {value!r}: expected a finite threshold > 0, or None (0 on "
-                                 "the command line) to carry every row")
+            if value is not None and not (isinstance(value, str) and value == "auto") and (
+                    isinstance(value, bool) or not isinstance(value, (int, float))
+                    or not math.isfinite(value) or value <= 0):
+                raise ValueError(f"screen = {value!r}: expected a finite threshold > 0, None (0 on the "
+                                 "command line) to carry every row, or 'auto' (the solver's own: 10 on IPOPT, "
+                                 "none on the IPM)")
         elif name in ("max_refinements", "fine_factor", "retries"):
             low = 2 if name == "fine_factor" else 0
             if isinstance(value, bool) or not isinstance(value, int) or not low <= value <= 100:

@@ -297,7 +297,7 @@ class IpoptBackend(_PlannerBackend):
 
     name = "ipopt"
 
-    def __init__(self, preset="default", bounce="paper", collision="box", refine=True, screen=10.0,
+    def __init__(self, preset="default", bounce="paper", collision="box", refine=True, screen="auto",
                  verify=True, robot="aros", start="ik", known_optimum=True, least_distance=True, sensitivity=None):
         self._configure(robot, {}, sensitivity, preset=preset, bounce=bounce, collision=collision, refine=refine,
                         screen=screen, verify=verify, start=start, known_optimum=known_optimum,
@@ -359,7 +359,7 @@ class JaxBackend(_PlannerBackend):
 
     name = "jax"
 
-    def __init__(self, chunk=64, preset="default", bounce="paper", collision="box", refine=True, screen=10.0,
+    def __init__(self, chunk=64, preset="default", bounce="paper", collision="box", refine=True, screen="auto",
                  verify="jax", robot="aros", start="ik", known_optimum=True, least_distance=True, sensitivity=None):
         if isinstance(chunk, bool) or not isinstance(chunk, int) or chunk < 1:
             raise ValueError(f"chunk = {chunk!r}: expected an integer >= 1 (cases solved together)")

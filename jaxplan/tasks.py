@@ -95,7 +95,7 @@ class TaskPlanner:
 
     def __init__(self, scene, robot=None, overrides=None, preset="default", bounce="paper",
                  collision="box", refine=True, max_refinements=10, fine_factor=10,
-                 ipopt_options=None, screen=10.0, row_scaling=True, dry=False, movements=None,
+                 ipopt_options=None, screen="auto", row_scaling=True, dry=False, movements=None,
                  start="ik", known_optimum=True, least_distance=True, retries=0, solver="ipopt", hand_start=True):
         self.scene = load_scene(scene) if isinstance(scene, str) else scene
         self.robot = load_robot("aros") if robot is None else robot
@@ -120,6 +120,7 @@ class TaskPlanner:
         self.solver = ipopt.IpoptSolver(preset, ipopt_options) if solver == "ipopt" else \
             ipm.IpmSolver(options=ipopt_options)
         """The solver of every problem (params.SOLVERS): IPOPT, or the pure-JAX IPM."""
+        screen = self.solver.screen if isinstance(screen, str) else screen  # "auto": the solver's own
         self.policy = S.SolvePolicy(start=start, known_optimum=known_optimum, least_distance=least_distance,
                                     hand_start=hand_start, screen=screen,
                                     screen_scaling=tuple(self.screen_scaling_table.items()), retries=retries, dry=dry)
@@ -466,7 +467,7 @@ def _result(name, kind, N, N_t, added, M, solved, iterations, stats, slack, exac
 
 
 def plan_task(scene, robot=None, overrides=None, preset="default", bounce="paper",
-              collision="box", refine=True, verify=True, screen=10.0, **options) -> Plan:
+              collision="box", refine=True, verify=True, screen="auto", **options) -> Plan:
     """Plan a whole task (e.g. "task1", "task2" or a Scene) and verify it independently."""
     planner = TaskPlanner(scene, robot, overrides, preset, bounce, collision, refine, screen=screen,
                           **options)

@@ -128,3 +128,33 @@ def test_own_target_rows_at_every_sample_the_last_at_zero_margin():
     assert onp.all(onp.isfinite(eps)) and eps[0] == 10.0 and eps[-1] == 0.0
     assert set(onp.unique(eps)) == {0.0, 0.1, 10.0} and onp.all(onp.diff(eps) <= 0)
     assert onp.array_equal(own_margin(1.0 - taus, 20, 10.0, "retreat"), eps)
+
+
+def test_the_screen_default_is_the_solvers_own_and_a_given_one_is_kept():
+    """screen="auto" (the default): IPOPT screens at 10, the IPM carries every row (it computes the
+    masked rows anyway); a threshold or None given is used on either solver."""
+    from jaxplan.tasks import TaskPlanner
+
+    assert TaskPlanner("task1").policy.screen == 10.0
+    assert TaskPlanner("task1", solver="ipm").policy.screen is None
+    assert TaskPlanner("task1", solver="ipm", screen=3.0).policy.screen == 3.0
+    assert TaskPlanner("task1", screen=None).policy.screen is None
+    with pytest.raises(ValueError, match="screen = 'often': expected a finite threshold"):
+        TaskPlanner("task1", screen="often")
+
+
+def test_the_cli_screen_is_auto_a_number_or_0(monkeypatch, capsys):
+    seen = []
+
+    def plan_task(*a, **k):  # records the screen, then stops the command (as Ctrl-C)
+        seen.append(k["screen"])
+        raise KeyboardInterrupt
+
+    monkeypatch.setattr(jaxplan.tasks, "plan_task", plan_task)
+    for arg, want in ((None, "auto"), ("auto", "auto"), ("3", 3.0), ("0", None)):
+        assert main(["plan", "task1", *(["--screen", arg] if arg else [])]) == 130
+        assert seen[-1] == want, arg
+    capsys.readouterr()
+    with pytest.raises(SystemExit) as err:
+        main(["plan", "task1", "--screen", "often"])
+    assert err.value.code == 2 and "'often': expected 'auto' or a number (0: none)" in capsys.readouterr().err
