@@ -29,6 +29,7 @@ from jaxplan import strategies as S  # noqa: E402
 from jaxplan import sweeps as W  # noqa: E402
 from jaxplan import verify as V  # noqa: E402
 from jaxplan._config import compile_seconds  # noqa: E402
+from jaxplan.cli import screen_arg  # noqa: E402
 from jaxplan.report import machine  # noqa: E402
 from jaxplan.scene import load_scene  # noqa: E402
 
@@ -86,7 +87,8 @@ def main(argv=None):
     ap.add_argument("--cases", type=int, default=64)
     ap.add_argument("--repeats", type=int, default=2)
     ap.add_argument("--ipopt-cases", type=int, default=0, help="cases the IPOPT backend runs (0: none)")
-    ap.add_argument("--screen", type=float, default=10.0)
+    ap.add_argument("--screen", type=screen_arg, default="auto",
+                    help="row screening of both backends: auto (each solver's own), a threshold, 0 (none)")
     args = ap.parse_args(argv)
     if args.cases < 1 or args.repeats < 1 or args.ipopt_cases < 0:
         ap.error(f"--cases {args.cases}, --repeats {args.repeats}, --ipopt-cases {args.ipopt_cases}: "

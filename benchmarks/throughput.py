@@ -27,6 +27,7 @@ import numpy as onp
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from jaxplan._config import compile_seconds  # noqa: E402
+from jaxplan.cli import screen_arg  # noqa: E402
 from jaxplan.report import machine  # noqa: E402
 from jaxplan.scene import load_scene  # noqa: E402
 from jaxplan.sweeps import IpoptBackend, JaxBackend, Target  # noqa: E402
@@ -91,7 +92,8 @@ def main(argv=None):
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--batches", type=int, nargs="+", default=[1, 16, 64])
     ap.add_argument("--ipopt-cases", type=int, default=8, help="cases the IPOPT backend runs (0: none)")
-    ap.add_argument("--screen", type=float, default=10.0, help="row screening threshold of both backends (0: none)")
+    ap.add_argument("--screen", type=screen_arg, default="auto",
+                    help="row screening of both backends: auto (each solver's own), a threshold, 0 (none)")
     ap.add_argument("--rows", help="write the largest batch's rows here (JSON), for --compare")
     ap.add_argument("--compare", nargs=2, metavar=("A", "B"), help="agreement of two --rows files, and exit")
     args = ap.parse_args(argv)

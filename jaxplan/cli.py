@@ -221,7 +221,7 @@ def _cache(args) -> int:
     return 0
 
 
-def _screen(text: str):
+def screen_arg(text: str):
     """--screen: "auto" or a number (0: none)."""
     if text == "auto":
         return text
@@ -260,7 +260,7 @@ def main(argv=None) -> int:
                    help="boxes by their exact distance (default) or by the paper's inscribed ellipsoids "
                         "(reproduces its tables; leaves box corners uncovered) or enclosing ones")
     p.add_argument("--no-refine", action="store_true", help="no adaptive refinement of P#b samples")
-    p.add_argument("--screen", type=_screen, default="auto",
+    p.add_argument("--screen", type=screen_arg, default="auto",
                    help="row screening threshold (scaled row value); 0 disables; auto (default): the "
                         "solver's own (10 on IPOPT, none on the IPM)")
     p.add_argument("--start", default="ik", choices=["ik", "previous"],
