@@ -104,7 +104,7 @@ def main(argv=None):
     for r in range(args.repeats + 1):
         st.new_run()
         t0, c0 = time.perf_counter(), compile_seconds()
-        rows = dict(W.JaxBackend(chunk=args.cases, screen=args.screen or None).run(target, cases))
+        rows = dict(W.JaxBackend(chunk=args.cases, screen=args.screen).run(target, cases))
         walls.append((time.perf_counter() - t0, compile_seconds() - c0))
         solved.append(sum(row["status"] == "solved" for row in rows.values()))
         print(f"run {r}: wall {walls[-1][0]:.1f} s, compile {walls[-1][1]:.1f} s, {solved[-1]} solved", flush=True)
@@ -122,7 +122,7 @@ def main(argv=None):
     print(f"{'the whole chunk (baseline)':<28} {wall:>9.2f} {1:>6.0%}   {args.cases / wall:.3f} cases/s")
     if args.ipopt_cases:
         k = min(args.ipopt_cases, args.cases)
-        ipopt = W.IpoptBackend(screen=args.screen or None)
+        ipopt = W.IpoptBackend(screen=args.screen)
         dict(ipopt.run(target, cases[:1]))  # compile IPOPT's evaluators
         t0, c0 = time.perf_counter(), compile_seconds()
         dict(ipopt.run(target, cases[:k]))

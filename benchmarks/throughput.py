@@ -106,7 +106,7 @@ def main(argv=None):
     cases = perturbed_cases(scene, max(args.batches))
     print(f"machine: {machine()}; JAX device: {jax.devices()[0].device_kind}")
     print("case: Task 2 movement 1 (P1a1, P1a2, P1b, refinement, verification); columns and targets ±30 mm; "
-          f"screen {args.screen or None}")
+          f"screen {args.screen}")
     ip_rows, ip_rate = {}, float("nan")
     k = min(args.ipopt_cases, len(cases))
     try:
@@ -116,7 +116,7 @@ def main(argv=None):
             print("IPOPT backend: cyipopt does not import here; no baseline in this run")
         k = 0
     if k:
-        ipopt = IpoptBackend(screen=args.screen or None)
+        ipopt = IpoptBackend(screen=args.screen)
         run(ipopt, target, cases[:1])  # compile IPOPT's evaluators
         ip_rows, ip_t, ip_c = run(ipopt, target, cases[:k])
         ip_rate = k / (ip_t - ip_c)
@@ -128,7 +128,7 @@ def main(argv=None):
           f"{'solved':>7} {'verified':>8}")
     rows = {}
     for B in args.batches:
-        rows, wall, compiled = run(JaxBackend(chunk=B, screen=args.screen or None), target, cases[:B])
+        rows, wall, compiled = run(JaxBackend(chunk=B, screen=args.screen), target, cases[:B])
         solved = sum(r["status"] in ("solved", "verification-failed") for r in rows.values())
         verified = sum(r["status"] == "solved" for r in rows.values())
         rate = B / (wall - compiled)

@@ -222,13 +222,14 @@ def _cache(args) -> int:
 
 
 def screen_arg(text: str):
-    """--screen: "auto" or a number (0: none)."""
+    """--screen: "auto", or a number (0: None, every row carried)."""
     if text == "auto":
         return text
     try:
-        return float(text)
+        value = float(text)
     except ValueError:
         raise argparse.ArgumentTypeError(f"{text!r}: expected 'auto' or a number (0: none)") from None
+    return None if value == 0 else value
 
 
 def main(argv=None) -> int:
@@ -302,8 +303,6 @@ def main(argv=None) -> int:
 
         os.environ["JAXPLAN_CACHE"] = "off" if args.no_cache else args.cache_dir
         _config.CACHE = _config.enable_cache()  # nothing is compiled yet: JAX reads the setting later
-    if getattr(args, "screen", None) == 0:
-        args.screen = None
     try:
         return args.func(args)
     except KeyboardInterrupt:
