@@ -10,7 +10,7 @@ of), its calls and lanes, and the IPM's lane-iterations per layout; the baseline
 whole wall time in the same runs (the rest: posing, the planners' own work). With `--ipopt-cases K`
 the IPOPT backend's rate on the first K cases in the same run.
 
-    python benchmarks/sweep_stages.py [--cases 64] [--repeats 2] [--ipopt-cases 0]
+    python benchmarks/sweep_stages.py [--cases 64] [--repeats 2] [--ipopt-cases 0] [--keep-going]
 """
 
 import argparse
@@ -89,6 +89,8 @@ def main(argv=None):
     ap.add_argument("--ipopt-cases", type=int, default=0, help="cases the IPOPT backend runs (0: none)")
     ap.add_argument("--screen", type=screen_arg, default="auto",
                     help="row screening of both backends: auto (each solver's own), a threshold, 0 (none)")
+    ap.add_argument("--keep-going", action="store_true",
+                    help="plan every problem of a case after one fails (stop_at_failure=False on both backends)")
     args = ap.parse_args(argv)
     if args.cases < 1 or args.repeats < 1 or args.ipopt_cases < 0:
         ap.error(f"--cases {args.cases}, --repeats {args.repeats}, --ipopt-cases {args.ipopt_cases}: "
@@ -98,13 +100,15 @@ def main(argv=None):
     cases = list(enumerate(perturbed_cases(scene, args.cases)))
     print(f"machine: {machine()}")
     print(f"{args.cases} cases of benchmarks/throughput.py (Task 2 movement 1), JAX backend, one chunk; "
-          f"first run compiles or loads, then {args.repeats} warm runs (medians)")
+          f"first run compiles or loads, then {args.repeats} warm runs (medians); "
+          f"stop_at_failure={not args.keep_going}")
     st = instrument()
     walls, solved = [], []
     for r in range(args.repeats + 1):
         st.new_run()
         t0, c0 = time.perf_counter(), compile_seconds()
-        rows = dict(W.JaxBackend(chunk=args.cases, screen=args.screen).run(target, cases))
+        jax = W.JaxBackend(chunk=args.cases, screen=args.screen, stop_at_failure=not args.keep_going)
+        rows = dict(jax.run(target, cases))
         walls.append((time.perf_counter() - t0, compile_seconds() - c0))
         solved.append(sum(row["status"] == "solved" for row in rows.values()))
         print(f"run {r}: wall {walls[-1][0]:.1f} s, compile {walls[-1][1]:.1f} s, {solved[-1]} solved", flush=True)
@@ -122,7 +126,7 @@ def main(argv=None):
     print(f"{'the whole chunk (baseline)':<28} {wall:>9.2f} {1:>6.0%}   {args.cases / wall:.3f} cases/s")
     if args.ipopt_cases:
         k = min(args.ipopt_cases, args.cases)
-        ipopt = W.IpoptBackend(screen=args.screen)
+        ipopt = W.IpoptBackend(screen=args.screen, stop_at_failure=not args.keep_going)
         dict(ipopt.run(target, cases[:1]))  # compile IPOPT's evaluators
         t0, c0 = time.perf_counter(), compile_seconds()
         dict(ipopt.run(target, cases[:k]))

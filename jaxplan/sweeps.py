@@ -236,7 +236,7 @@ def plan_row(robot, plan, scope: str = "plan") -> dict:
     if rep is not None:
         row["verification"] = "passed" if rep["passed"] else "failed"
         row["verification_failures"] = len(rep["failures"])
-        row["min_true_distance_mm"] = min(s["true_min_distance_mm"] for s in rep["stages"])
+        row["min_true_distance_mm"] = min((s["true_min_distance_mm"] for s in rep["stages"]), default=None)
     if not plan.all_solved:
         row["status"] = "solver-failed"
         return row
@@ -253,7 +253,8 @@ def case_planner(robot, target: Target, case: dict, o: dict, solver: str = "ipop
     scene, overrides = split_case(target, case)
     return TaskPlanner(scene, robot, overrides, o["preset"], o["bounce"], o["collision"], o["refine"],
                        screen=o["screen"], movements=target.movements, start=o["start"],
-                       known_optimum=o["known_optimum"], least_distance=o["least_distance"], solver=solver)
+                       known_optimum=o["known_optimum"], least_distance=o["least_distance"], solver=solver,
+                       stop_at_failure=o["stop_at_failure"])
 
 
 class _PlannerBackend:
@@ -291,17 +292,20 @@ class IpoptBackend(_PlannerBackend):
     (and with `sensitivity=[parameters]` their derivatives at each case's solutions, `sensitivity_rows`).
 
     A case that raises (an unreachable target, say) gives a row with status "error" and the message;
-    an IPOPT failure gives status "solver-failed" with each problem's status. Cases are independent
+    an IPOPT failure gives status "solver-failed" with each problem's status. `stop_at_failure`
+    (TaskPlanner's): a case's plan ends at its first unsolved problem, whose columns say what failed;
+    the later problems' columns are empty (False: every problem planned). Cases are independent
     (no warm start from another case), so a resumed sweep gives the rows an uninterrupted one does.
     """
 
     name = "ipopt"
 
     def __init__(self, preset="default", bounce="paper", collision="box", refine=True, screen="auto",
-                 verify=True, robot="aros", start="ik", known_optimum=True, least_distance=True, sensitivity=None):
+                 verify=True, robot="aros", start="ik", known_optimum=True, least_distance=True, sensitivity=None,
+                 stop_at_failure=True):
         self._configure(robot, {}, sensitivity, preset=preset, bounce=bounce, collision=collision, refine=refine,
                         screen=screen, verify=verify, start=start, known_optimum=known_optimum,
-                        least_distance=least_distance)
+                        least_distance=least_distance, stop_at_failure=stop_at_failure)
 
     def run(self, target: Target, cases, scope: str = "plan"):
         """Yield (index, row) for each (index, case) of `cases`, as each finishes."""
@@ -348,26 +352,27 @@ class JaxBackend(_PlannerBackend):
     Verification at 10·N_t samples in JAX (`verify="jax"`: the model check and the exact sphere–box
     distances of `geometry`), or with trimesh per case (`verify="trimesh"`, the IPOPT backend's
     check), or none (False). A case that raises, or whose planner fails, is a row with its status, as
-    in IpoptBackend (where a batched solve raises, the chunk's cases are planned again one at a time,
-    so only a case that raises alone is an error row); a chunk's rows are yielded (and written) when
-    the chunk finishes; each row's plan_time_s is its share of the chunk's wall time. Cases are
-    independent of their chunk (no warm start between cases), so a resumed sweep gives the rows an
-    uninterrupted one does, up to the batched arithmetic's roundoff. `sensitivity=[parameters]`: the
-    derivative columns of `sensitivity_rows`, the solved lanes of a chunk differentiated in one
-    vmapped call per layout.
+    in IpoptBackend (`stop_at_failure` as there; where a batched solve raises, the chunk's cases are
+    planned again one at a time, so only a case that raises alone is an error row); a chunk's rows
+    are yielded (and written) when the chunk finishes; each row's plan_time_s is its share of the
+    chunk's wall time. Cases are independent of their chunk (no warm start between cases), so a
+    resumed sweep gives the rows an uninterrupted one does, up to the batched arithmetic's roundoff.
+    `sensitivity=[parameters]`: the derivative columns of `sensitivity_rows`, the solved lanes of a
+    chunk differentiated in one vmapped call per layout.
     """
 
     name = "jax"
 
     def __init__(self, chunk=64, preset="default", bounce="paper", collision="box", refine=True, screen="auto",
-                 verify="jax", robot="aros", start="ik", known_optimum=True, least_distance=True, sensitivity=None):
+                 verify="jax", robot="aros", start="ik", known_optimum=True, least_distance=True, sensitivity=None,
+                 stop_at_failure=True):
         if isinstance(chunk, bool) or not isinstance(chunk, int) or chunk < 1:
             raise ValueError(f"chunk = {chunk!r}: expected an integer >= 1 (cases solved together)")
         if verify is not False and verify not in VERIFY_METHODS:
             raise ValueError(f"verify = {verify!r}: expected one of {list(VERIFY_METHODS)} or False")
         self._configure(robot, {"chunk": chunk, "verify": verify}, sensitivity, preset=preset, bounce=bounce,
                         collision=collision, refine=refine, screen=screen, start=start,
-                        known_optimum=known_optimum, least_distance=least_distance)
+                        known_optimum=known_optimum, least_distance=least_distance, stop_at_failure=stop_at_failure)
 
     def _pose(self, target: Target, case: dict, index, planners: dict, solved: dict):
         """A new planner of the case in planners[index], and in solved[index] (the planner, the

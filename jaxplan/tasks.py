@@ -96,7 +96,8 @@ class TaskPlanner:
     def __init__(self, scene, robot=None, overrides=None, preset="default", bounce="paper",
                  collision="box", refine=True, max_refinements=10, fine_factor=10,
                  ipopt_options=None, screen="auto", row_scaling=True, dry=False, movements=None,
-                 start="ik", known_optimum=True, least_distance=True, retries=0, solver="ipopt", hand_start=True):
+                 start="ik", known_optimum=True, least_distance=True, retries=0, solver="ipopt", hand_start=True,
+                 stop_at_failure=False):
         self.scene = load_scene(scene) if isinstance(scene, str) else scene
         self.robot = load_robot("aros") if robot is None else robot
         check_options(preset=preset, bounce=bounce, collision=collision, start=start, solver=solver)
@@ -116,7 +117,8 @@ class TaskPlanner:
         self.refine, self.max_refinements, self.fine_factor = refine, max_refinements, fine_factor
         check_options(screen=screen, refine=refine, row_scaling=row_scaling, dry=dry,
                       known_optimum=known_optimum, least_distance=least_distance, hand_start=hand_start,
-                      max_refinements=max_refinements, fine_factor=fine_factor, retries=retries)
+                      max_refinements=max_refinements, fine_factor=fine_factor, retries=retries,
+                      stop_at_failure=stop_at_failure)
         self.solver = ipopt.IpoptSolver(preset, ipopt_options) if solver == "ipopt" else \
             ipm.IpmSolver(options=ipopt_options)
         """The solver of every problem (params.SOLVERS): IPOPT, or the pure-JAX IPM."""
@@ -130,6 +132,9 @@ class TaskPlanner:
         this many of ipopt.RETRY_OPTIONS."""
         self.row_scaling = row_scaling
         self.dry = dry
+        self.stop_at_failure = stop_at_failure
+        """True: the plan ends at the first problem that ends unsolved (its result names the violated rows
+        and by how much); the Plan holds the problems and stages before it. Ignored in a dry run."""
         self.posed = []
         """`strategies.Posed` of every problem, in solving order (a refined P#b once per solve)."""
         self.world = W.World(self.scene, self.robot, collision)
@@ -326,6 +331,8 @@ class TaskPlanner:
                 ad_k = self.world.exempted(ad, obstacles, place_exempt) if stage == "place" else ad
                 res, d, qf = yield from self.solve_final(final_name(mi, k), stage, p, ad_k, q_ref, qh, x_prev)
                 problems.append(res)
+                if self._stops(res):
+                    return self._plan(problems, stages, refinements)
                 solved[stage] = qf
                 q_ref, x_prev = qf, res.x
             # ---- stages: leading retreat, plan (P#b), approach
@@ -362,6 +369,8 @@ class TaskPlanner:
                                                check=chk)
             problems.append(res)
             refinements[res.name] = extra
+            if self._stops(res):
+                return self._plan(problems, stages, refinements)
             stages.append(Stage(mi + 1, "plan", t, bd, self.bounce, chk, p["N_t"]))
             t += p["T"]
             q = q_plan_end.copy()
@@ -382,11 +391,18 @@ class TaskPlanner:
             if carrying:  # objects now stand at their place poses
                 for s in (0, 1):
                     world[own_names[s]] = self.world.placed(s)
+        return self._plan(problems, stages, refinements)
+
+    def _plan(self, problems, stages, refinements) -> Plan:
         params = {"movements": self.params, "preset": self.preset, "bounce": self.bounce,
                   "collision": self.collision, "ipopt_options": ipopt.PRESETS[self.preset],
                   "solver": type(self.solver).__name__,
                   "row_scaling": self.row_scaling_table, "refine": self.refine, "planned_movements": self.movements}
-        return Plan(sc.name, problems, stages, params, None, refinements)
+        return Plan(self.scene.name, problems, stages, params, None, refinements)
+
+    def _stops(self, res) -> bool:
+        """The plan ends here (`stop_at_failure`): `res` ended unsolved."""
+        return self.stop_at_failure and not self.dry and not res.success
 
 
 def stage_roles(finals) -> tuple:

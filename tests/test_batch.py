@@ -113,6 +113,7 @@ def test_jax_backend_grid_resume_failing_lane_and_agreement_with_ipopt(tmp_path)
     (dict(backend="jax", chunk=0), "chunk = 0"),
     (dict(backend="jax", verify="mesh"), "verify = 'mesh'"),
     (dict(backend="jax", retries=2), "unknown options \\['retries'\\] of the jax backend"),
+    (dict(backend="jax", stop_at_failure="no"), "stop_at_failure = 'no': expected True or False"),
     (dict(sensitivity=["t_b", "speed"]), "sensitivity = \\['t_b', 'speed'\\]"),
     (dict(backend="jax", sensitivity=["T", "T"]), "distinct parameter names"),
     (dict(sensitivity="T", scope="task"), "expected scope 'plan'"),

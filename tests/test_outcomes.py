@@ -158,3 +158,59 @@ def test_the_cli_screen_is_auto_a_number_or_0(monkeypatch, capsys):
     with pytest.raises(SystemExit) as err:
         main(["plan", "task1", "--screen", "often"])
     assert err.value.code == 2 and "'often': expected 'auto' or a number (0: none)" in capsys.readouterr().err
+
+
+class _Unsolving:
+    """A solver whose every solve ends unsolved at its start (status 3, stalled), solving nothing."""
+
+    exact_hessian = True
+    warm_options = local_options = {}
+    retry_options = ()
+
+    def __init__(self):
+        self.calls = 0
+
+    def solve(self, program, x0, start=None, warm=None):
+        import dataclasses
+
+        from jaxplan.strategies import _unsolved
+
+        self.calls += 1
+        sol, stats = _unsolved(program, x0 if start is None else start.x, "stalled (a test's solver)")
+        return dataclasses.replace(sol, status=3), stats
+
+
+def test_a_plan_with_stop_at_failure_ends_at_its_first_unsolved_problem():
+    """stop_at_failure=True (the sweep backends' default): P1a1 fails, so nothing after it is posed or
+    solved; the row says which problem failed and leaves the later problems' columns empty. False
+    (TaskPlanner's default) plans every problem; a dry run ignores the option."""
+    import dataclasses
+
+    from jaxplan.sweeps import JaxBackend, Target, case_planner, plan_row
+    from jaxplan.tasks import TaskPlanner
+    from jaxplan.verify import verify_plan
+
+    plans = {}
+    for stop in (True, False):
+        pl = TaskPlanner("task1", movements=1, start="previous", known_optimum=False, least_distance=False,
+                         screen=None, stop_at_failure=stop)
+        pl.solver = _Unsolving()
+        plans[stop] = (pl.plan(), pl)
+    stopped, pl = plans[True]
+    assert [r.name for r in stopped.problems] == ["P1a1"] and stopped.stages == [] and not stopped.all_solved
+    assert [p.name for p in pl.posed] == ["P1a1"] and pl.solver.calls == 3  # the solve, the reach, again
+    assert stopped.problems[0].status == 3
+    row = plan_row(pl.robot, dataclasses.replace(stopped, verification=verify_plan(pl.robot, stopped)))
+    assert row["status"] == "solver-failed" and (row["problems"], row["problems_solved"]) == (1, 0)
+    assert row["P1a1.status"] == 3 and "P1b.status" not in row and row["min_true_distance_mm"] is None
+    assert [r.name for r in plans[False][0].problems] == ["P1a1", "P1a2", "P1b"]
+    dry = TaskPlanner("task1", movements=1, dry=True, stop_at_failure=True).plan()
+    assert [r.name for r in dry.problems] == ["P1a1", "P1a2", "P1b"]
+    # the backends' default, and what their planners get
+    assert JaxBackend().options()["stop_at_failure"] is True
+    target = Target(jaxplan.load_scene("task1"), movements=1)
+    for stop in (True, False):
+        opts = JaxBackend(stop_at_failure=stop).options()
+        assert case_planner(pl.robot, target, {}, opts, "ipm").stop_at_failure is stop
+    with pytest.raises(ValueError, match="stop_at_failure = 'yes': expected True or False"):
+        TaskPlanner("task1", stop_at_failure="yes")
