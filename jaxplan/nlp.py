@@ -615,17 +615,11 @@ def padded(idx) -> onp.ndarray:
     return onp.concatenate([idx, onp.full(lanes_bucket(len(idx)) - len(idx), idx[-1], idx.dtype)])
 
 
-def map_lanes(fn, lanes, *extra, threads=None):
-    """fn(stacked lanes, *extra) on the lanes (pytrees of one shape_key) in `threads` groups at once
-    (`lane_groups`; None: lane_threads()), each padded to lanes_bucket (`padded`): (outputs per
-    lane, seconds (the slowest group's), compile seconds (all groups'))."""
-    def group(idx):
-        out, t, tc = timed(fn, host_stack([lanes[i] for i in padded(idx)]), *extra)
-        return jax.tree_util.tree_map(onp.asarray, out), t, tc
-
-    parts = lane_groups(group, len(lanes), lane_threads() if threads is None else threads)
-    out = gather_lanes([(idx, o) for idx, (o, _, _) in parts], len(lanes))
-    t, tc = max(p[1][1] for p in parts), sum(p[1][2] for p in parts)
+def map_lanes(fn, lanes, *extra):
+    """fn(stacked lanes, *extra) on the lanes (pytrees of one shape_key) padded to lanes_bucket
+    (`padded`): (outputs per lane, seconds, compile seconds)."""
+    out, t, tc = timed(fn, host_stack([lanes[i] for i in padded(onp.arange(len(lanes)))]), *extra)
+    out = jax.tree_util.tree_map(onp.asarray, out)
     return [jax.tree_util.tree_map(lambda v: v[k], out) for k in range(len(lanes))], t, tc
 
 
