@@ -22,7 +22,6 @@ import json
 import os
 import re
 import sys
-import threading
 from pathlib import Path
 
 import jax
@@ -133,7 +132,6 @@ class Exported:
     def __init__(self, name: str, fn, key: str = ""):
         self.name, self.fn, self.key = name, fn, key
         self._calls: dict = {}
-        self._lock = threading.Lock()  # one thread makes a new structure's program (nlp.lane_groups)
 
     def _cache_size(self) -> int:
         """Programs made ready in this process (traced or loaded)."""
@@ -147,10 +145,7 @@ class Exported:
         key = (treedef, tuple((a.shape, a.dtype.str, _packed(a, cpu)) for a in leaves))
         call = self._calls.get(key)
         if call is None:
-            with self._lock:
-                call = self._calls.get(key)
-                if call is None:
-                    call = self._calls[key] = self._make(treedef, leaves, cpu)
+            call = self._calls[key] = self._make(treedef, leaves, cpu)
         return call(leaves)
 
     def _make(self, treedef, leaves, cpu: bool):

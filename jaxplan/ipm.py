@@ -886,8 +886,7 @@ def segment_limit(it: int, segment: int, first: int = 2) -> int:
     return it + min(segment, max(first, it))
 
 
-def solve_lanes(programs, starts, cfg: IpmConfig, segment: int = 40, width: int | None = None,
-                threads: int = 1) -> Solution:
+def solve_lanes(programs, starts, cfg: IpmConfig, segment: int = 40, width: int | None = None) -> Solution:
     """Solve programs of one layout from their Starts, stacked (numpy, host), `width` lanes
     vectorized together (None: all; see vector_lanes). Vectorized lanes are compacted: the running
     lanes (padded to `nlp.lanes_bucket`) advance per compiled call to `segment_limit` (2, 4, 8, …
@@ -895,27 +894,20 @@ def solve_lanes(programs, starts, cfg: IpmConfig, segment: int = 40, width: int 
     shrinks to the bucket of the lanes still running), so a lane that takes many iterations (or runs
     to max_iter) does not keep the finished ones computing under vmap; with width 1 every lane is
     initialized, runs to its end and is finished in one compiled call (`solve_batch`; padding lanes
-    take no iteration), in `threads` groups of lanes at once (`nlp.lane_groups`: one compiled call
-    per group, each in its own thread). Returns the stacked Solutions (numpy);
+    take no iteration). Returns the stacked Solutions (numpy);
     every lane's result is the one of `solve_from` (up to the batched arithmetic's roundoff)."""
     _check_count("solve_lanes segment", segment)
     if width is not None:
         _check_count("solve_lanes width", width, " or None (every lane vectorized)")
-    _check_count("solve_lanes threads", threads)
     L = len(programs)
     P = nlp.host_stack(programs)
     lanes = onp.arange(L)
     pad = nlp.padded(lanes)
     st0 = nlp.host_stack(starts)
-    if width == 1:  # every lane of a group to its end in one call; the padding lanes take no iteration
-        def group(idx):
-            sel = nlp.padded(idx)
-            limits = onp.where(onp.arange(len(sel)) < len(idx), cfg.max_iter, 0).astype(onp.int64)
-            both = (P, st0) if len(sel) == L == len(idx) else (_take(P, sel), _take(st0, sel))
-            return solve_batch(*both, limits, cfg)
-
-        return nlp.gather_lanes(nlp.lane_groups(group, L, threads), L)
     P_pad, S_pad = (P, st0) if len(pad) == L else (_take(P, pad), _take(st0, pad))  # padded only where needed
+    if width == 1:  # every lane to its end in one call; the padding lanes take no iteration
+        limits = onp.where(onp.arange(len(pad)) < L, cfg.max_iter, 0).astype(onp.int64)
+        return jax.tree_util.tree_map(lambda a: onp.asarray(a)[:L], solve_batch(P_pad, S_pad, limits, cfg))
     states = init_batch(P_pad, S_pad, cfg)
     states = jax.tree_util.tree_map(lambda a: onp.array(onp.asarray(a)[:L]), states)  # sliced on the host
     running = lanes[states.status == RUNNING]  # the others stopped at their start (init_state's test)
@@ -980,7 +972,7 @@ class IpmSolver:
     iterations (78 → 104, from x0 127 → 204): an `IpmConfig()` is the exact Hessian."""
 
     def __init__(self, config: IpmConfig = config_default, options=None, max_lanes: int = 256, segment: int = 40,
-                 vector_lanes="auto", threads="auto"):
+                 vector_lanes="auto"):
         self.config = config
         self.options = dict(options or {})
         self.max_lanes = _check_count("IpmSolver max_lanes", max_lanes)
@@ -991,10 +983,6 @@ class IpmSolver:
             "IpmSolver vector_lanes", vector_lanes, ", None (every lane of a batch vectorized) or 'auto'")
         """Lanes vectorized together in a compiled call (None: all of them, one vmapped program; 1: one
         lane after another; nlp.default_vector_lanes())."""
-        self.threads = nlp.lane_threads() if isinstance(threads, str) and threads == "auto" else \
-            _check_count("IpmSolver threads", threads, " or 'auto'")
-        """Groups of lanes solved at once, each in its own thread, where lanes are not vectorized
-        (`solve_lanes`; "auto": nlp.lane_threads(), one per CPU core)."""
 
     def run_config(self, extra=None) -> IpmConfig:
         names = {f.name for f in dataclasses.fields(IpmConfig)}
@@ -1033,7 +1021,7 @@ class IpmSolver:
                 chunk = idx[a:a + self.max_lanes]
                 t0, c0 = time.perf_counter(), compile_seconds()
                 sols = solve_lanes([jobs[i][0] for i in chunk], [prepared[i][1] for i in chunk], cfg, self.segment,
-                                   self.vector_lanes, self.threads)
+                                   self.vector_lanes)
                 compile_time = compile_seconds() - c0
                 share = max(0.0, time.perf_counter() - t0 - compile_time) / len(chunk)
                 for k, i in enumerate(chunk):

@@ -502,25 +502,14 @@ def _lanes_program(cfg: LdpConfig, vectorized: bool) -> Exported:
 
 
 def program_steps_lanes(programs, x0s, row_scales, live=None, cfg: LdpConfig = LdpConfig(),
-                        vectorized=None, threads=None) -> LdpStart:
+                        vectorized=None) -> LdpStart:
     """`program_steps` of stacked programs of one layout (numpy stacks, host) in one compiled call:
     lanes one after another (each lane's loop runs its own trip count and its elastic QPs only
     where taken) or vectorized (one vmapped loop); None: `nlp.default_vector_lanes`' choice. live
-    (B,) bool: the lanes that step (None: all; a padding lane takes none). Lanes one after another
-    run in `threads` groups at once (`nlp.lane_groups`, one compiled call per group; None:
-    nlp.lane_threads()). Returns the stacked LdpStarts (numpy)."""
+    (B,) bool: the lanes that step (None: all; a padding lane takes none). Returns the stacked
+    LdpStarts (numpy)."""
     if vectorized is None:
         vectorized = nlp.default_vector_lanes() != 1
-    B = len(x0s)
-    live = onp.ones(B, bool) if live is None else onp.asarray(live, bool)
-    run = _lanes_program(cfg, bool(vectorized))
-    threads = 1 if vectorized else nlp.lane_threads() if threads is None else threads
-    if threads == 1:
-        return jax.tree_util.tree_map(onp.asarray, run(programs, x0s, row_scales, live))
-
-    def group(idx):
-        sel = nlp.padded(idx)  # the copies that pad a group take no step
-        lanes = jax.tree_util.tree_map(lambda a: onp.asarray(a)[sel], (programs, x0s, row_scales))
-        return run(*lanes, live[sel] & (onp.arange(len(sel)) < len(idx)))
-
-    return nlp.gather_lanes(nlp.lane_groups(group, B, threads), B)
+    live = onp.ones(len(x0s), bool) if live is None else onp.asarray(live, bool)
+    out = _lanes_program(cfg, bool(vectorized))(programs, x0s, row_scales, live)
+    return jax.tree_util.tree_map(onp.asarray, out)

@@ -550,52 +550,6 @@ def lanes_bucket(k: int) -> int:
     return 1 << max(0, int(k) - 1).bit_length()
 
 
-def lane_threads() -> int:
-    """Threads that run groups of a batch's lanes at once where lanes are not vectorized (the CPU):
-    one per core this process may use, or JAXPLAN_LANE_THREADS (an integer >= 1, e.g. 1 where
-    several worker processes share the cores); 1 on an accelerator, whose lanes are vectorized."""
-    import os
-
-    if jax.default_backend() != "cpu":
-        return 1
-    v = os.environ.get("JAXPLAN_LANE_THREADS", "").strip()
-    if v:
-        if not v.isdigit() or int(v) < 1:
-            raise ValueError(f"JAXPLAN_LANE_THREADS = {v!r}: expected an integer >= 1")
-        return int(v)
-    return len(os.sched_getaffinity(0)) if hasattr(os, "sched_getaffinity") else (os.cpu_count() or 1)
-
-
-_POOLS: dict = {}
-
-
-def lane_groups(fn, n: int, threads: int) -> list:
-    """fn(idx) for the groups idx of the lanes 0..n-1, k = min(threads, n) groups (lane i in group
-    i mod k), run at once in k threads: XLA:CPU runs the compiled calls of several threads in
-    parallel, each on its own core. Returns [(idx, fn(idx)), ...]."""
-    k = max(1, min(int(threads), int(n)))
-    groups = [onp.arange(g, n, k) for g in range(k)]
-    if k == 1:
-        return [(groups[0], fn(groups[0]))]
-    if k not in _POOLS:
-        from concurrent.futures import ThreadPoolExecutor
-
-        _POOLS[k] = ThreadPoolExecutor(k, thread_name_prefix="jaxplan-lanes")
-    return list(zip(groups, _POOLS[k].map(fn, groups)))
-
-
-def gather_lanes(parts, n: int):
-    """One stack (numpy) of the n lanes from `lane_groups`' [(idx, stacked outputs)], each group's
-    first len(idx) lanes in its places (the rest: its padding)."""
-    def leaf(*xs):
-        out = onp.empty((n,) + onp.shape(xs[0])[1:], onp.asarray(xs[0]).dtype)
-        for (idx, _), x in zip(parts, xs):
-            out[idx] = onp.asarray(x)[:len(idx)]
-        return out
-
-    return jax.tree_util.tree_map(leaf, *[t for _, t in parts])
-
-
 def default_vector_lanes() -> int | None:
     """How many lanes of a batch are vectorized together by default: 1 on the CPU (each lane
     unbatched, one after another inside one compiled call: under vmap a lane computes both branches of

@@ -166,41 +166,12 @@ def test_lanes_one_after_another_run_to_their_end_in_one_call_and_padding_lanes_
         assert onp.allclose(sols.x[i], one.x, atol=1e-9)
 
 
-def test_lanes_one_after_another_in_threads_equal_single_solves(monkeypatch):
-    """threads=k (the CPU default: one per core): solve_lanes solves k groups of lanes (lane i in
-    group i mod k), each in one compiled call in a thread of its own; every lane's result is its
-    single solve's, in the lanes' order (an infeasible lane fails alone)."""
-    import threading
-
-    lowers = [-1.0, 0.5, 2.0, 3.0, 7.0]
-    programs = [_shifted(v) for v in lowers]
-    cfg = ipm.IpmConfig(max_iter=60)
-    starts = [ipm.make_start(p, jnp.zeros(1), cfg) for p in programs]
-    calls = []
-    whole = ipm.solve_batch
-
-    def spy(P, S, limits, cfg_):
-        calls.append((threading.current_thread().name, onp.array(limits), onp.asarray(P.data)[:, 0].tolist()))
-        return whole(P, S, limits, cfg_)
-
-    monkeypatch.setattr(ipm, "solve_batch", spy)
-    sols = ipm.solve_lanes(programs, starts, cfg, 40, 1, threads=2)
-    groups = sorted((c[1].tolist(), c[2]) for c in calls)  # lanes 0, 2, 4 (padded to 4) and 1, 3
-    assert groups == [([60, 60], [0.5, 3.0]), ([60, 60, 60, 0], [-1.0, 2.0, 7.0, 7.0])]
-    assert all(name.startswith("jaxplan-lanes") for name, *_ in calls)
-    for i, p in enumerate(programs):
-        one = ipm.solve_jit(p, jnp.zeros(1), cfg)
-        assert int(sols.status[i]) == int(one.status) and int(sols.iterations[i]) == int(one.iterations)
-        assert onp.allclose(sols.x[i], one.x, atol=1e-9)
-    assert [int(s) for s in sols.status[:4]] == [0, 0, 0, 0] and int(sols.status[4]) != 0
-
-
 def test_bad_ipm_solver_options_are_refused():
     import pytest
 
     for kwargs, msg in (({"max_lanes": 0}, "max_lanes = 0"), ({"segment": 2.5}, "segment = 2.5"),
                         ({"max_lanes": True}, "max_lanes = True"), ({"vector_lanes": 0}, "vector_lanes = 0"),
-                        ({"vector_lanes": "all"}, "vector_lanes = 'all'"), ({"threads": 0}, "threads = 0")):
+                        ({"vector_lanes": "all"}, "vector_lanes = 'all'")):
         with pytest.raises(ValueError, match=msg + ": expected an integer >= 1"):
             ipm.IpmSolver(**kwargs)
     with pytest.raises(ValueError, match="segment = 0: expected an integer >= 1"):  # before any work
@@ -210,7 +181,6 @@ def test_bad_ipm_solver_options_are_refused():
     cpu = jax.default_backend() == "cpu"
     assert ipm.IpmSolver().vector_lanes == (1 if cpu else None)
     assert ipm.IpmSolver(vector_lanes=None).vector_lanes is None
-    assert ipm.IpmSolver().threads == (nlp.lane_threads() if cpu else 1) and ipm.IpmSolver(threads=3).threads == 3
 
 
 def test_non_finite_values_are_a_status():

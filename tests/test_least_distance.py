@@ -439,13 +439,6 @@ def test_vectorized_lanes_equal_lanes_one_after_another():
     assert one.elastic[2] > 0 and one.elastic[3] == MAX_ELASTIC and one.steps[4] == one.elastic[4] == 0
     onp.testing.assert_allclose(vec.x, one.x, atol=1e-12)
     onp.testing.assert_allclose(vec.mult_g, one.mult_g, atol=1e-10)
-    # in threads (the CPU's default, one group of lanes per core): each lane where one call ends it
-    for k in (1, 2, 3):
-        th = least_distance.program_steps_lanes(P, x0s, c, live, vectorized=False, threads=k)
-        assert th.started.tolist() == one.started.tolist() and th.steps.tolist() == one.steps.tolist(), k
-        assert th.elastic.tolist() == one.elastic.tolist() and th.steps[4] == 0, k
-        onp.testing.assert_allclose(th.x, one.x, atol=1e-12)
-        onp.testing.assert_allclose(th.mult_g, one.mult_g, atol=1e-10)
 
 
 def test_quasi_newton_steps_reach_the_gauss_newton_point_in_fewer_steps():
