@@ -23,6 +23,7 @@ from pathlib import Path
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from jaxplan import ipopt  # noqa: E402
+from jaxplan.cli import screen_arg  # noqa: E402
 from jaxplan.report import machine  # noqa: E402
 from jaxplan.strategies import solve  # noqa: E402
 from jaxplan.paper import PAPER  # noqa: E402
@@ -44,7 +45,7 @@ def main(argv=None):
     ap = argparse.ArgumentParser()
     ap.add_argument("--repeats", type=int, default=5)
     ap.add_argument("--preset", default="default", choices=sorted(ipopt.PRESETS))
-    ap.add_argument("--screen", type=float, default=10.0)
+    ap.add_argument("--screen", type=screen_arg, default=10.0, help="a threshold, 0 (none) or auto")
     ap.add_argument("--tasks", nargs="+", default=["task1", "task2"])
     ap.add_argument("--start", default="ik", help="P#a initial guess: ik or previous")
     ap.add_argument("--no-known-optimum", action="store_true",
@@ -61,7 +62,7 @@ def main(argv=None):
           f"{'median ms':>10} {'min ms':>8} {'eval ms':>8} {'compile s':>9} {'paper s':>8} {'objective':>10}  start")
     for solver, task in ((s, t) for s in args.solver for t in args.tasks):
         t0 = time.perf_counter()
-        pl = TaskPlanner(task, preset=args.preset, collision=args.collision, screen=args.screen or None,
+        pl = TaskPlanner(task, preset=args.preset, collision=args.collision, screen=args.screen,
                          start=args.start, solver=solver,
                          known_optimum=not args.no_known_optimum, least_distance=not args.no_least_distance)
         plan = pl.plan()
