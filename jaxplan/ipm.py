@@ -125,6 +125,14 @@ class IpmConfig:
     """With "mu-based": row multipliers start at min(μ/s, this), so that rows violated at the start
     (s pushed to its floor) do not start with large multipliers, whose curvature would dominate the
     first steps (uncapped, Task 2's P1a2 stalled after 11 iterations)."""
+    start_with_resto: bool = False
+    """Begin in the restoration phase where the start violates a row (IPOPT's option of this name):
+    for a start whose linearized rows are inconsistent, where Newton steps toward the barrier
+    problem's centre crawl (step lengths about 1e-3 for 100–200 iterations with the row multipliers
+    growing) until a rejected step enters restoration anyway. Measured on the 44 first-set P1b of
+    benchmarks/throughput.py's 256 cases whose least-distance steps give no start (AMD EPYC,
+    session 41, IpmSolver.local_options): 3975 → 2399 iterations, 3 → 1 failing, the same minimum
+    on 36 of the 41 both solve, 1 lower, 5 higher (2 by more than 1.5×)."""
 
     def __post_init__(self):
         if self.bound_mult_init_method not in ("constant", "mu-based"):
@@ -132,6 +140,8 @@ class IpmConfig:
                              "'constant' or 'mu-based'")
         if self.hessian_rows is not None:
             _check_count("IpmConfig.hessian_rows", self.hessian_rows)
+        if not isinstance(self.start_with_resto, (bool, onp.bool_)):
+            raise ValueError(f"IpmConfig.start_with_resto = {self.start_with_resto!r}: expected True or False")
 
 
 @pytree_dataclass
@@ -391,6 +401,8 @@ class Start:
     bound_frac: jnp.ndarray
     mult_push: jnp.ndarray
     """A primal–dual start's row multipliers are at least mult_push·μ/s (its centred value)."""
+    resto: jnp.ndarray
+    """Begin in restoration where a row is violated at the start (IpmConfig.start_with_resto)."""
 
 
 def make_start(p, x0, cfg: IpmConfig, mu_init=None, z0=None, zl0=None, zu0=None) -> Start:
@@ -403,7 +415,7 @@ def make_start(p, x0, cfg: IpmConfig, mu_init=None, z0=None, zl0=None, zu0=None)
     return Start(x=xp.asarray(x0, f64), z=zeros(p.layout.m, z0), zl=zeros(p.n, zl0), zu=zeros(p.n, zu0),
                  dual=xp.asarray(z0 is not None), mu=xp.asarray(cfg.mu_init if mu_init is None else mu_init, f64),
                  bound_push=xp.asarray(cfg.bound_push, f64), bound_frac=xp.asarray(cfg.bound_frac, f64),
-                 mult_push=xp.asarray(cfg.mult_push, f64))
+                 mult_push=xp.asarray(cfg.mult_push, f64), resto=xp.asarray(bool(cfg.start_with_resto)))
 
 
 def init_state(p, start: Start, cfg: IpmConfig) -> IpmState:
@@ -463,7 +475,12 @@ def _init_at(p, start: Start, x, first_order, cfg: IpmConfig) -> IpmState:
     # acceptable count is left to the iterations
     err0 = _error(p, st, _residuals(p, grad, gt, Jt, st, 0.0, cfg.resto_penalty))
     status = jnp.where(~finite, -13, jnp.where(err0 <= cfg.tol, 0, RUNNING)).astype(st.status.dtype)
-    return dataclasses.replace(st, status=status, error=err0)
+    st = dataclasses.replace(st, status=status, error=err0)
+    # start_with_resto: a running lane that violates a row begins in restoration (no iteration counted)
+    phi0 = _merit_of(p, f, g, x, s, jnp.zeros_like(s), False, mu, mu, x, cfg.resto_penalty)[1]
+    resto = start.resto & (status == RUNNING) & jnp.any(m & (gt < 0.0))
+    entered = dataclasses.replace(_enter_restoration(p, st, gt, mu, theta0, phi0, cfg), it=st.it)
+    return jax.tree_util.tree_map(lambda a, b: jnp.where(resto, a, b), entered, st)
 
 
 def _least_squares_multipliers(q, Jt, z, cap):
@@ -856,7 +873,7 @@ def solve_batch(programs, starts, limits, cfg: IpmConfig) -> Solution:
     return _solve_program(cfg)(programs, starts, limits)
 
 
-TRACED = ("mu_init", "bound_push", "bound_frac", "mult_push")
+TRACED = ("mu_init", "bound_push", "bound_frac", "mult_push", "start_with_resto")
 """IpmConfig fields that a Start carries as values (they never make another compilation)."""
 
 
@@ -933,7 +950,7 @@ class IpmSolver:
     together, at most `segment` more iterations per compiled call where they are). `warm` and
     `options` may set the IpmConfig fields that IPOPT's options of
     the same name mean (mu_init, bound_push, bound_frac, tol, acceptable_tol, acceptable_iter,
-    max_iter); others are ignored. A
+    max_iter, start_with_resto); others are ignored. A
     primal–dual start (a Solution) starts from its x and row multipliers with
     `primal_dual_options`."""
 
@@ -946,6 +963,10 @@ class IpmSolver:
     2738, 0; 1e-5 2744, 1; 1e-6 2117, 0. On the 53 whose steps settle, 1e-6 ends at the steps' own
     minimum on 42, a lower one on 11, never higher (1e-3: 11, 31 lower, 11 higher); on the 11 that do
     not settle 726 iterations against 1552, none failing against 2."""
+    infeasible_options = {"start_with_resto": True}
+    """Merged over a lane's options where the least-distance steps give it no start (the linearized
+    rows inconsistent at x0): the IPM begins in restoration (IpmConfig.start_with_resto). The 256
+    cases of benchmarks/throughput.py through the JAX sweep backend: see the README ("Session 41")."""
     retry_options = ({"mu_init": 1e-1}, {"mu_init": 1e-1, "bound_push": 1e-2, "bound_frac": 1e-2})
     screen = None
     """The planner's row screening threshold with `screen="auto"` (its default): none, every row

@@ -3,8 +3,9 @@
 A solver is any object with `solve(program, x0, start=None, warm=None) -> (Solution, SolveStats)`,
 `exact_hessian`, `warm_options` (its options for a start near a solution), `local_options` (for a
 start that is not near a solution but whose nearest local solution is wanted: a P#b's x0 where the
-least-distance steps give no start) and `retry_options` (a tuple of option sets to try after a
-failure), e.g. `ipopt.IpoptSolver`. The strategies here only
+least-distance steps give no start), `retry_options` (a tuple of option sets to try after a
+failure) and optionally `infeasible_options` (merged over a lane's options where its least-distance
+steps give no start: its linearized rows are inconsistent there), e.g. `ipopt.IpoptSolver`. The strategies here only
 read the program (its row mask, row scale, distance objective and data) and pass edited programs to
 the solver:
 - known optimum: a weighted-distance program whose x̄ satisfies every row is solved at x̄;
@@ -369,6 +370,9 @@ def _solve_once_many(solver, programs, x0s, warms, least_distance, scales, start
         share = max(0.0, time.perf_counter() - t0 - tc) / len(programs)
         starts = [start for _, start in ldps]
     run = [i for i, st in enumerate(starts) if st is not None or not (least_distance and settled_only)]
+    if least_distance:  # a lane the steps give no start: x0 with the solver's options for inconsistent rows
+        extra = getattr(solver, "infeasible_options", None) or {}
+        warms = [w if st is not None or not extra else {**(w or {}), **extra} for w, st in zip(warms, starts)]
     outs = [None] * len(programs)
     for i, out in zip(run, solve_jobs(solver, [(programs[i], x0s[i], starts[i], warms[i]) for i in run])):
         outs[i] = out

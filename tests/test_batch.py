@@ -230,3 +230,31 @@ def test_a_batched_solve_that_raises_costs_only_the_case_that_raises_alone(tmp_p
     df = res.frame
     assert list(df.status) == ["solved", "error"] and df.verification[0] == "passed"
     assert "RuntimeError: injected failure of case 1's P1b" in df.error[1]
+
+
+def test_a_bounce_lane_whose_least_distance_steps_give_no_start_gets_the_solvers_infeasible_options(monkeypatch):
+    """strategies: where the least-distance steps give a P#b lane no start (its linearized rows
+    inconsistent), the lane is solved from x0 with the solver's `infeasible_options` merged over its
+    local_options (the IPM's begins in restoration); a lane the steps start is solved from that start
+    with its own options, and a solver without the attribute gets its local_options alone."""
+    pl = TaskPlanner("task1", movements=1, dry=True)
+    pl.plan()
+    posed = next(p for p in pl.posed if p.kind == "P#b")
+    real = strategies.least_distance_start_many
+    for started in (False, True):
+        def steps(programs, xs, scales, started=started):
+            out, tc = real(programs, xs, scales)
+            return [(ldp, start if started else None) for ldp, start in out], tc
+
+        monkeypatch.setattr(strategies, "least_distance_start_many", steps)
+        for extra in ({"start_with_resto": "yes"}, None):
+            solver = _Recording()
+            if extra is not None:
+                solver.infeasible_options = extra
+            policy = strategies.SolvePolicy(known_optimum=False, screen=None, retries=0, other_starts=False)
+            strategies.solve(policy, solver, posed)
+            _, start, warm = solver.calls[0]
+            if started:
+                assert start is not None and warm == solver.local_options
+            else:
+                assert start is None and warm == {**solver.local_options, **(extra or {})}

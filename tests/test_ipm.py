@@ -246,6 +246,44 @@ def test_lanes_in_and_out_of_restoration_equal_single_solves():
         assert onp.allclose(states.x[i], one.x, atol=1e-9)
 
 
+def test_start_with_resto_begins_in_restoration_only_where_a_row_is_violated():
+    """IpmConfig.start_with_resto (IPOPT's option of that name): started inside both discs (both rows
+    violated) the initial state is restoration's, with no iteration counted, and the method ends at
+    the optimum (5, 0) that it and IPOPT with start_with_resto reach; from (3, 1), where the rows
+    hold, the initial state and the whole solve are those without the option. Through IpmSolver the
+    option is a lane's value (one compiled loop for lanes with and without it). A non-boolean value is
+    refused."""
+    p = _discs([[1.0, 0.0], [1.2, 0.1]])
+    cfg = dataclasses.replace(WARM, start_with_resto=True)
+    solve = jax.jit(lambda x, c: ipm.solve_state(p, ipm.make_start(p, x, c), c), static_argnums=1)
+    for x0, violated in (([1.1, 0.05], True), ([3.0, 1.0], False)):
+        x0 = jnp.asarray(x0)
+        init = ipm.init_state(ipm.relaxed(p, cfg.bound_relax_factor), ipm.make_start(p, x0, cfg), cfg)
+        assert bool(init.resto) is violated and int(init.it) == 0
+        st, plain = solve(x0, cfg), solve(x0, WARM)
+        assert int(st.status) == 0 and onp.allclose(st.x, [5.0, 0.0], atol=1e-6)
+        if violated:
+            assert int(st.resto_iter) > 0
+        else:
+            assert int(st.it) == int(plain.it) and onp.array_equal(st.x, plain.x)
+    ip, _ = IpoptSolver().solve(p, onp.array([1.1, 0.05]), warm={"start_with_resto": "yes"})
+    assert ip.status == 0 and onp.allclose(ip.x, [5.0, 0.0], atol=1e-6)
+    solver = ipm.IpmSolver(ipm.IpmConfig())
+    x_in = onp.array([1.1, 0.05])
+    warm = {"mu_init": 1e-3, "bound_push": 1e-6, "bound_frac": 1e-6}
+    (a, _), (b, _) = solver.solve_many([(p, x_in, None, {**warm, "start_with_resto": True}), (p, x_in, None, warm)])
+    resto = dataclasses.replace(ipm.IpmConfig(), **warm, start_with_resto=True)
+    alone = ipm.solution(p, solve(jnp.asarray(x_in), resto))
+    assert int(a.status) == int(b.status) == 0 and int(a.iterations) == int(alone.iterations)
+    onp.testing.assert_allclose(a.x, alone.x, atol=1e-9)
+    try:
+        ipm.IpmConfig(start_with_resto="yes")
+    except ValueError as e:
+        assert "start_with_resto" in str(e) and "'yes'" in str(e)
+    else:
+        raise AssertionError("a non-boolean start_with_resto was accepted")
+
+
 def test_planner_on_the_ipm_agrees_with_ipopt_on_task1_movement_1():
     """TaskPlanner(solver="ipm"): the same strategies (IK start, screening, known optimum) over the
     JAX solver; the plan is solved and verified, with IPOPT's objectives."""
