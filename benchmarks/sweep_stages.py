@@ -8,9 +8,12 @@ layout by their row count m), the verification and the rows. Prints the machine,
 median over the repeats of its seconds per run (compile seconds apart, which a warm run has none
 of), its calls and lanes, and the IPM's lane-iterations per layout; the baseline is the chunk's
 whole wall time in the same runs (the rest: posing, the planners' own work). With `--ipopt-cases K`
-the IPOPT backend's rate on the first K cases in the same run.
+the IPOPT backend's rate on the first K cases in the same run. `--keep-going` and
+`--no-infeasible-options` measure the way before sessions 40 and 41 (every problem of a failed case
+planned; a P#b lane without a least-distance start not begun in restoration).
 
     python benchmarks/sweep_stages.py [--cases 64] [--repeats 2] [--ipopt-cases 0] [--keep-going]
+                                      [--no-infeasible-options]
 """
 
 import argparse
@@ -91,7 +94,14 @@ def main(argv=None):
                     help="row screening of both backends: auto (each solver's own), a threshold, 0 (none)")
     ap.add_argument("--keep-going", action="store_true",
                     help="plan every problem of a case after one fails (stop_at_failure=False on both backends)")
+    ap.add_argument("--no-infeasible-options", action="store_true",
+                    help="both solvers without their infeasible_options (no start in restoration)")
     args = ap.parse_args(argv)
+    if args.no_infeasible_options:
+        from jaxplan.ipm import IpmSolver
+        from jaxplan.ipopt import IpoptSolver
+
+        IpmSolver.infeasible_options = IpoptSolver.infeasible_options = {}
     if args.cases < 1 or args.repeats < 1 or args.ipopt_cases < 0:
         ap.error(f"--cases {args.cases}, --repeats {args.repeats}, --ipopt-cases {args.ipopt_cases}: "
                  "expected cases and repeats >= 1, ipopt-cases >= 0")
@@ -101,7 +111,7 @@ def main(argv=None):
     print(f"machine: {machine()}")
     print(f"{args.cases} cases of benchmarks/throughput.py (Task 2 movement 1), JAX backend, one chunk; "
           f"first run compiles or loads, then {args.repeats} warm runs (medians); "
-          f"stop_at_failure={not args.keep_going}")
+          f"stop_at_failure={not args.keep_going}; infeasible_options {'off' if args.no_infeasible_options else 'on'}")
     st = instrument()
     walls, solved = [], []
     for r in range(args.repeats + 1):

@@ -134,6 +134,11 @@ class IpoptSolver:
 
     warm_options = WARM_START
     local_options = WARM_START
+    infeasible_options = {"start_with_resto": "yes"}
+    """Merged over a lane's options where the least-distance steps give it no start (strategies): begin
+    in the restoration phase. The 44 first-set P1b of benchmarks/throughput.py's 256 cases whose steps
+    give no start (AMD EPYC, session 41, from x0 with the warm-start options, every row carried):
+    5559 → 4392 iterations, 21 → 16 failing; of the 23 both solve, 4 at a lower minimum, 1 higher."""
     retry_options = RETRY_OPTIONS
     screen = 10.0
     """The planner's row screening threshold with `screen="auto"` (its default): IPOPT's sparse
