@@ -10,10 +10,13 @@ of), its calls and lanes, and the IPM's lane-iterations per layout; the baseline
 whole wall time in the same runs (the rest: posing, the planners' own work). With `--ipopt-cases K`
 the IPOPT backend's rate on the first K cases in the same run. `--keep-going` and
 `--no-infeasible-options` measure the way before sessions 40 and 41 (every problem of a failed case
-planned; a P#b lane without a least-distance start not begun in restoration).
+planned; a P#b lane without a least-distance start not begun in restoration); `--alternate K` then
+runs the chunk K more times each without and with the solvers' infeasible_options, alternated in
+the same process, and prints the median wall time of each (the machine's speed drifts between
+processes by more than such a change).
 
     python benchmarks/sweep_stages.py [--cases 64] [--repeats 2] [--ipopt-cases 0] [--keep-going]
-                                      [--no-infeasible-options]
+                                      [--no-infeasible-options] [--alternate 0]
 """
 
 import argparse
@@ -96,15 +99,18 @@ def main(argv=None):
                     help="plan every problem of a case after one fails (stop_at_failure=False on both backends)")
     ap.add_argument("--no-infeasible-options", action="store_true",
                     help="both solvers without their infeasible_options (no start in restoration)")
+    ap.add_argument("--alternate", type=int, default=0,
+                    help="then K runs each without and with the infeasible_options, alternated (medians)")
     args = ap.parse_args(argv)
-    if args.no_infeasible_options:
-        from jaxplan.ipm import IpmSolver
-        from jaxplan.ipopt import IpoptSolver
+    from jaxplan.ipm import IpmSolver
+    from jaxplan.ipopt import IpoptSolver
 
+    defaults = IpmSolver.infeasible_options, IpoptSolver.infeasible_options
+    if args.no_infeasible_options:
         IpmSolver.infeasible_options = IpoptSolver.infeasible_options = {}
-    if args.cases < 1 or args.repeats < 1 or args.ipopt_cases < 0:
-        ap.error(f"--cases {args.cases}, --repeats {args.repeats}, --ipopt-cases {args.ipopt_cases}: "
-                 "expected cases and repeats >= 1, ipopt-cases >= 0")
+    if args.cases < 1 or args.repeats < 1 or args.ipopt_cases < 0 or args.alternate < 0:
+        ap.error(f"--cases {args.cases}, --repeats {args.repeats}, --ipopt-cases {args.ipopt_cases}, "
+                 f"--alternate {args.alternate}: expected cases and repeats >= 1, ipopt-cases and alternate >= 0")
     scene = load_scene("task2")
     target = W.Target(scene, movements=1)
     cases = list(enumerate(perturbed_cases(scene, args.cases)))
@@ -142,6 +148,20 @@ def main(argv=None):
         dict(ipopt.run(target, cases[:k]))
         print(f"IPOPT backend, the first {k} cases one after another: "
               f"{k / (time.perf_counter() - t0 - compile_seconds() + c0):.3f} cases/s without compilation")
+    if args.alternate:
+        alt = {"off": [], "on": []}
+        for _ in range(args.alternate):
+            for name in alt:
+                IpmSolver.infeasible_options, IpoptSolver.infeasible_options = ({}, {}) if name == "off" else defaults
+                t0, c0 = time.perf_counter(), compile_seconds()
+                rows = dict(W.JaxBackend(chunk=args.cases, screen=args.screen,
+                                         stop_at_failure=not args.keep_going).run(target, cases))
+                alt[name].append(time.perf_counter() - t0 - compile_seconds() + c0)
+                print(f"infeasible_options {name}: {alt[name][-1]:.1f} s, "
+                      f"{sum(row['status'] == 'solved' for row in rows.values())} solved", flush=True)
+        off, on = (statistics.median(alt[k]) for k in ("off", "on"))
+        print(f"alternated, medians of {args.alternate}: infeasible_options off {off:.2f} s, on {on:.2f} s per run "
+              f"({args.cases / off:.3f} -> {args.cases / on:.3f} cases/s)")
 
 
 if __name__ == "__main__":
