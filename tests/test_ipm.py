@@ -7,6 +7,7 @@ import dataclasses
 import jax
 import jax.numpy as jnp
 import numpy as onp
+import pytest
 
 from jaxplan import ipm, nlp
 from jaxplan.ipopt import IpoptSolver
@@ -276,12 +277,8 @@ def test_start_with_resto_begins_in_restoration_only_where_a_row_is_violated():
     alone = ipm.solution(p, solve(jnp.asarray(x_in), resto))
     assert int(a.status) == int(b.status) == 0 and int(a.iterations) == int(alone.iterations)
     onp.testing.assert_allclose(a.x, alone.x, atol=1e-9)
-    try:
+    with pytest.raises(ValueError, match="start_with_resto = 'yes': expected True or False"):
         ipm.IpmConfig(start_with_resto="yes")
-    except ValueError as e:
-        assert "start_with_resto" in str(e) and "'yes'" in str(e)
-    else:
-        raise AssertionError("a non-boolean start_with_resto was accepted")
 
 
 def test_planner_on_the_ipm_agrees_with_ipopt_on_task1_movement_1():
