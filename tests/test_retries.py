@@ -24,8 +24,9 @@ def test_a_stalled_bounce_problem_is_retried_with_other_barrier_options(robot):
 
 def test_a_bounce_problem_that_fails_from_theta_0_is_solved_from_its_other_start(robot):
     """Perturbed case 30 of benchmarks/throughput.py (each hand's column and target moved): P1b's
-    least-distance steps from θ_0 do not settle, and the IPM from θ_0 with its warm options (μ_0 =
-    1e-3 as local options; the planner's local options, μ_0 = 1e-6, solve it from θ_0) fails; its
+    least-distance steps from θ_0 do not settle. The planner's IPM solves it from θ_0 (its local
+    options, μ_0 = 1e-6, beginning in restoration: `infeasible_options`) with no fallback, every row
+    met. With its warm options (μ_0 = 1e-3) as local options and no restoration first it fails from θ_0; its
     other start, θ_f (tasks.OTHER_STARTS_ALONG), settles, the IPM solves it from there and the plan
     verifies."""
     from throughput import perturbed_cases
@@ -35,8 +36,10 @@ def test_a_bounce_problem_that_fails_from_theta_0_is_solved_from_its_other_start
 
     task2 = jaxplan.load_scene("task2")
     scene, _ = split_case(Target(task2, movements=1), perturbed_cases(task2, 31)[30])
+    first = TaskPlanner(scene, robot, movements=1, solver="ipm").plan().result("P1b")
+    assert first.success and first.fallback is None and not first.violated
     planner = TaskPlanner(scene, robot, movements=1, solver="ipm")
-    planner.solver.local_options = planner.solver.warm_options
+    planner.solver.local_options, planner.solver.infeasible_options = planner.solver.warm_options, {}
     plan = planner.plan()
     r = plan.result("P1b")
     assert r.fallback["first_status"] not in (0, 1) and "retries" not in r.fallback
