@@ -132,7 +132,7 @@ class IpmConfig:
     growing) until a rejected step enters restoration anyway. Measured on the 44 first-set P1b of
     benchmarks/throughput.py's 256 cases whose least-distance steps give no start (AMD EPYC,
     session 41, IpmSolver.local_options): 3975 → 2399 iterations, 3 → 1 failing, the same minimum
-    on 36 of the 41 both solve, 1 lower, 5 higher (2 by more than 1.5×)."""
+    on 35 of the 41 both solve, 1 lower, 5 higher (2 by more than 1.5×)."""
 
     def __post_init__(self):
         if self.bound_mult_init_method not in ("constant", "mu-based"):
