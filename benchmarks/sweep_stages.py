@@ -118,14 +118,20 @@ def main(argv=None):
     print(f"{args.cases} cases of benchmarks/throughput.py (Task 2 movement 1), JAX backend, one chunk; "
           f"first run compiles or loads, then {args.repeats} warm runs (medians); "
           f"stop_at_failure={not args.keep_going}; infeasible_options {'off' if args.no_infeasible_options else 'on'}")
+
+    def chunk():
+        """The rows of one run of the whole chunk on the JAX backend, its wall and compile seconds."""
+        t0, c0 = time.perf_counter(), compile_seconds()
+        rows = dict(W.JaxBackend(chunk=args.cases, screen=args.screen,
+                                 stop_at_failure=not args.keep_going).run(target, cases))
+        return rows, (time.perf_counter() - t0, compile_seconds() - c0)
+
     st = instrument()
     walls, solved = [], []
     for r in range(args.repeats + 1):
         st.new_run()
-        t0, c0 = time.perf_counter(), compile_seconds()
-        jax = W.JaxBackend(chunk=args.cases, screen=args.screen, stop_at_failure=not args.keep_going)
-        rows = dict(jax.run(target, cases))
-        walls.append((time.perf_counter() - t0, compile_seconds() - c0))
+        rows, run_wall = chunk()
+        walls.append(run_wall)
         solved.append(sum(row["status"] == "solved" for row in rows.values()))
         print(f"run {r}: wall {walls[-1][0]:.1f} s, compile {walls[-1][1]:.1f} s, {solved[-1]} solved", flush=True)
     warm = st.runs[2:]  # runs[0] is the empty one before the first run
@@ -153,10 +159,8 @@ def main(argv=None):
         for _ in range(args.alternate):
             for name in alt:
                 IpmSolver.infeasible_options, IpoptSolver.infeasible_options = ({}, {}) if name == "off" else defaults
-                t0, c0 = time.perf_counter(), compile_seconds()
-                rows = dict(W.JaxBackend(chunk=args.cases, screen=args.screen,
-                                         stop_at_failure=not args.keep_going).run(target, cases))
-                alt[name].append(time.perf_counter() - t0 - compile_seconds() + c0)
+                rows, (wall, compiled) = chunk()
+                alt[name].append(wall - compiled)
                 print(f"infeasible_options {name}: {alt[name][-1]:.1f} s, "
                       f"{sum(row['status'] == 'solved' for row in rows.values())} solved", flush=True)
         off, on = (statistics.median(alt[k]) for k in ("off", "on"))

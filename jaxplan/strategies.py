@@ -370,9 +370,9 @@ def _solve_once_many(solver, programs, x0s, warms, least_distance, scales, start
         share = max(0.0, time.perf_counter() - t0 - tc) / len(programs)
         starts = [start for _, start in ldps]
     run = [i for i, st in enumerate(starts) if st is not None or not (least_distance and settled_only)]
-    if least_distance:  # a lane the steps give no start: x0 with the solver's options for inconsistent rows
-        extra = getattr(solver, "infeasible_options", None) or {}
-        warms = [w if st is not None or not extra else {**(w or {}), **extra} for w, st in zip(warms, starts)]
+    extra = getattr(solver, "infeasible_options", None) if least_distance else None
+    if extra:  # a lane the steps give no start: x0 with the solver's options for inconsistent rows
+        warms = [w if st is not None else {**(w or {}), **extra} for w, st in zip(warms, starts)]
     outs = [None] * len(programs)
     for i, out in zip(run, solve_jobs(solver, [(programs[i], x0s[i], starts[i], warms[i]) for i in run])):
         outs[i] = out
