@@ -11,16 +11,21 @@ whole wall time in the same runs (the rest: posing, the planners' own work). Wit
 the IPOPT backend's rate on the first K cases in the same run. `--keep-going` and
 `--no-infeasible-options` measure the way before sessions 40 and 41 (every problem of a failed case
 planned; a P#b lane without a least-distance start not begun in restoration); `--alternate K` then
-runs the chunk K more times each without and with the solvers' infeasible_options, alternated in
-the same process, and prints the median wall time of each (the machine's speed drifts between
-processes by more than such a change).
+runs the chunk K more times each with the defaults and with `--against`'s change, alternated in the
+same process (the first of them compiles the change's programs and is not counted), and prints the
+median wall time of each (the machine's speed drifts between processes by more than such a
+change). `--against infeasible_options=off` (the default): both solvers without their
+infeasible_options; `--against FIELD=VALUE`: the planner's IpmConfig (IpmSolver.config_default) with
+that field replaced, e.g. `resto_exact_hessian=False`.
 
     python benchmarks/sweep_stages.py [--cases 64] [--repeats 2] [--ipopt-cases 0] [--keep-going]
-                                      [--no-infeasible-options] [--alternate 0]
+                                      [--no-infeasible-options] [--alternate 0] [--against SPEC]
 """
 
 import argparse
+import ast
 import collections
+import dataclasses
 import statistics
 import sys
 import time
@@ -100,12 +105,25 @@ def main(argv=None):
     ap.add_argument("--no-infeasible-options", action="store_true",
                     help="both solvers without their infeasible_options (no start in restoration)")
     ap.add_argument("--alternate", type=int, default=0,
-                    help="then K runs each without and with the infeasible_options, alternated (medians)")
+                    help="then K runs each with the defaults and with --against's change, alternated (medians)")
+    ap.add_argument("--against", default="infeasible_options=off",
+                    help="what --alternate compares with the defaults: infeasible_options=off, or FIELD=VALUE of "
+                         "the planner's IpmConfig (e.g. resto_exact_hessian=False)")
     args = ap.parse_args(argv)
-    from jaxplan.ipm import IpmSolver
+    from jaxplan.ipm import IpmConfig, IpmSolver
     from jaxplan.ipopt import IpoptSolver
 
-    defaults = IpmSolver.infeasible_options, IpoptSolver.infeasible_options
+    defaults = IpmSolver.infeasible_options, IpoptSolver.infeasible_options, IpmSolver.config_default
+    name, _, value = args.against.partition("=")
+    if args.against == "infeasible_options=off":
+        changed = ({}, {}, IpmSolver.config_default)
+    elif name in {f.name for f in dataclasses.fields(IpmConfig)}:
+        try:
+            changed = defaults[:2] + (dataclasses.replace(IpmSolver.config_default, **{name: ast.literal_eval(value)}),)
+        except (ValueError, SyntaxError) as err:
+            ap.error(f"--against {args.against}: {err}")
+    else:
+        ap.error(f"--against {args.against!r}: expected infeasible_options=off or FIELD=VALUE of an IpmConfig field")
     if args.no_infeasible_options:
         IpmSolver.infeasible_options = IpoptSolver.infeasible_options = {}
     if args.cases < 1 or args.repeats < 1 or args.ipopt_cases < 0 or args.alternate < 0:
@@ -155,17 +173,24 @@ def main(argv=None):
         print(f"IPOPT backend, the first {k} cases one after another: "
               f"{k / (time.perf_counter() - t0 - compile_seconds() + c0):.3f} cases/s without compilation")
     if args.alternate:
-        alt = {"off": [], "on": []}
+        ways = {"defaults": defaults, args.against: changed}
+        alt = {k: [] for k in ways}
+
+        def run(way):
+            IpmSolver.infeasible_options, IpoptSolver.infeasible_options, IpmSolver.config_default = ways[way]
+            rows, (wall, compiled) = chunk()
+            return wall - compiled, compiled, sum(row["status"] == "solved" for row in rows.values())
+
+        print(f"{args.against}, first run (compiles or loads its programs, not counted): "
+              f"{run(args.against)[1]:.1f} s of compilation", flush=True)
         for _ in range(args.alternate):
-            for name in alt:
-                IpmSolver.infeasible_options, IpoptSolver.infeasible_options = ({}, {}) if name == "off" else defaults
-                rows, (wall, compiled) = chunk()
-                alt[name].append(wall - compiled)
-                print(f"infeasible_options {name}: {alt[name][-1]:.1f} s, "
-                      f"{sum(row['status'] == 'solved' for row in rows.values())} solved", flush=True)
-        off, on = (statistics.median(alt[k]) for k in ("off", "on"))
-        print(f"alternated, medians of {args.alternate}: infeasible_options off {off:.2f} s, on {on:.2f} s per run "
-              f"({args.cases / off:.3f} -> {args.cases / on:.3f} cases/s)")
+            for way in alt:
+                t, _, solved = run(way)
+                alt[way].append(t)
+                print(f"{way}: {t:.1f} s, {solved} solved", flush=True)
+        base, other = (statistics.median(v) for v in alt.values())
+        print(f"alternated, medians of {args.alternate}: defaults {base:.2f} s, {args.against} {other:.2f} s per run "
+              f"({args.cases / base:.3f} and {args.cases / other:.3f} cases/s)")
 
 
 if __name__ == "__main__":

@@ -103,6 +103,16 @@ class IpmConfig:
     with the warm options): Task 2's P2b, first sample set, 132 iterations / 1.45 s exact, K = 256
     104 / 1.11 s, the same optimum; a P1b refinement 47 / 0.88 s against 39 / 0.43 s. The planner's
     IPM uses K = 256 (IpmSolver.config_default); IpmConfig's default stays exact."""
+    resto_exact_hessian: bool = False
+    """With hessian_rows: the restoration phase's iterations take the exact Hessian (every row's
+    terms; a lax.cond on the lane's phase, where the top rows leave some out), the main phase's the
+    top rows'. In restoration μ is large (0.1–1 where it begins), so every row's multiplier y ≈ μ/s is
+    far from 0 and the top rows' Hessian leaves much of the curvature out: on a P1b refinement of
+    benchmarks/throughput.py whose rows cannot all hold (AMD EPYC, session 42) restoration with the
+    top 256 rows' Hessian ran 264 of 300 iterations without converging (the lane at max_iter); with
+    the exact Hessian restoration converged to the local infeasibility at iteration 97 (status 2, as
+    IPOPT after 75–103), with this option it failed at iteration 106 (status −2). The planner's IPM
+    uses it (IpmSolver.config_default, measured there)."""
     resto_penalty: float = 1000.0
     """ρ of the restoration problem min ρ Σ n + (ζ/2)‖D_R(x − x_R)‖², ζ = √μ (IPOPT's resto_penalty_parameter)."""
     resto_kappa: float = 0.9
@@ -140,8 +150,9 @@ class IpmConfig:
                              "'constant' or 'mu-based'")
         if self.hessian_rows is not None:
             _check_count("IpmConfig.hessian_rows", self.hessian_rows)
-        if not isinstance(self.start_with_resto, (bool, onp.bool_)):
-            raise ValueError(f"IpmConfig.start_with_resto = {self.start_with_resto!r}: expected True or False")
+        for name in ("start_with_resto", "resto_exact_hessian"):
+            if not isinstance(getattr(self, name), (bool, onp.bool_)):
+                raise ValueError(f"IpmConfig.{name} = {getattr(self, name)!r}: expected True or False")
 
 
 @pytree_dataclass
@@ -581,7 +592,12 @@ def _iteration(p, st: IpmState, cfg: IpmConfig, first_order=None) -> IpmState:
         denom = s + jnp.where(el, z * n / w, 0.0)  # s/z + n/w = denom/z
         D = jnp.where(m, z / denom, 0.0)
         sigma_x = jnp.where(bl, zl / dl, 0.0) + jnp.where(bu, zu / du, 0.0)
-        H = nlp.lagrangian_hessian(p, st.x, -c * y, jnp.where(resto, 0.0, 1.0), cfg.hessian_rows)
+        lam, sigma = -c * y, jnp.where(resto, 0.0, 1.0)
+        if cfg.resto_exact_hessian and nlp.top_rows_leave_out(p.layout, cfg.hessian_rows):  # restoration: every row
+            H = jax.lax.cond(resto, lambda: nlp.lagrangian_hessian(p, st.x, lam, sigma),
+                             lambda: nlp.lagrangian_hessian(p, st.x, lam, sigma, cfg.hessian_rows))
+        else:
+            H = nlp.lagrangian_hessian(p, st.x, lam, sigma, cfg.hessian_rows)
         K = H + (Jt * D[:, None]).T @ Jt + jnp.diag(sigma_x + jnp.where(resto, jnp.sqrt(mu) * d_ref2, 0.0))
         L, delta, factored = _cholesky(0.5 * (K + K.T), st.delta, cfg)
         tau = jnp.maximum(cfg.tau_min, 1.0 - mu)
@@ -984,17 +1000,24 @@ class IpmSolver:
     P1b from their least-distance starts 1–9 (10 of them 1) where 1e-8 took 2–10 (2026-12-17, with
     the bounds' multipliers centred; with the steps' bound multipliers Task 2's P#b take 0)."""
 
-    config_default = IpmConfig(hessian_rows=256)
+    config_default = IpmConfig(hessian_rows=256, resto_exact_hessian=True)
     """The planner's IPM: the Lagrangian's Hessian over the 256 rows of largest |y| (IpmConfig.hessian_rows;
-    exact for every P#a, whose rows are not a subset group). Measured on the AMD EPYC, 2026-12-17
-    (README, "The top-rows Hessian"): Task 2's plan the same objectives, P2b 132 → 104 iterations (its
-    solves 2.5–2.9 s → 2.3–2.6 s in all); 16 perturbed cases of its movement 1, the same objectives,
+    exact for every P#a, whose rows are not a subset group), exact in restoration
+    (IpmConfig.resto_exact_hessian). That choice, on the 27 P1b solves of benchmarks/throughput.py's
+    256 cases through the JAX sweep backend that took 60 or more iterations or failed (their programs,
+    starts and options taken from the sweep; AMD EPYC, session 42, warm, in one process): 4190 →
+    3395 iterations, 6 → 4 failing, 47.6 → 39.2 s (the exact Hessian everywhere: 3342, 4, 48.8 s); the
+    256 cases through the JAX sweep backend: README, "Session 42". The top rows' Hessian (in both
+    phases then), measured on the AMD EPYC, 2026-12-17 (README, "The top-rows Hessian"): Task 2's
+    plan the same objectives, P2b 132 → 104 iterations (its solves 2.5–2.9 s → 2.3–2.6 s in all); 16
+    perturbed cases of its movement 1, the same objectives,
     the batches' P1b solves 12.7 s → 7.5–8.2 s. With every row carried (no screening) P2b takes more
     iterations (78 → 104, from x0 127 → 204): an `IpmConfig()` is the exact Hessian."""
 
-    def __init__(self, config: IpmConfig = config_default, options=None, max_lanes: int = 256, segment: int = 40,
+    def __init__(self, config: IpmConfig | None = None, options=None, max_lanes: int = 256, segment: int = 40,
                  vector_lanes="auto"):
-        self.config = config
+        self.config = type(self).config_default if config is None else config
+        """The IpmConfig of its runs (None: config_default, read when the solver is made)."""
         self.options = dict(options or {})
         self.max_lanes = _check_count("IpmSolver max_lanes", max_lanes)
         self.segment = _check_count("IpmSolver segment", segment)

@@ -371,6 +371,17 @@ def largest(v, k: int):
     return jnp.nonzero(above | (tie & (jnp.cumsum(tie) <= k - jnp.sum(above))), size=k)[0]
 
 
+def _top_only(grp, size: int, rows: int | None) -> bool:
+    """Whether `lagrangian_hessian(..., rows)` takes only the top rows of a group of `size` rows."""
+    return rows is not None and grp.subset is not None and rows < size
+
+
+def top_rows_leave_out(layout, rows: int | None) -> bool:
+    """Whether `lagrangian_hessian(..., rows)` of a program of this layout leaves some rows' terms
+    out (a group that evaluates a subset has more than `rows` rows); else it is the exact Hessian."""
+    return any(_top_only(g, b - a, rows) for g, (a, b) in zip(layout.groups, layout.group_rows))
+
+
 def lagrangian_hessian(p: Program, x, lam, sigma, rows: int | None = None):
     """The dense Hessian (n, n) of σ f + Σ λ_i g_i (every row; give masked rows λ = 0). rows = K:
     in each group that evaluates a subset of its rows (`Group.subset`) and has more than K, only
@@ -382,7 +393,7 @@ def lagrangian_hessian(p: Program, x, lam, sigma, rows: int | None = None):
     H = jnp.zeros((n, n), dtype=x.dtype)
     for grp, (a, b) in zip(p.layout.groups, p.layout.group_rows):
         lk = lam[a:b]
-        top = rows is not None and grp.subset is not None and rows < b - a
+        top = _top_only(grp, b - a, rows)
         part = grp.subset is None and grp.subset_hessian is not None  # a restricted program's subset part
         if grp.subset_hessian is not None and (top or part):
             idx = largest(lk, rows) if top else jnp.arange(b - a)

@@ -405,3 +405,40 @@ def test_the_top_rows_hessian_is_the_exact_one_of_those_rows_and_the_ipm_reaches
         assert "hessian_rows" in str(err)
     else:
         raise AssertionError("hessian_rows = 0 accepted")
+
+
+def test_restoration_takes_the_exact_hessian_where_resto_exact_hessian_is_set():
+    """IpmConfig(hessian_rows=2, resto_exact_hessian=True) on the eight discs, started in restoration
+    inside two of them: its iterates while in restoration, and the first one after, are the exact
+    Hessian's (every row's terms; those of hessian_rows=2 alone differ there), and it ends at the same
+    optimum. nlp.top_rows_leave_out says where the top rows leave terms out (a group with a subset
+    and more rows than K); a non-boolean value is refused."""
+    rng = onp.random.default_rng(3)
+    centres = rng.uniform(-1.0, 2.0, size=(8, 2))
+    p = program(2, [Group((0, 1), _eight_discs_fn, ("disc",), subset=_eight_discs_subset)], jnp.asarray(centres),
+                -3.0 * onp.ones(2), 3.0 * onp.ones(2))
+    assert nlp.top_rows_leave_out(p.layout, 2) and not nlp.top_rows_leave_out(p.layout, 8)
+    assert not nlp.top_rows_leave_out(p.layout, None)
+    x0 = jnp.asarray([0.5, 0.5])
+    assert int(onp.sum(onp.sum((onp.asarray(x0) - centres) ** 2, axis=1) < 0.25)) == 2
+    step = jax.jit(lambda st, limit, cfg: ipm._run(p, st, limit, cfg), static_argnums=2)
+
+    def iterates(cfg):
+        st = ipm.init_state(ipm.relaxed(p, cfg.bound_relax_factor), ipm.make_start(p, x0, cfg), cfg)
+        out = [(onp.asarray(st.x), bool(st.resto))]
+        while int(st.status) == ipm.RUNNING and int(st.it) < 100:
+            st = step(st, int(st.it) + 1, cfg)
+            out.append((onp.asarray(st.x), bool(st.resto)))
+        return out, int(st.status)
+
+    (exact, s_e), (both, s_b), (top, s_t) = (iterates(ipm.IpmConfig(start_with_resto=True, **k)) for k in (
+        {}, {"hessian_rows": 2, "resto_exact_hessian": True}, {"hessian_rows": 2}))
+    k = next(i for i, (_, resto) in enumerate(exact) if not resto)  # the first iterate out of restoration
+    assert k >= 1 and exact[0][1] and both[0][1]
+    for a, b in zip(exact[:k + 1], both[:k + 1]):
+        onp.testing.assert_allclose(b[0], a[0], rtol=0, atol=1e-12)
+    assert max(onp.abs(a[0] - b[0]).max() for a, b in zip(exact[:k + 1], top[:k + 1])) > 1e-5
+    assert s_e == s_b == s_t == 0
+    onp.testing.assert_allclose(both[-1][0], exact[-1][0], atol=1e-6)
+    with pytest.raises(ValueError, match="resto_exact_hessian = 1: expected True or False"):
+        ipm.IpmConfig(resto_exact_hessian=1)
