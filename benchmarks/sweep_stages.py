@@ -119,8 +119,12 @@ def main(argv=None):
         changed = ({}, {}, IpmSolver.config_default)
     elif name in {f.name for f in dataclasses.fields(IpmConfig)}:
         try:
-            changed = defaults[:2] + (dataclasses.replace(IpmSolver.config_default, **{name: ast.literal_eval(value)}),)
-        except (ValueError, SyntaxError) as err:
+            value = ast.literal_eval(value)
+        except (ValueError, SyntaxError):
+            ap.error(f"--against {args.against}: expected a Python literal after '=' (True, 1e-3, 256, None)")
+        try:
+            changed = defaults[:2] + (dataclasses.replace(IpmSolver.config_default, **{name: value}),)
+        except ValueError as err:
             ap.error(f"--against {args.against}: {err}")
     else:
         ap.error(f"--against {args.against!r}: expected infeasible_options=off or FIELD=VALUE of an IpmConfig field")
