@@ -68,6 +68,18 @@ max(Δ / RADIUS_GROWTH, ELASTIC_RADIUS); the least-distance steps begin where on
 steps to the same point (x within 4e-10); on the first-set P1b of 32 perturbed cases 2 more of 32
 lanes start (README, "The planner")."""
 
+STALL_WINDOW = 3
+STALL_FRACTION = 0.05
+STALL_FLOOR = 1e-3
+"""The elastic steps stop (no start, as after MAX_ELASTIC) where the violation v = ρ Σ min(0, c g)² of
+the point fell by less than STALL_FRACTION over the last STALL_WINDOW elastic steps while still above
+STALL_FLOOR times its value at the first: a lane whose linearization does not become consistent
+reaches such a plateau (a point of least violation within the radius). Chosen on the 94 first-set
+and first-refinement P1b lanes with elastic steps of benchmarks/throughput.py's 256 cases (AMD
+EPYC, session 42): the 52 that never start took 1035 elastic steps, of which the rule leaves out
+369; no lane that starts is stopped (windows 2 and 4, fractions 0.01 and 0.1, floors to 1e-2 tried:
+a window of 2 stops lanes that start, 4 leaves out fewer steps)."""
+
 ELASTIC_SLOTS = 32
 """Relaxed rows an elastic QP's active set may hold beyond the n + 1 of a least-distance QP (its
 NNLS passive set has n + 1 + ELASTIC_SLOTS places; Task 2's P2b needs at most 20 in all, n = 14)."""
@@ -96,6 +108,10 @@ class LdpConfig:
     growth: float = GROWTH
     settled: float = SETTLED
     elastic_slots: int = ELASTIC_SLOTS
+    stall_window: int = STALL_WINDOW
+    """0: no stall test (the elastic steps run to max_elastic)."""
+    stall_fraction: float = STALL_FRACTION
+    stall_floor: float = STALL_FLOOR
     quasi_newton: bool = True
     """The least-distance QPs model the Lagrangian's curvature by damped BFGS (`steps`), not by the
     objective's alone (Gauss–Newton)."""
@@ -349,6 +365,9 @@ class LdpStart:
     """Elastic steps taken before them."""
     failed: jnp.ndarray
     """An elastic QP could not be solved (its active set beyond its capacity): the steps stopped."""
+    stalled: jnp.ndarray
+    """The elastic steps stalled (their violation fell by less than LdpConfig.stall_fraction over
+    stall_window steps): they stopped, no start."""
 
 
 def _small(move, x, tol):
@@ -394,7 +413,8 @@ def steps(linearize, x0, w, xbar, lo, hi, row_scale=None, row_ok=None, cfg: LdpC
     has a quasi-Newton model (`_bfgs`). While the
     linearization is inconsistent and no least-distance step was taken, up to `max_elastic`
     `elastic_step`s are taken instead (0 turns them off), their radius a trust region's
-    (RADIUS_GROWTH), until a least-distance step stays within the radius; the least-distance steps
+    (RADIUS_GROWTH), until a least-distance step stays within the radius or they stall
+    (STALL_WINDOW); the least-distance steps
     after them give a start only where they settle. live
     false: no step (a padding lane). Pure (one lax.while_loop; jit and vmap apply)."""
     x0 = jnp.asarray(x0, jnp.float64)
@@ -406,13 +426,17 @@ def steps(linearize, x0, w, xbar, lo, hi, row_scale=None, row_ok=None, cfg: LdpC
     init = dict(x=x0, mult_g=jnp.zeros(m), mult_lo=jnp.zeros(n), mult_hi=jnp.zeros(n), idx=jnp.zeros(K, int),
                 valid=jnp.zeros(K, bool), eidx=jnp.zeros(Ke, int), evalid=jnp.zeros(Ke, bool), moved=jnp.inf,
                 steps=zero, elastic=zero, best=False, done=~jnp.asarray(live, bool), failed=False,
-                radius=jnp.asarray(cfg.radius, jnp.float64), phi=jnp.inf, predicted=0.0)
+                radius=jnp.asarray(cfg.radius, jnp.float64), phi=jnp.inf, predicted=0.0,
+                vhist=jnp.full(max(cfg.stall_window, 1), jnp.inf), v_first=jnp.inf, stalled=False)
     c = jnp.ones(m) if row_scale is None else jnp.asarray(row_scale)
     cap = max(cfg.max_radius, cfg.radius)
     counts = jnp.ones(m, bool) if row_ok is None else jnp.asarray(row_ok, bool)
 
-    def elastic_objective(x_new, v, rows):  # Σ w (x' − x̄)² + ρ Σ min(0, v)² over the rows (v: scaled values)
-        return jnp.sum(w * (x_new - xbar) ** 2) + cfg.rho * jnp.sum(jnp.where(rows, jnp.minimum(v, 0.0), 0.0) ** 2)
+    def violation(v, rows):  # ρ Σ min(0, v)² over the rows (v: scaled values)
+        return cfg.rho * jnp.sum(jnp.where(rows, jnp.minimum(v, 0.0), 0.0) ** 2)
+
+    def elastic_objective(x_new, v, rows):  # Σ w (x' − x̄)² + ρ Σ min(0, v)²
+        return jnp.sum(w * (x_new - xbar) ** 2) + violation(v, rows)
     if cfg.quasi_newton:  # the model's state (`_bfgs`)
         init.update(metric=jnp.diag(jnp.asarray(w, jnp.float64)), x_prev=x0, jtmu_prev=jnp.zeros(n), stable=False,
                     modeled=False)
@@ -431,7 +455,11 @@ def steps(linearize, x0, w, xbar, lo, hi, row_scale=None, row_ok=None, cfg: LdpC
         s = ldp_step(g, J, x, w, xbar, lo, hi, row_scale, row_ok, (st["idx"], st["valid"] & st["best"]), metric=metric)
         move = jnp.where(s.ok, jnp.max(jnp.abs(s.x - x)), jnp.inf)
         want_elastic = ~st["best"] & (~s.ok | ((st["elastic"] > 0) & (move > radius)))
-        do_elastic = want_elastic & (st["elastic"] < cfg.max_elastic)
+        ne, W = st["elastic"], max(cfg.stall_window, 1)  # the stall test: v against v stall_window steps ago
+        v = violation(c * g, counts)
+        stalled = (want_elastic & (cfg.stall_window > 0) & (ne >= cfg.stall_window)
+                   & (v > (1.0 - cfg.stall_fraction) * st["vhist"][ne % W]) & (v > cfg.stall_floor * st["v_first"]))
+        do_elastic = want_elastic & (ne < cfg.max_elastic) & ~stalled
 
         def elastic(_):  # the step, and the reduction of φ its QP predicts (its relaxed rows: those violated at x)
             e = elastic_step(g, J, x, w, xbar, lo, hi, row_scale, row_ok, radius, cfg.rho,
@@ -465,6 +493,9 @@ def steps(linearize, x0, w, xbar, lo, hi, row_scale=None, row_ok=None, cfg: LdpC
             new["stable"] = take & s.warm & st["best"]
             new["modeled"] = modeled
         new["failed"] = do_elastic & ~e.ok
+        new["vhist"] = jnp.where(do_elastic, st["vhist"].at[ne % W].set(v), st["vhist"])
+        new["v_first"] = jnp.where(do_elastic & (ne == 0), v, st["v_first"])
+        new["stalled"] = stalled
         new["radius"], new["phi"] = radius, phi
         new["predicted"] = jnp.where(do_elastic & e.ok, predicted, 0.0)
         new["done"] = ((want_elastic & ~do_elastic) | new["failed"] | grew
@@ -476,7 +507,7 @@ def steps(linearize, x0, w, xbar, lo, hi, row_scale=None, row_ok=None, cfg: LdpC
     started = st["best"] & ~((st["elastic"] > 0) & ~_small(st["moved"], st["x"], cfg.settled))
     return LdpStart(x=jnp.where(started, st["x"], x0), mult_g=st["mult_g"], mult_lo=st["mult_lo"],
                     mult_hi=st["mult_hi"], started=started, steps=st["steps"], elastic=st["elastic"],
-                    failed=st["failed"])
+                    failed=st["failed"], stalled=st["stalled"])
 
 
 def program_steps(p, x0, row_scale, cfg: LdpConfig = LdpConfig(), live=True) -> LdpStart:

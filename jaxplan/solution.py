@@ -86,6 +86,8 @@ class SolveStats:
     elastic_failed: bool = False
     """An elastic QP's active set outgrew its capacity (`least_distance.ELASTIC_SLOTS`): the steps
     stopped there without a start."""
+    elastic_stalled: bool = False
+    """The elastic steps stalled (`least_distance.STALL_WINDOW`): they stopped there without a start."""
     options: dict = dataclasses.field(default_factory=dict)
     """Solver options of the last run."""
 
@@ -99,4 +101,5 @@ class SolveStats:
             eval_time=sum(r.eval_time for r in runs),
             compile_time=sum(r.compile_time for r in runs) + extra_compile,
             solves=sum(r.solves for r in runs), ldp_steps=sum(r.ldp_steps for r in runs),
-            elastic_steps=sum(r.elastic_steps for r in runs), elastic_failed=any(r.elastic_failed for r in runs))
+            elastic_steps=sum(r.elastic_steps for r in runs), elastic_failed=any(r.elastic_failed for r in runs),
+            elastic_stalled=any(r.elastic_stalled for r in runs))

@@ -382,7 +382,8 @@ def _solve_once_many(solver, programs, x0s, warms, least_distance, scales, start
     return [(sol, dataclasses.replace(stats, solve_time=stats.solve_time + share, eval_time=stats.eval_time + share,
                                       compile_time=stats.compile_time + (tc if i == 0 else 0.0),
                                       ldp_steps=int(ldp.steps) if start is not None else 0,
-                                      elastic_steps=int(ldp.elastic), elastic_failed=bool(ldp.failed)))
+                                      elastic_steps=int(ldp.elastic), elastic_failed=bool(ldp.failed),
+                                      elastic_stalled=bool(ldp.stalled)))
             for i, ((sol, stats), (ldp, start)) in enumerate(zip(outs, ldps))]
 
 
@@ -546,6 +547,9 @@ def solve_bounce_many(policy: SolvePolicy, solver, posed: list) -> list:
                 if stats.elastic_failed:
                     start["least_distance"] += (f"; elastic step {stats.elastic_steps + 1}'s active set outgrew its "
                                                 f"capacity (least_distance.ELASTIC_SLOTS)")
+                elif stats.elastic_stalled:
+                    start["least_distance"] += (f"; the elastic steps stalled after {stats.elastic_steps} (their "
+                                                f"violation no longer falling: least_distance.STALL_WINDOW)")
                 elif stats.elastic_steps:
                     start["least_distance"] += f"; {stats.elastic_steps} elastic steps found no settled start"
         if sol.success or not (policy.retries or (use_others and len(posed[i].other_starts))):
