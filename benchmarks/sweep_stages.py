@@ -113,6 +113,8 @@ def main(argv=None):
     from jaxplan.ipm import IpmConfig, IpmSolver
     from jaxplan.ipopt import IpoptSolver
 
+    if args.no_infeasible_options:
+        IpmSolver.infeasible_options = IpoptSolver.infeasible_options = {}
     defaults = IpmSolver.infeasible_options, IpoptSolver.infeasible_options, IpmSolver.config_default
     name, _, value = args.against.partition("=")
     if args.against == "infeasible_options=off":
@@ -124,12 +126,10 @@ def main(argv=None):
             ap.error(f"--against {args.against}: expected a Python literal after '=' (True, 1e-3, 256, None)")
         try:
             changed = defaults[:2] + (dataclasses.replace(IpmSolver.config_default, **{name: value}),)
-        except ValueError as err:
+        except (ValueError, TypeError) as err:
             ap.error(f"--against {args.against}: {err}")
     else:
         ap.error(f"--against {args.against!r}: expected infeasible_options=off or FIELD=VALUE of an IpmConfig field")
-    if args.no_infeasible_options:
-        IpmSolver.infeasible_options = IpoptSolver.infeasible_options = {}
     if args.cases < 1 or args.repeats < 1 or args.ipopt_cases < 0 or args.alternate < 0:
         ap.error(f"--cases {args.cases}, --repeats {args.repeats}, --ipopt-cases {args.ipopt_cases}, "
                  f"--alternate {args.alternate}: expected cases and repeats >= 1, ipopt-cases and alternate >= 0")

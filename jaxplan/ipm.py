@@ -105,8 +105,9 @@ class IpmConfig:
     IPM uses K = 256 (IpmSolver.config_default); IpmConfig's default stays exact."""
     resto_exact_hessian: bool = False
     """With hessian_rows: the restoration phase's iterations take the exact Hessian (every row's
-    terms; a lax.cond on the lane's phase, where the top rows leave some out), the main phase's the
-    top rows'. In restoration μ is large (0.1–1 where it begins), so every row's multiplier y ≈ μ/s is
+    terms; a lax.cond on the lane's phase, where the top rows leave some out: vectorized lanes, an
+    accelerator's default, compute both branches), the main phase's the top rows'. In restoration μ
+    is large (0.7–1.1 where it began in the lane traced), so every row's multiplier y ≈ μ/s is
     far from 0 and the top rows' Hessian leaves much of the curvature out: on a P1b refinement of
     benchmarks/throughput.py whose rows cannot all hold (AMD EPYC, session 42) restoration with the
     top 256 rows' Hessian ran 264 of 300 iterations without converging (the lane at max_iter); with
@@ -1003,7 +1004,8 @@ class IpmSolver:
     config_default = IpmConfig(hessian_rows=256, resto_exact_hessian=True)
     """The planner's IPM: the Lagrangian's Hessian over the 256 rows of largest |y| (IpmConfig.hessian_rows;
     exact for every P#a, whose rows are not a subset group), exact in restoration
-    (IpmConfig.resto_exact_hessian). That choice, on the 27 P1b solves of benchmarks/throughput.py's
+    (IpmConfig.resto_exact_hessian; measured on the CPU, where lanes run one after another and
+    compute only the branch taken). That choice, on the 27 P1b solves of benchmarks/throughput.py's
     256 cases through the JAX sweep backend that took 60 or more iterations or failed (their programs,
     starts and options taken from the sweep; AMD EPYC, session 42, warm, in one process): 4190 →
     3395 iterations, 6 → 4 failing, 47.6 → 39.2 s (the exact Hessian everywhere: 3342, 4, 48.8 s); the

@@ -116,6 +116,15 @@ class LdpConfig:
     """The least-distance QPs model the Lagrangian's curvature by damped BFGS (`steps`), not by the
     objective's alone (Gauss–Newton)."""
 
+    def __post_init__(self):
+        if isinstance(self.stall_window, bool) or not isinstance(self.stall_window, int) or self.stall_window < 0:
+            raise ValueError(f"LdpConfig.stall_window = {self.stall_window!r}: expected an integer >= 0 "
+                             "(0: no stall test)")
+        if not 0.0 < self.stall_fraction < 1.0:
+            raise ValueError(f"LdpConfig.stall_fraction = {self.stall_fraction!r}: expected a number in (0, 1)")
+        if not self.stall_floor >= 0.0:
+            raise ValueError(f"LdpConfig.stall_floor = {self.stall_floor!r}: expected a number >= 0")
+
 
 # --------------------------------------------------------------------------- NNLS (Lawson & Hanson)
 
@@ -457,7 +466,7 @@ def steps(linearize, x0, w, xbar, lo, hi, row_scale=None, row_ok=None, cfg: LdpC
         want_elastic = ~st["best"] & (~s.ok | ((st["elastic"] > 0) & (move > radius)))
         ne, W = st["elastic"], max(cfg.stall_window, 1)  # the stall test: v against v stall_window steps ago
         v = violation(c * g, counts)
-        stalled = (want_elastic & (cfg.stall_window > 0) & (ne >= cfg.stall_window)
+        stalled = (want_elastic & (cfg.stall_window > 0) & (ne >= cfg.stall_window) & (ne < cfg.max_elastic)
                    & (v > (1.0 - cfg.stall_fraction) * st["vhist"][ne % W]) & (v > cfg.stall_floor * st["v_first"]))
         do_elastic = want_elastic & (ne < cfg.max_elastic) & ~stalled
 

@@ -426,6 +426,11 @@ def test_a_linearization_inconsistent_everywhere_falls_back_to_the_plain_start()
     assert stats.elastic_stalled and not stats.elastic_failed
     assert stats.options["mu_init"] == ipopt.WARM_START["mu_init"]
     assert "warm_start_init_point" not in stats.options
+    capped = sequential_ldp(linearize, x0, onp.ones(2), xbar, lo, hi, max_elastic=STALL_WINDOW)
+    assert capped.elastic == STALL_WINDOW and not capped.stalled  # the cap stopped it, not the stall test
+    for bad in ({"stall_window": -1}, {"stall_window": 1.5}, {"stall_fraction": 1.0}, {"stall_floor": -1e-3}):
+        with pytest.raises(ValueError, match=f"LdpConfig.{next(iter(bad))} = "):
+            LdpConfig(**bad)
 
 
 def test_an_elastic_qp_beyond_its_capacity_is_reported_and_not_taken():
