@@ -78,7 +78,8 @@ reaches such a plateau (a point of least violation within the radius). Chosen on
 and first-refinement P1b lanes with elastic steps of benchmarks/throughput.py's 256 cases (AMD
 EPYC, session 42): the 52 that never start took 1035 elastic steps, of which the rule leaves out
 369; no lane that starts is stopped (windows 2 and 4, fractions 0.01 and 0.1, floors to 1e-2 tried:
-a window of 2 stops lanes that start, 4 leaves out fewer steps)."""
+a window of 2 stops lanes that start, 4 leaves out fewer steps). Off by default
+(LdpConfig.stall_window): see there."""
 
 ELASTIC_SLOTS = 32
 """Relaxed rows an elastic QP's active set may hold beyond the n + 1 of a least-distance QP (its
@@ -108,8 +109,12 @@ class LdpConfig:
     growth: float = GROWTH
     settled: float = SETTLED
     elastic_slots: int = ELASTIC_SLOTS
-    stall_window: int = STALL_WINDOW
-    """0: no stall test (the elastic steps run to max_elastic)."""
+    stall_window: int = 0
+    """0 (the default): no stall test, the elastic steps run to max_elastic; STALL_WINDOW (3) turns it
+    on. Off by default since the test suite found Task 2's P2b at its first sample set (every row
+    carried, as the IPM takes it) stalling after 3 elastic steps, where without the test a start
+    follows 7 (its first steps, at the small first radius, barely lower the violation): the rule
+    needs a guard for that before it can be the planner's (session 42)."""
     stall_fraction: float = STALL_FRACTION
     stall_floor: float = STALL_FLOOR
     quasi_newton: bool = True
