@@ -449,8 +449,8 @@ def steps(linearize, x0, w, xbar, lo, hi, row_scale=None, row_ok=None, cfg: LdpC
     def violation(v, rows):  # ρ Σ min(0, v)² over the rows (v: scaled values)
         return cfg.rho * jnp.sum(jnp.where(rows, jnp.minimum(v, 0.0), 0.0) ** 2)
 
-    def elastic_objective(x_new, v, rows):  # Σ w (x' − x̄)² + ρ Σ min(0, v)²
-        return jnp.sum(w * (x_new - xbar) ** 2) + violation(v, rows)
+    def elastic_objective(x_new, v, rows, viol=None):  # Σ w (x' − x̄)² + ρ Σ min(0, v)² (viol: that sum, known)
+        return jnp.sum(w * (x_new - xbar) ** 2) + (violation(v, rows) if viol is None else viol)
     if cfg.quasi_newton:  # the model's state (`_bfgs`)
         init.update(metric=jnp.diag(jnp.asarray(w, jnp.float64)), x_prev=x0, jtmu_prev=jnp.zeros(n), stable=False,
                     modeled=False)
@@ -459,7 +459,8 @@ def steps(linearize, x0, w, xbar, lo, hi, row_scale=None, row_ok=None, cfg: LdpC
         x = st["x"]
         g, J = linearize(x)
         # the radius as a trust region's: the last elastic step's actual against predicted reduction
-        phi = elastic_objective(x, c * g, counts)
+        v = violation(c * g, counts)  # the point's violation: φ's second term and the stall test's
+        phi = elastic_objective(x, c * g, counts, v)
         ratio = (st["phi"] - phi) / jnp.where(st["predicted"] > 0.0, st["predicted"], 1.0)
         after = (st["elastic"] > 0) & ~st["best"] & (st["predicted"] > 1e-10 * st["phi"])  # (not roundoff's)
         radius = jnp.where(after & (ratio > 0.75), jnp.minimum(cfg.radius_growth * st["radius"], cap),
@@ -470,7 +471,6 @@ def steps(linearize, x0, w, xbar, lo, hi, row_scale=None, row_ok=None, cfg: LdpC
         move = jnp.where(s.ok, jnp.max(jnp.abs(s.x - x)), jnp.inf)
         want_elastic = ~st["best"] & (~s.ok | ((st["elastic"] > 0) & (move > radius)))
         ne, W = st["elastic"], max(cfg.stall_window, 1)  # the stall test: v against v stall_window steps ago
-        v = violation(c * g, counts)
         stalled = (want_elastic & (cfg.stall_window > 0) & (ne >= cfg.stall_window) & (ne < cfg.max_elastic)
                    & (v > (1.0 - cfg.stall_fraction) * st["vhist"][ne % W]) & (v > cfg.stall_floor * st["v_first"]))
         do_elastic = want_elastic & (ne < cfg.max_elastic) & ~stalled
