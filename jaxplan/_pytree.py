@@ -3,6 +3,8 @@
 import dataclasses
 
 import jax
+import jax.numpy as jnp
+import numpy as onp
 
 
 def pytree_dataclass(cls):
@@ -29,3 +31,21 @@ def static(**kwargs):
 def replace(obj, **changes):
     """A copy of a frozen pytree dataclass with some fields changed."""
     return dataclasses.replace(obj, **changes)
+
+
+def array_module(*values):
+    """numpy where every value is concrete (host work: no device op per array), jax.numpy where one
+    is traced (a posing differentiated or under jit)."""
+    return jnp if any(isinstance(v, jax.core.Tracer) for v in values) else onp
+
+
+def canonical(data):
+    """The pytree with every leaf a strongly typed jax array of its dtype, so that Python scalars,
+    numpy arrays and weakly typed values (e.g. `jnp.asarray(0.4)`) never cause a second trace; the
+    leaves to convert go to the device in one device_put (a third of the time of a jnp.asarray per
+    leaf); tracers stay as they are."""
+    leaves, treedef = jax.tree_util.tree_flatten(data)
+    todo = [i for i, a in enumerate(leaves) if not isinstance(a, jax.Array) or getattr(a, "weak_type", False)]
+    for i, a in zip(todo, jax.device_put([onp.asarray(leaves[i]) for i in todo])):
+        leaves[i] = a
+    return jax.tree_util.tree_unflatten(treedef, leaves)

@@ -10,7 +10,7 @@ import jax.numpy as jnp
 import numpy as onp
 
 from ._jvp import variable_rule
-from ._pytree import pytree_dataclass
+from ._pytree import array_module, canonical, pytree_dataclass
 
 COLLISION_MODELS = ("box", "inscribed", "enclosing")
 """How a box enters the model: `box` its exact distance (the default: no leaks), `inscribed` the
@@ -32,8 +32,7 @@ def rpy_matrix(rpy):
 
     rpy (..., 3) rad = (roll about z, pitch about y, yaw about x).
     """
-    # numpy for host data (a scene's boxes and targets: no device op per call), jnp where traced
-    xp = jnp if isinstance(rpy, jax.Array) else onp
+    xp = array_module(rpy)  # numpy for host data (a scene's boxes and targets: no device op per call)
     rpy = xp.asarray(rpy, dtype=float)
     r, p, y = rpy[..., 0], rpy[..., 1], rpy[..., 2]
     cr, sr, cp, sp, cy, sy = xp.cos(r), xp.sin(r), xp.cos(p), xp.sin(p), xp.cos(y), xp.sin(y)
@@ -69,13 +68,14 @@ class Boxes:
 def make_boxes(center, rotation, size, model: str = "box") -> Boxes:
     """Boxes (centres mm, rotations, full sizes mm) for a collision model (COLLISION_MODELS)."""
     check_collision(model)
-    center = jnp.asarray(center)
-    return Boxes(
+    xp = array_module(center, rotation, size)  # built on the host where concrete, then one transfer
+    center = xp.asarray(center, xp.float64)
+    return canonical(Boxes(
         center=center,
-        rotation=jnp.asarray(rotation),
-        half_size=0.5 * jnp.asarray(size),
-        scale=jnp.full(center.shape[:-1], ELLIPSOID_SIZES.get(model, 1.0)),
-    )
+        rotation=xp.asarray(rotation, xp.float64),
+        half_size=0.5 * xp.asarray(size, xp.float64),
+        scale=xp.full(center.shape[:-1], ELLIPSOID_SIZES.get(model, 1.0)),
+    ))
 
 
 def mm(A, B):

@@ -55,7 +55,7 @@ import numpy as onp
 
 from . import nlp
 from .exported import Exported
-from ._pytree import pytree_dataclass
+from ._pytree import array_module, pytree_dataclass
 from .solution import Solution
 
 RUNNING = -50
@@ -421,7 +421,7 @@ def make_start(p, x0, cfg: IpmConfig, mu_init=None, z0=None, zl0=None, zu0=None)
     """The Start of x0 (and, for a primal–dual start, row multipliers z0 and bound multipliers zl0,
     zu0, 0 where not given) with cfg's μ_0 (or mu_init) and pushes."""
     # numpy on the host (a batch stacks them there: no device op per leaf), jnp where traced
-    xp = jnp if any(isinstance(v, jax.core.Tracer) for v in (x0, z0, zl0, zu0, mu_init)) else onp
+    xp = array_module(x0, z0, zl0, zu0, mu_init)
     f64 = xp.float64
     zeros = lambda k, v: xp.zeros(k, f64) if v is None else xp.asarray(v, f64)  # noqa: E731
     return Start(x=xp.asarray(x0, f64), z=zeros(p.layout.m, z0), zl=zeros(p.n, zl0), zu=zeros(p.n, zu0),

@@ -24,19 +24,8 @@ import jax
 import jax.numpy as jnp
 import numpy as onp
 
-from ._pytree import pytree_dataclass, static
+from ._pytree import array_module, canonical, pytree_dataclass, static
 from .exported import Exported, function_name, kept_value, shape_key, stable_structure  # noqa: F401  (shape_key: nlp.shape_key)
-
-
-def canonical(data):
-    """The data pytree with every leaf a strongly typed array of its dtype, so that Python scalars
-    and weakly typed values (e.g. `jnp.asarray(0.4)`) never cause a second trace."""
-    leaves, treedef = jax.tree_util.tree_flatten(data)
-    todo = [i for i, a in enumerate(leaves) if not isinstance(a, jax.Array) or getattr(a, "weak_type", False)]
-    # one device_put of every leaf to convert (a third of the time of a jnp.asarray per leaf)
-    for i, a in zip(todo, jax.device_put([onp.asarray(leaves[i]) for i in todo])):
-        leaves[i] = a
-    return jax.tree_util.tree_unflatten(treedef, leaves)
 
 
 @dataclasses.dataclass(frozen=True)
@@ -144,7 +133,7 @@ def _row_counts(groups, data) -> list:
     for grp in groups:
         LAYOUT_TRACES[getattr(grp.fn, "__name__", type(grp.fn).__name__)] += 1
         z = jax.ShapeDtypeStruct((len(grp.cols),), jnp.float64)
-        _, rows = jax.eval_shape(lambda zz, g=grp: g.fn(zz, data), z)
+        _, rows = jax.eval_shape(grp.fn, z, data)
         out.append([int(onp.prod(r.shape)) for r in rows])
     return out
 
@@ -269,17 +258,19 @@ def restrict(p: Program, keep, fraction: float | None = None):
 def program(n: int, groups, data, lower, upper, row_mask=None, row_scale=None, distance=None) -> Program:
     """Pose a program: the layout from `groups` and the data's shapes; row_mask default all rows,
     row_scale default ones; every leaf canonical (strongly typed), so values never retrace."""
-    data = canonical(data)
     layout = make_layout(n, groups, data)
     m = layout.m
-    mask = jnp.ones(m, bool) if row_mask is None else jnp.asarray(row_mask, bool)
-    scale = jnp.ones(m) if row_scale is None else jnp.asarray(row_scale, jnp.float64)
+    xp = array_module(lower, upper, row_mask, row_scale, *(() if distance is None or isinstance(distance, Distance)
+                                                             else distance))
+    mask = xp.ones(m, bool) if row_mask is None else xp.asarray(row_mask, bool)
+    scale = xp.ones(m) if row_scale is None else xp.asarray(row_scale, xp.float64)
     if mask.shape != (m,) or scale.shape != (m,):
         raise ValueError(f"row_mask and row_scale: expected shape ({m},), got {mask.shape} and {scale.shape}")
     if distance is not None and not isinstance(distance, Distance):
-        distance = Distance(*(jnp.asarray(a, jnp.float64) for a in distance))
-    return Program(data, jnp.asarray(lower, jnp.float64), jnp.asarray(upper, jnp.float64), mask, scale,
-                   distance, layout)
+        distance = Distance(*(xp.asarray(a, xp.float64) for a in distance))
+    # the host's values (numpy) typed and transferred together: one device_put, not one op per array
+    leaves = canonical((data, xp.asarray(lower, xp.float64), xp.asarray(upper, xp.float64), mask, scale, distance))
+    return Program(*leaves, layout)
 
 
 # --------------------------------------------------------------------------- pure evaluators

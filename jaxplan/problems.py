@@ -27,9 +27,9 @@ import jax.numpy as jnp
 import numpy as onp
 
 from . import kinematics as K
-from ._pytree import pytree_dataclass, static
+from ._pytree import array_module, pytree_dataclass, static
 from .geometry import Boxes, sphere_solid_clearance, sphere_sphere_clearance, torso_clearance
-from .nlp import Group, Program, placed, program, pushed
+from .nlp import Group, Program, canonical, placed, program, pushed
 from .robot import Robot, SphereRadii, arm_slice
 from .trajectory import Boundary, basis, bounce_profile, coefficients, evaluate
 
@@ -223,7 +223,7 @@ def final_posture(x, d: FinalData):
 
 def _final_ref(d: FinalData):
     """θ_ref of P#a's 14 variables (both arms' joints of q_ref)."""
-    return jnp.concatenate([d.q_ref[arm_slice(0)], d.q_ref[arm_slice(1)]])
+    return array_module(d.q_ref).concatenate([d.q_ref[arm_slice(0)], d.q_ref[arm_slice(1)]])
 
 
 def _final_objective(x, d: FinalData):
@@ -289,7 +289,7 @@ def final_program(d: FinalData, lo, hi, row_scaling: dict | None = None) -> Prog
     mask = onp.ones(p.m, bool)
     for a, b in p.layout.family_slices["obstacles"]:
         mask[a:b] = obstacle_row_on(d.arms)
-    return _scaled(dataclasses.replace(p, row_mask=jnp.asarray(mask)), row_scaling)
+    return _with_rows(p, mask, row_scaling)
 
 
 def obstacle_row_on(ad: ArmsData) -> onp.ndarray:
@@ -314,15 +314,27 @@ def hand_program(p: Program) -> Program:
 
 
 def _scaled(p: Program, table: dict | None) -> Program:
-    if not table:
+    """p with per-family row scale factors (None or empty: as it is)."""
+    return _with_rows(p, None, table)
+
+
+def _with_rows(p: Program, mask, table: dict | None) -> Program:
+    """p with another row mask (m,) bool (None: its own) and per-family row scale factors (None or
+    empty: its own scale), both typed and transferred in one device_put."""
+    if mask is None and not table:
         return p
-    return dataclasses.replace(p, row_scale=jnp.asarray(p.layout.family_vector(table)))
+    mask = p.row_mask if mask is None else mask
+    scale = p.row_scale if not table else onp.asarray(p.layout.family_vector(table), float)
+    mask, scale = canonical((array_module(mask).asarray(mask, bool), scale))
+    return dataclasses.replace(p, row_mask=mask, row_scale=scale)
 
 
 def final_bounds(robot: Robot, spacer: float = 0.0):
     """Bounds of the 14 P#a variables: the arm joint limits shrunk by `spacer` rad."""
-    lo = jnp.concatenate([robot.q_min[arm_slice(s)] for s in (0, 1)]) + spacer
-    hi = jnp.concatenate([robot.q_max[arm_slice(s)] for s in (0, 1)]) - spacer
+    xp = array_module(robot.q_min, robot.q_max, spacer)
+    q_min, q_max = xp.asarray(robot.q_min), xp.asarray(robot.q_max)
+    lo = xp.concatenate([q_min[arm_slice(s)] for s in (0, 1)]) + spacer
+    hi = xp.concatenate([q_max[arm_slice(s)] for s in (0, 1)]) - spacer
     return lo, hi
 
 
@@ -374,8 +386,10 @@ def theta_b_from_x(x, theta_0, free_hands: bool):
 
 
 def x_from_theta(theta, free_hands: bool):
-    """P#b variables from a posture (22,) (host side): arm joints [and (F1, F3)] of each arm."""
-    return onp.asarray(theta, dtype=float)[_x_of_theta(free_hands)]
+    """P#b variables from a posture (22,): arm joints [and (F1, F3)] of each arm (numpy where theta
+    is concrete, `array_module`)."""
+    xp = array_module(theta)
+    return xp.asarray(theta, xp.float64)[_x_of_theta(free_hands)]
 
 
 def _samples_min_jerk(d: BounceData):
@@ -389,7 +403,7 @@ def _samples_min_jerk(d: BounceData):
 
 def _bounce_objective(x, d: BounceData):
     """f = Σλ(x_0 − x)², x_0 the variables of θ_0."""
-    return jnp.sum(d.lam * (x_from_theta_jnp(d.boundary.theta_0, d.free_hands) - x) ** 2)
+    return jnp.sum(d.lam * (x_from_theta(d.boundary.theta_0, d.free_hands) - x) ** 2)
 
 
 def _bounce_postures(x, d: BounceData):
@@ -590,11 +604,6 @@ def _x_of_theta(free_hands: bool) -> onp.ndarray:
     return onp.r_[0:7, 8, 10, 11:18, 19, 21] if free_hands else onp.r_[0:7, 11:18]
 
 
-def x_from_theta_jnp(theta, free_hands: bool):
-    """P#b variables from a posture (22,): arm joints [and (F1, F3)] of each arm."""
-    return jnp.asarray(theta)[_x_of_theta(free_hands)]
-
-
 OWN_TARGET_SCHEDULE = (0.8, 0.95)  # ε_own: ζ until 80 % of the samples, ζ/100 until 95 %, 0 after
 
 
@@ -641,11 +650,9 @@ def bounce_program(d: BounceData, lo, hi, num_real: int, own_rows, row_scaling: 
     """P#b posed: f = Σλ(x_0 − x)² (x_0 the variables of θ_0), its rows at d.taus (the first
     `num_real` real, the rest padding), bounds and per-family row scale factors."""
     n = bounce_num_vars(d.free_hands)
-    x_bar = x_from_theta_jnp(d.boundary.theta_0, d.free_hands)
+    x_bar = x_from_theta(d.boundary.theta_0, d.free_hands)
     p = program(n, [BOUNCE_GROUPS[n]], d, lo, hi, distance=(d.lam, x_bar))
-    p = dataclasses.replace(p, row_mask=jnp.asarray(bounce_row_mask(p.layout, d.arms, num_real, len(d.taus),
-                                                                    own_rows)))
-    return _scaled(p, row_scaling)
+    return _with_rows(p, bounce_row_mask(p.layout, d.arms, num_real, len(d.taus), own_rows), row_scaling)
 
 
 @jax.jit
@@ -744,7 +751,7 @@ def repose(p: Program, **values) -> Program:
             d = dataclasses.replace(d, eps_tar=eps_tar, eps_own=factor * eps_tar)
         bd = d.boundary
         lower, upper = bounce_bounds(d, d.robot)
-        distance = dataclasses.replace(p.distance, w=d.lam, x_bar=x_from_theta_jnp(bd.theta_0, d.free_hands))
+        distance = dataclasses.replace(p.distance, w=d.lam, x_bar=x_from_theta(bd.theta_0, d.free_hands))
     if "obstacle_center" in v:
         d = dataclasses.replace(d, arms=_moved_obstacles(d.arms, _full(d.arms.obstacles.center,
                                                                         v["obstacle_center"])))

@@ -14,7 +14,6 @@ import dataclasses
 import math
 import time
 
-import jax.numpy as jnp
 import numpy as onp
 
 from . import ipm, ipopt
@@ -150,7 +149,7 @@ class TaskPlanner:
             R = tgt.rotation
             gp.append(point), gx.append(R[:, 0]), gz.append(R[:, 2])
         d = P.FinalData(
-            robot=self.robot, q_ref=jnp.asarray(q_ref), q_hand=jnp.asarray(q_hand),
+            robot=self.robot, q_ref=onp.asarray(q_ref, float), q_hand=onp.asarray(q_hand, float),
             lam=onp.full(14, float(p["lambda"])), arms=ad, goal_pos=onp.array(gp, float),
             goal_x=onp.array(gx, float), goal_z=onp.array(gz, float),
             d_ho=onp.array([self.world.hands[s]["d_ho"] for s in (0, 1)], float),
@@ -174,7 +173,7 @@ class TaskPlanner:
         fam = prog.layout.family_values(onp.where(mask, sol.g, onp.inf))
         slack = {k: float(v.min()) for k, v in fam.items() if v.size and onp.isfinite(v.min())}
         slack["joint_limits"] = float(min(onp.min(x - lo), onp.min(hi - x)))
-        q = onp.asarray(P.final_posture(jnp.asarray(x), d))
+        q = onp.asarray(P.final_posture(x, d))
         result = _result(name, "P#a", 14, None, 0, int(mask.sum()), solved, int(sol.iterations), solved.stats,
                          slack, ad.exact_boxes, self.hand_errors(q, d))
         return result, d, q
@@ -198,14 +197,14 @@ class TaskPlanner:
     def bounce_data(self, p, ad, q0, qf, free_hands, taus, own_schedule, num_real=None):
         """BounceData at sample times `taus` (the first `num_real` are real, the rest padding)."""
         N_t = p["N_t"]
-        bd = static_boundary(jnp.asarray(q0), jnp.asarray(qf), jnp.asarray(q0), p["T"], p["t_b"])
+        bd = static_boundary(q0, qf, q0, p["T"], p["t_b"])
         taus = onp.asarray(taus, dtype=float)
         N = len(taus)
         own = own_schedule is not None and ad.own_target_on
         eps = P.own_margin(taus, N_t, float(p["zeta_tar"]), own_schedule) if own else onp.zeros(N)
         own_rows = onp.full(N, own)
         d = P.BounceData(
-            robot=self.robot, boundary=bd, taus=jnp.asarray(taus),
+            robot=self.robot, boundary=bd, taus=taus,
             lam=onp.full(P.bounce_num_vars(free_hands), float(p["lambda"])), arms=ad,
             eps_obs=onp.full(N, float(p["zeta_obs"])), eps_tar=onp.full(N, float(p["zeta_tar"])),
             psi=onp.full(N, float(p["psi"])), eps_own=onp.asarray(eps, float),
@@ -298,8 +297,7 @@ class TaskPlanner:
                     tgt = grasp_target[s]
                     obj = world[own_names[s]]
                     grasp_rel[s] = tuple(onp.asarray(a) for a in K.object_in_hand(
-                        jnp.asarray(tgt.position), jnp.asarray(tgt.rotation), jnp.asarray(obj.position),
-                        jnp.asarray(obj.rotation), self.world.hands[s]["d_ho"]))
+                        tgt.position, tgt.rotation, obj.position, obj.rotation, self.world.hands[s]["d_ho"]))
                 obstacles = [b for n, b in world.items() if n not in own_names]
                 ad = self.world.arms_data(radii, list(world.values()), obstacles, carried=grasp_rel)
                 q_hand_pre = q_hand_final = onp.stack([self.world.hands[s]["closed"] for s in (0, 1)])
@@ -349,7 +347,7 @@ class TaskPlanner:
                                    exempt=exempt, carried_names=tuple(own_names) if carrying else (),
                                    **ctx_base)
                 stages.append(Stage(mi + 1, "retreat", t, static_boundary(
-                    jnp.asarray(q_start), jnp.asarray(q_lead), jnp.asarray(q_start), p["T_approach"], p["t_b"]),
+                    q_start, q_lead, q_start, p["T_approach"], p["t_b"]),
                     "paper", chk, p["N_t"]))
                 t += p["T_approach"]
                 q_plan0 = q_lead
@@ -384,7 +382,7 @@ class TaskPlanner:
                                    exempt=exempt, carried_names=tuple(own_names) if carrying else (),
                                    **ctx_base)
                 stages.append(Stage(mi + 1, "approach", t, static_boundary(
-                    jnp.asarray(q), jnp.asarray(q_fin), jnp.asarray(q), p["T_approach"], p["t_b"]),
+                    q, q_fin, q, p["T_approach"], p["t_b"]),
                     "paper", chk, p["N_t"]))
                 t += p["T_approach"]
                 q = q_fin.copy()

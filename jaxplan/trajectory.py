@@ -13,7 +13,7 @@ import jax
 import jax.numpy as jnp
 import numpy as onp
 
-from ._pytree import pytree_dataclass
+from ._pytree import array_module, canonical, pytree_dataclass
 
 BOUNCE_KINDS = ("paper", "hump")
 _TINY = 1e-12  # τ is clamped to [_TINY, 1] inside the bounce term's derivatives (τ^ϑ at 0)
@@ -36,12 +36,13 @@ class Boundary:
 
 def static_boundary(theta_0, theta_f, theta_b, T=1.0, t_b=0.5) -> Boundary:
     """A movement that starts and ends at rest (ω and α zero at both ends), as in the paper's tasks."""
-    z = jnp.asarray(onp.zeros(onp.shape(theta_0)))  # a transfer, not a compiled kernel
-    return Boundary(
-        jnp.asarray(theta_0, dtype=jnp.float64), jnp.asarray(theta_f, dtype=jnp.float64),
-        jnp.asarray(theta_b, dtype=jnp.float64), z, z, z, z,
-        jnp.asarray(T, dtype=jnp.float64), jnp.asarray(t_b, dtype=jnp.float64),
-    )
+    xp = array_module(theta_0, theta_f, theta_b, T, t_b)  # built on the host where concrete, then one transfer
+    z = xp.zeros(onp.shape(theta_0))
+    return canonical(Boundary(
+        xp.asarray(theta_0, dtype=xp.float64), xp.asarray(theta_f, dtype=xp.float64),
+        xp.asarray(theta_b, dtype=xp.float64), z, z, z, z,
+        xp.asarray(T, dtype=xp.float64), xp.asarray(t_b, dtype=xp.float64),
+    ))
 
 
 def coefficients(bd: Boundary):

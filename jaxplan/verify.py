@@ -9,7 +9,6 @@ and δ; and that every problem was solved with its rows within problems.ROW_TOLE
 
 
 import jax
-import jax.numpy as jnp
 import numpy as onp
 
 from . import geometry as G
@@ -109,7 +108,7 @@ def box_clearances(spheres, boxes) -> onp.ndarray:
     s = onp.asarray(spheres, float).reshape(-1, 4)
     k = len(s)  # padded to a power of two: one program serves many sample counts
     s = s[padded(onp.arange(k))]
-    return onp.asarray(_box_clearances(jnp.asarray(s), b))[:, :k]
+    return onp.asarray(_box_clearances(s, b))[:, :k]
 
 
 def true_distances(S, ctx, method: str = "trimesh"):

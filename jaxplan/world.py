@@ -4,11 +4,11 @@ both arms for a movement, carried objects and the exemptions of intended contact
 
 import dataclasses
 
-import jax.numpy as jnp
 import numpy as onp
 
 from . import kinematics as K
 from . import problems as P
+from ._pytree import canonical
 from .geometry import rpy_from_matrix
 from .robot import Robot, SphereRadii
 from .scene import Box, boxes_pytree
@@ -49,7 +49,7 @@ def sphere_radii(mv_radii) -> SphereRadii:
     """SphereRadii of both arms from a movement's radii [(arm (4,), finger), (arm, finger)] (mm)."""
     arm = onp.stack([onp.asarray(mv_radii[s][0]) for s in (0, 1)])
     fingers = onp.stack([onp.full((4, 3), mv_radii[s][1]) for s in (0, 1)])
-    return SphereRadii(jnp.asarray(arm), jnp.asarray(fingers))
+    return canonical(SphereRadii(arm, fingers))
 
 
 def moved(box: Box, T_new_old_R, p_old_t, p_new_t) -> Box:
@@ -135,16 +135,16 @@ class World:
         else:
             cp, cR = onp.zeros((2, 3)), onp.tile(onp.eye(3), (2, 1, 1))
             offsets, radius = onp.zeros((2, 0, 3)), onp.zeros(2)
-        return P.ArmsData(
+        return canonical(P.ArmsData(  # built on the host, then one transfer
             radii=params_radii, obstacles=boxes_pytree(list(obstacles), kind),
             other_target=boxes_pytree(list(other) if other_on else [dummy, dummy], kind),
             own_target=boxes_pytree(list(own) if own_on else [dummy, dummy], kind),
-            carried_p=jnp.asarray(cp), carried_R=jnp.asarray(cR), carried_offsets=jnp.asarray(offsets),
-            carried_radius=jnp.asarray(radius), obstacle_index=jnp.asarray(index),
-            obstacle_on=jnp.asarray(on), other_target_on=other_on,
+            carried_p=onp.asarray(cp, float), carried_R=onp.asarray(cR, float),
+            carried_offsets=onp.asarray(offsets, float), carried_radius=onp.asarray(radius, float),
+            obstacle_index=index, obstacle_on=on, other_target_on=other_on,
             own_target_on=own_on, exact_boxes=kind == "box",
-            exempt_from=jnp.asarray(onp.full((2, len(obstacles)), NOT_EXEMPT, dtype=onp.int32)),
-        )
+            exempt_from=onp.full((2, len(obstacles)), NOT_EXEMPT, dtype=onp.int32),
+        ))
 
     @staticmethod
     def exempted(ad: P.ArmsData, obstacles, exempt) -> P.ArmsData:
@@ -154,7 +154,7 @@ class World:
             for i, b in enumerate(obstacles):
                 if b.name == name:
                     first[side, i] = min(first[side, i], k)
-        return dataclasses.replace(ad, exempt_from=jnp.asarray(first))
+        return dataclasses.replace(ad, exempt_from=canonical(first))
 
     def placed(self, side: int) -> Box:
         """The object of `side` at its place pose."""
