@@ -71,15 +71,20 @@ lanes start (README, "The planner")."""
 STALL_WINDOW = 3
 STALL_FRACTION = 0.05
 STALL_FLOOR = 1e-3
-"""The elastic steps stop (no start, as after MAX_ELASTIC) where the violation v = ρ Σ min(0, c g)² of
-the point fell by less than STALL_FRACTION over the last STALL_WINDOW elastic steps while still above
-STALL_FLOOR times its value at the first: a lane whose linearization does not become consistent
-reaches such a plateau (a point of least violation within the radius). Chosen on the 94 first-set
-and first-refinement P1b lanes with elastic steps of benchmarks/throughput.py's 256 cases (AMD
-EPYC, session 42): the 52 that never start took 1035 elastic steps, of which the rule leaves out
-369; no lane that starts is stopped (windows 2 and 4, fractions 0.01 and 0.1, floors to 1e-2 tried:
-a window of 2 stops lanes that start, 4 leaves out fewer steps). Off by default
-(LdpConfig.stall_window): see there."""
+STALL_FROM = 6
+"""The elastic steps stop (no start, as after MAX_ELASTIC) where, from the STALL_FROM-th elastic step
+on, the violation v = ρ Σ min(0, c g)² of the point fell by less than STALL_FRACTION over the last
+STALL_WINDOW elastic steps while still above STALL_FLOOR times its value at the first: a lane whose
+linearization does not become consistent reaches such a plateau (a point of least violation within
+the radius). The first steps are left out: at the first radius a step may raise φ (Task 2's P2b at
+its first sample set, every row carried: 5 steps at ELASTIC_RADIUS, v 3.45e8 → 3.49e8 → 3.41e8,
+then the radius grows and a start follows after 13). Chosen on the 94 first-set and
+first-refinement P1b lanes with elastic steps of benchmarks/throughput.py's 256 cases and that P2b
+(AMD EPYC, sessions 42–43): the 52 that never start took 1035 elastic steps, of which the rule
+leaves out 419; no lane that starts is stopped (over their windows from step 6 on v fell to at most
+0.76 of its value; from step 5 on the P2b's to 0.93, so 6). Windows 2 and 4, fractions 0.1,
+floors to 1e-2, the test only at the largest radius tried: a window of 2 stops lanes that start
+unless the test waits for the largest radius, which leaves out 270 steps; 4 leaves out 330."""
 
 ELASTIC_SLOTS = 32
 """Relaxed rows an elastic QP's active set may hold beyond the n + 1 of a least-distance QP (its
@@ -109,14 +114,13 @@ class LdpConfig:
     growth: float = GROWTH
     settled: float = SETTLED
     elastic_slots: int = ELASTIC_SLOTS
-    stall_window: int = 0
-    """0 (the default): no stall test, the elastic steps run to max_elastic; STALL_WINDOW (3) turns it
-    on. Off by default since the test suite found Task 2's P2b at its first sample set (every row
-    carried, as the IPM takes it) stalling after 3 elastic steps, where without the test a start
-    follows 7 (its first steps, at the small first radius, barely lower the violation): the rule
-    needs a guard for that before it can be the planner's (session 42)."""
+    stall_window: int = STALL_WINDOW
+    """The stall test's window (STALL_WINDOW); 0: no stall test, the elastic steps run to max_elastic
+    (the default of session 42, where the test had no stall_from)."""
     stall_fraction: float = STALL_FRACTION
     stall_floor: float = STALL_FLOOR
+    stall_from: int = STALL_FROM
+    """The elastic step from which the stall test applies (at least stall_window)."""
     quasi_newton: bool = True
     """The least-distance QPs model the Lagrangian's curvature by damped BFGS (`steps`), not by the
     objective's alone (Gauss–Newton)."""
@@ -129,6 +133,8 @@ class LdpConfig:
             raise ValueError(f"LdpConfig.stall_fraction = {self.stall_fraction!r}: expected a number in (0, 1)")
         if not self.stall_floor >= 0.0:
             raise ValueError(f"LdpConfig.stall_floor = {self.stall_floor!r}: expected a number >= 0")
+        if isinstance(self.stall_from, bool) or not isinstance(self.stall_from, int) or self.stall_from < 0:
+            raise ValueError(f"LdpConfig.stall_from = {self.stall_from!r}: expected an integer >= 0")
 
 
 # --------------------------------------------------------------------------- NNLS (Lawson & Hanson)
@@ -471,7 +477,8 @@ def steps(linearize, x0, w, xbar, lo, hi, row_scale=None, row_ok=None, cfg: LdpC
         move = jnp.where(s.ok, jnp.max(jnp.abs(s.x - x)), jnp.inf)
         want_elastic = ~st["best"] & (~s.ok | ((st["elastic"] > 0) & (move > radius)))
         ne, W = st["elastic"], max(cfg.stall_window, 1)  # the stall test: v against v stall_window steps ago
-        stalled = (want_elastic & (cfg.stall_window > 0) & (ne >= cfg.stall_window) & (ne < cfg.max_elastic)
+        stalled = (want_elastic & (cfg.stall_window > 0) & (ne >= max(cfg.stall_window, cfg.stall_from))
+                   & (ne < cfg.max_elastic)
                    & (v > (1.0 - cfg.stall_fraction) * st["vhist"][ne % W]) & (v > cfg.stall_floor * st["v_first"]))
         do_elastic = want_elastic & (ne < cfg.max_elastic) & ~stalled
 

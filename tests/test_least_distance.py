@@ -7,7 +7,7 @@ import numpy as onp
 import pytest
 
 from jaxplan import ipopt, least_distance, nlp, strategies
-from jaxplan.least_distance import MAX_ELASTIC, LdpConfig
+from jaxplan.least_distance import MAX_ELASTIC, STALL_FROM, LdpConfig
 from jaxplan.nlp import Group, program
 
 ldp_step = jax.jit(least_distance.ldp_step)
@@ -238,7 +238,8 @@ def test_least_distance_steps_of_lanes_together_equal_each_alone(monkeypatch):
     assert len(three) == 3
     assert len({st.steps for st, _ in both}) >= 3
     assert both[2][0].elastic > 0 and both[2][1] is not None and abs(onp.linalg.norm(both[2][0].x) - 1.0) < 1e-6
-    assert both[3][1] is None and both[3][0].steps == 0 and both[3][0].elastic == MAX_ELASTIC
+    assert both[3][1] is None and both[3][0].steps == 0 and both[3][0].stalled
+    assert STALL_FROM <= both[3][0].elastic < MAX_ELASTIC  # the stall test stopped it
     assert not any(st.failed for st, _ in both)
     assert both[5][1].mult_g[1] == 0.0 and both[4][1].mult_g[1] > 0.0  # the masked row has none
     for p, x0, c, (st, sol) in zip(programs, x0s, scales, both):
@@ -341,9 +342,10 @@ def test_the_elastic_radius_grows_where_its_model_predicts_well_and_shrinks_wher
     x ≥ 1 is linear, each step's reduction of the elastic objective the predicted one: the radius
     doubles, 0.1 → 0.2 → 0.4 (max_radius); then the row's value stops changing (a scripted
     linearization): the reduction is none of the predicted, the radius halves back to 0.1 and
-    stays there (the stall test off, the default). With it (stall_window 3) the steps stop where the
-    violation has not fallen over 3 of them, no start. Without the scripted stall the steps reach
-    x = 1 in 4 elastic steps instead of 10."""
+    stays there (the stall test off: stall_window 0). With it (stall_window 3, from the first step
+    on) the steps stop where the violation has not fallen over 3 of them, no start; by default
+    (from elastic step STALL_FROM on) at that step. Without the scripted stall the steps reach x = 1
+    in 4 elastic steps instead of 10."""
     calls = []
 
     def linearize(z, stall=True):
@@ -356,13 +358,17 @@ def test_the_elastic_radius_grows_where_its_model_predicts_well_and_shrinks_wher
 
     box = (-10 * onp.ones(1), 10 * onp.ones(1))
     st = sequential_ldp(linearize, onp.zeros(1), onp.ones(1), onp.zeros(1), *box, radius=0.1, max_radius=0.4,
-                        max_elastic=8)
+                        max_elastic=8, stall_window=0)
     onp.testing.assert_allclose(onp.diff(onp.array(calls)[:, 0]), [0, 0.1, 0.2, 0.4, 0.2, 0.1, 0.1, 0.1], atol=1e-10)
     assert st.elastic == 8 and not st.started and not st.stalled
     calls.clear()
     st = sequential_ldp(linearize, onp.zeros(1), onp.ones(1), onp.zeros(1), *box, radius=0.1, max_radius=0.4,
-                        max_elastic=8, stall_window=3)
+                        max_elastic=8, stall_window=3, stall_from=0)
     assert st.stalled and not st.started and st.elastic == 5  # v = 0.81ρ before step 5, as before step 2
+    calls.clear()
+    st = sequential_ldp(linearize, onp.zeros(1), onp.ones(1), onp.zeros(1), *box, radius=0.1, max_radius=0.4,
+                        max_elastic=8)
+    assert st.stalled and not st.started and st.elastic == STALL_FROM == 6
     calls.clear()
     st = sequential_ldp(lambda z: linearize(z, stall=False), onp.zeros(1), onp.ones(1), onp.zeros(1), *box,
                         radius=0.1, max_radius=0.4)
@@ -404,32 +410,30 @@ def test_elastic_step_is_the_relaxed_qps_solution_within_its_radius(seed):
 def test_a_linearization_inconsistent_everywhere_falls_back_to_the_plain_start():
     """|x| ≤ 0.5 keeps every point inside the unit circle: no elastic step finds a consistent
     linearization. The elastic steps reach the bound, where their violation stops falling: with the
-    stall test (LdpConfig.stall_window = STALL_WINDOW) they stall before MAX_ELASTIC, no start;
-    without it (the default) they run to MAX_ELASTIC to the same end. The solver then starts from x0
-    with its own options."""
-    from jaxplan.least_distance import STALL_WINDOW
+    stall test (the default) they stall before MAX_ELASTIC, no start; without it (stall_window 0)
+    they run to MAX_ELASTIC to the same end. The solver then starts from x0 with its own options."""
 
     xbar, x0, lo, hi = onp.zeros(2), onp.array([1e-3, 0.0]), -0.5 * onp.ones(2), 0.5 * onp.ones(2)
 
     def linearize(z):
         return onp.array([z @ z - 1.0]), 2.0 * z[None, :]
 
-    stalled = sequential_ldp(linearize, x0, onp.ones(2), xbar, lo, hi, stall_window=STALL_WINDOW)
-    assert stalled.stalled and not stalled.started and STALL_WINDOW <= stalled.elastic < MAX_ELASTIC
-    full = sequential_ldp(linearize, x0, onp.ones(2), xbar, lo, hi)  # the default: no stall test
+    stalled = sequential_ldp(linearize, x0, onp.ones(2), xbar, lo, hi)
+    assert stalled.stalled and not stalled.started and STALL_FROM <= stalled.elastic < MAX_ELASTIC
+    full = sequential_ldp(linearize, x0, onp.ones(2), xbar, lo, hi, stall_window=0)
     assert not full.stalled and not full.started and full.elastic == MAX_ELASTIC
     assert onp.array_equal(stalled.x, x0) and onp.array_equal(full.x, x0)
     solver = ipopt.IpoptSolver()
     res, stats = strategies.screened(solver, _outside_circle(xbar, bound=0.5), x0, None,
                                      onp.ones(1), warm=solver.warm_options, least_distance=True)
-    assert res.status != 0 and stats.ldp_steps == 0 and stats.elastic_steps == MAX_ELASTIC
-    assert not stats.elastic_stalled and not stats.elastic_failed
+    assert res.status != 0 and stats.ldp_steps == 0 and stats.elastic_steps == stalled.elastic
+    assert stats.elastic_stalled and not stats.elastic_failed
     assert stats.options["mu_init"] == ipopt.WARM_START["mu_init"]
     assert "warm_start_init_point" not in stats.options
-    capped = sequential_ldp(linearize, x0, onp.ones(2), xbar, lo, hi, max_elastic=STALL_WINDOW,
-                            stall_window=STALL_WINDOW)
-    assert capped.elastic == STALL_WINDOW and not capped.stalled  # the cap stopped it, not the stall test
-    for bad in ({"stall_window": -1}, {"stall_window": 1.5}, {"stall_fraction": 1.0}, {"stall_floor": -1e-3}):
+    capped = sequential_ldp(linearize, x0, onp.ones(2), xbar, lo, hi, max_elastic=STALL_FROM)
+    assert capped.elastic == STALL_FROM and not capped.stalled  # the cap stopped it, not the stall test
+    for bad in ({"stall_window": -1}, {"stall_window": 1.5}, {"stall_fraction": 1.0}, {"stall_floor": -1e-3},
+                {"stall_from": -1}, {"stall_from": True}):
         with pytest.raises(ValueError, match=f"LdpConfig.{next(iter(bad))} = "):
             LdpConfig(**bad)
 
@@ -464,8 +468,8 @@ def test_vectorized_lanes_equal_lanes_one_after_another():
     vec = least_distance.program_steps_lanes(P, x0s, c, live, vectorized=True)
     assert one.started.tolist() == vec.started.tolist() == [True, True, True, False, False]
     assert one.steps.tolist() == vec.steps.tolist() and one.elastic.tolist() == vec.elastic.tolist()
-    assert one.elastic[2] > 0 and one.elastic[3] == MAX_ELASTIC and one.steps[4] == one.elastic[4] == 0
-    assert one.stalled.tolist() == vec.stalled.tolist()
+    assert one.elastic[2] > 0 and STALL_FROM <= one.elastic[3] < MAX_ELASTIC and one.steps[4] == one.elastic[4] == 0
+    assert one.stalled.tolist() == vec.stalled.tolist() == [False, False, False, True, False]
     onp.testing.assert_allclose(vec.x, one.x, atol=1e-12)
     onp.testing.assert_allclose(vec.mult_g, one.mult_g, atol=1e-10)
 
