@@ -45,7 +45,8 @@ def canonical(data):
     leaves to convert go to the device in one device_put (a third of the time of a jnp.asarray per
     leaf); tracers stay as they are."""
     leaves, treedef = jax.tree_util.tree_flatten(data)
-    todo = [i for i, a in enumerate(leaves) if not isinstance(a, jax.Array) or getattr(a, "weak_type", False)]
+    todo = [i for i, a in enumerate(leaves) if not isinstance(a, jax.core.Tracer)
+            and (not isinstance(a, jax.Array) or getattr(a, "weak_type", False))]
     for i, a in zip(todo, jax.device_put([onp.asarray(leaves[i]) for i in todo])):
         leaves[i] = a
     return jax.tree_util.tree_unflatten(treedef, leaves)

@@ -103,6 +103,36 @@ def test_bounce_first_is_forward_mode(task, name):
     assert onp.abs(J - J0).max() <= 1e-12 * onp.abs(J0).max()
 
 
+def test_posed_programs_hold_typed_jax_arrays_built_on_the_host():
+    """Posing builds on the host (`_pytree.array_module`: numpy where concrete, jax.numpy where
+    traced) and converts once (`_pytree.canonical`): every leaf of a posed program is a strongly
+    typed jax array (a jit that closes over the program indexes its data by tracers), and the same
+    formula traced gives jax values."""
+    import jax
+
+    from jaxplan._pytree import array_module, canonical
+
+    for name in ("P1a1", "P1b"):
+        leaves = jax.tree_util.tree_leaves(built("task2")[name].program)
+        assert leaves and all(isinstance(a, jax.Array) and not a.weak_type for a in leaves)
+    assert array_module(onp.zeros(2), None, 1.0) is onp
+    theta = onp.arange(22.0)
+    assert isinstance(P.x_from_theta(theta, True), onp.ndarray)
+    traced = jax.jit(lambda t: P.x_from_theta(t, True))(theta)
+    assert isinstance(traced, jax.Array) and onp.array_equal(traced, P.x_from_theta(theta, True))
+    c = canonical({"a": 0.5, "b": onp.ones(3, onp.int32), "c": jnp.asarray(2.0)})
+    assert all(isinstance(v, jax.Array) and not v.weak_type for v in c.values())
+    assert c["a"].dtype == jnp.float64 and c["b"].dtype == jnp.int32
+    seen = []
+
+    def f(x):
+        seen.append(canonical((x, 1.0))[0] is x)  # a tracer stays as it is
+        return x
+
+    jax.jit(f)(1.0)
+    assert seen == [True]
+
+
 def test_no_retrace_when_values_change():
     """New numbers (targets, obstacle poses, tolerances, margins, T, t_b) reuse the compiled code."""
     b = built("task2")
