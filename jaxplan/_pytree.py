@@ -35,7 +35,8 @@ def replace(obj, **changes):
 
 def array_module(*values):
     """numpy where every value is concrete (host work: no device op per array), jax.numpy where one
-    is traced (a posing differentiated or under jit)."""
+    is traced (a posing differentiated or under jit). Take the values through xp.asarray first:
+    inside a trace a concrete jax array's own operations are staged, numpy's give constants."""
     return jnp if any(isinstance(v, jax.core.Tracer) for v in values) else onp
 
 

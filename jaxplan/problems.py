@@ -223,7 +223,9 @@ def final_posture(x, d: FinalData):
 
 def _final_ref(d: FinalData):
     """θ_ref of P#a's 14 variables (both arms' joints of q_ref)."""
-    return array_module(d.q_ref).concatenate([d.q_ref[arm_slice(0)], d.q_ref[arm_slice(1)]])
+    xp = array_module(d.q_ref)
+    q = xp.asarray(d.q_ref)  # a concrete jax array's own ops would be staged inside a trace
+    return xp.concatenate([q[arm_slice(0)], q[arm_slice(1)]])
 
 
 def _final_objective(x, d: FinalData):

@@ -120,6 +120,8 @@ def test_posed_programs_hold_typed_jax_arrays_built_on_the_host():
     assert isinstance(P.x_from_theta(theta, True), onp.ndarray)
     traced = jax.jit(lambda t: P.x_from_theta(t, True))(theta)
     assert isinstance(traced, jax.Array) and onp.array_equal(traced, P.x_from_theta(theta, True))
+    th = jnp.asarray(theta)  # concrete, closed over inside a trace (its own ops would be staged there)
+    assert onp.array_equal(jax.jit(lambda: P.x_from_theta(th, True))(), traced)
     c = canonical({"a": 0.5, "b": onp.ones(3, onp.int32), "c": jnp.asarray(2.0)})
     assert all(isinstance(v, jax.Array) and not v.weak_type for v in c.values())
     assert c["a"].dtype == jnp.float64 and c["b"].dtype == jnp.int32
