@@ -273,6 +273,16 @@ def program(n: int, groups, data, lower, upper, row_mask=None, row_scale=None, d
     return Program(*leaves, layout)
 
 
+def with_rows(p: Program, row_mask=None, row_scale=None) -> Program:
+    """p with another row mask (m,) bool and/or row scale (m,) (None: its own), the new ones typed
+    and transferred in one device_put."""
+    xp = array_module(row_mask, row_scale)
+    mask = p.row_mask if row_mask is None else xp.asarray(row_mask, bool)
+    scale = p.row_scale if row_scale is None else xp.asarray(row_scale, xp.float64)
+    mask, scale = canonical((mask, scale))
+    return dataclasses.replace(p, row_mask=mask, row_scale=scale)
+
+
 # --------------------------------------------------------------------------- pure evaluators
 
 TRACES = collections.Counter()

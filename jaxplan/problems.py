@@ -29,7 +29,7 @@ import numpy as onp
 from . import kinematics as K
 from ._pytree import array_module, pytree_dataclass, static
 from .geometry import Boxes, sphere_solid_clearance, sphere_sphere_clearance, torso_clearance
-from .nlp import Group, Program, canonical, placed, program, pushed
+from .nlp import Group, Program, placed, program, pushed, with_rows
 from .robot import Robot, SphereRadii, arm_slice
 from .trajectory import Boundary, basis, bounce_profile, coefficients, evaluate
 
@@ -291,7 +291,7 @@ def final_program(d: FinalData, lo, hi, row_scaling: dict | None = None) -> Prog
     mask = onp.ones(p.m, bool)
     for a, b in p.layout.family_slices["obstacles"]:
         mask[a:b] = obstacle_row_on(d.arms)
-    return _with_rows(p, mask, row_scaling)
+    return with_rows(p, mask, _scale_vector(p, row_scaling))
 
 
 def obstacle_row_on(ad: ArmsData) -> onp.ndarray:
@@ -317,18 +317,12 @@ def hand_program(p: Program) -> Program:
 
 def _scaled(p: Program, table: dict | None) -> Program:
     """p with per-family row scale factors (None or empty: as it is)."""
-    return _with_rows(p, None, table)
+    return with_rows(p, row_scale=_scale_vector(p, table))
 
 
-def _with_rows(p: Program, mask, table: dict | None) -> Program:
-    """p with another row mask (m,) bool (None: its own) and per-family row scale factors (None or
-    empty: its own scale), both typed and transferred in one device_put."""
-    if mask is None and not table:
-        return p
-    mask = p.row_mask if mask is None else mask
-    scale = p.row_scale if not table else onp.asarray(p.layout.family_vector(table), float)
-    mask, scale = canonical((array_module(mask).asarray(mask, bool), scale))
-    return dataclasses.replace(p, row_mask=mask, row_scale=scale)
+def _scale_vector(p: Program, table: dict | None):
+    """(m,) per-family row scale factors of p's layout; None where the table is None or empty."""
+    return onp.asarray(p.layout.family_vector(table), float) if table else None
 
 
 def final_bounds(robot: Robot, spacer: float = 0.0):
@@ -654,7 +648,8 @@ def bounce_program(d: BounceData, lo, hi, num_real: int, own_rows, row_scaling: 
     n = bounce_num_vars(d.free_hands)
     x_bar = x_from_theta(d.boundary.theta_0, d.free_hands)
     p = program(n, [BOUNCE_GROUPS[n]], d, lo, hi, distance=(d.lam, x_bar))
-    return _with_rows(p, bounce_row_mask(p.layout, d.arms, num_real, len(d.taus), own_rows), row_scaling)
+    mask = bounce_row_mask(p.layout, d.arms, num_real, len(d.taus), own_rows)
+    return with_rows(p, mask, _scale_vector(p, row_scaling))
 
 
 @jax.jit

@@ -26,7 +26,6 @@ import numpy as onp
 
 from . import ik, nlp
 from ._config import compile_seconds
-from ._pytree import array_module, canonical
 from .exported import Exported
 from .problems import HAND_FAMILIES, hand_program, reach_program
 from .robot import arm_slice
@@ -117,7 +116,7 @@ def _screen_vector(policy: SolvePolicy, program) -> onp.ndarray:
 
 def with_mask(program, mask):
     """The program with another row mask (all rows computed, the others never constrain)."""
-    return dataclasses.replace(program, row_mask=canonical(array_module(mask).asarray(mask, bool)))
+    return nlp.with_rows(program, row_mask=mask)
 
 
 # --------------------------------------------------------------------------- starts
