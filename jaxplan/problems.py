@@ -514,12 +514,28 @@ def _bounce_subset(x, d: BounceData, rows):
     return f, _subset_rows(S, body_p, d, rows)
 
 
-def _subset_rows(S, body_p, d: BounceData, rows):
-    """The rows `rows` (R,) of `_bounce_fn`'s g from the spheres S (N, 2, n, 4) and body points body_p
-    (N, 2, 3, 3) at the samples: one clearance per row, its family, sample and pair decoded from its
+@pytree_dataclass
+class _RowPick:
+    """Where each requested row (R,) of `_bounce_fn`'s g takes its inputs from (flat indices into the
+    spheres (N·2·n, 4) and body points (N·2·3, 3) at the samples) and its constants: family, box,
+    margin, whether it is kept (an exempted obstacle row is EXEMPT_ROW), body radius, ψ."""
+
+    fam: jnp.ndarray
+    sphere: jnp.ndarray
+    body: jnp.ndarray
+    left: jnp.ndarray
+    right: jnp.ndarray
+    box: Boxes
+    eps: jnp.ndarray
+    keep: jnp.ndarray
+    body_r: jnp.ndarray
+    psi: jnp.ndarray
+
+
+def _row_pick(d: BounceData, N: int, rows) -> _RowPick:
+    """The `_RowPick` of rows (R,) at N samples: each row's family, sample and pair decoded from its
     index."""
-    ad, N, n = d.arms, S.shape[0], d.arms.num_spheres
-    body_r = jnp.broadcast_to(ad.radii.arm[:, 1:4], (N, 2, 3))
+    ad, n = d.arms, d.arms.num_spheres
     n_sel = arm_arm_last(n) - ARM_ARM_FIRST if d.arm_arm else 0
     per = _bounce_row_counts(d, n_sel)
     K = ad.obstacle_index.shape[1]
@@ -532,11 +548,9 @@ def _subset_rows(S, body_p, d: BounceData, rows):
     # sphere–box rows: obstacles (side, slot, sphere), other target (side, sphere), own target
     side = jnp.where(fam == 0, k // max(K * n, 1), jnp.where(fam == 1, k // n, k // own_per)) % 2
     sphere = jnp.where(fam == 2, lo + k % own_per, k % n) % n
-    S_flat = S.reshape(-1, 4)
-    sph = S_flat[(i_s * 2 + side) * n + sphere]
     boxes = [jax.tree_util.tree_map(lambda a: a[side], ad.other_target),
              jax.tree_util.tree_map(lambda a: a[side], ad.own_target)]
-    keep = True
+    keep = jnp.ones(rows.shape, bool)
     if K:
         slot = (k % (K * n)) // n
         box_i = ad.obstacle_index[side, slot]
@@ -545,40 +559,73 @@ def _subset_rows(S, body_p, d: BounceData, rows):
     pick = jnp.clip(fam - (0 if K else 1), 0, len(boxes) - 1)
     box = jax.tree_util.tree_map(lambda *a: jnp.stack(a)[pick, jnp.arange(len(rows))], *boxes)
     eps = jnp.stack([d.eps_obs[i_s], d.eps_tar[i_s], d.eps_own[i_s]])[jnp.clip(fam, 0, 2), jnp.arange(len(rows))]
-    clear = jax.vmap(lambda s_, b_, e_: sphere_solid_clearance(s_, b_, e_, ad.exact_boxes))(sph, box, eps)
-    box_row = jnp.where(keep, clear, EXEMPT_ROW)
     # body rows (side, point) and arm–arm rows (left sphere a, right sphere b)
     b_at = (i_s * 2 + (k // 3) % 2) * 3 + k % 3
-    torso = lambda pt, r: torso_clearance(pt, r, d.robot.torso_center, d.robot.torso_size)  # noqa: E731
-    body = jax.vmap(torso)(body_p.reshape(-1, 3)[b_at], body_r.reshape(-1)[b_at])
-    if n_sel:
-        a, b = (k // n_sel) % n_sel, k % n_sel
-        left, right = (S_flat[(i_s * 2 + sd) * n + ARM_ARM_FIRST + t] for sd, t in ((1, a), (0, b)))
-        aa = jax.vmap(sphere_sphere_clearance)(left, right, d.psi[i_s])
+    body_r = jnp.broadcast_to(ad.radii.arm[:, 1:4], (N, 2, 3)).reshape(-1)[b_at]
+    a_, b_ = ((k // n_sel) % n_sel, k % n_sel) if n_sel else (k * 0, k * 0)
+    left, right = ((i_s * 2 + sd) * n + ARM_ARM_FIRST + t for sd, t in ((1, a_), (0, b_)))
+    return _RowPick(fam=fam, sphere=(i_s * 2 + side) * n + sphere, body=b_at, left=left, right=right, box=box,
+                    eps=eps, keep=keep, body_r=body_r, psi=d.psi[i_s])
+
+
+def _row_inputs(S, body_p, pick: _RowPick):
+    """Each picked row's inputs gathered from the spheres S (N, 2, n, 4) and body points body_p
+    (N, 2, 3, 3): (its sphere (R, 4), body point (R, 3), arm–arm spheres (R, 4) and (R, 4))."""
+    S_flat, B = S.reshape(-1, 4), body_p.reshape(-1, 3)
+    return S_flat[pick.sphere], B[pick.body], S_flat[pick.left], S_flat[pick.right]
+
+
+def _row_values(U, pick: _RowPick, d: BounceData):
+    """The picked rows (R,) from their own inputs U (`_row_inputs`): row r depends on U[·][r] alone."""
+    sph, pt, left, right = U
+    ad = d.arms
+    clear = jax.vmap(lambda s_, b_, e_: sphere_solid_clearance(s_, b_, e_, ad.exact_boxes))(sph, pick.box, pick.eps)
+    box_row = jnp.where(pick.keep, clear, EXEMPT_ROW)
+    torso = lambda pt_, r: torso_clearance(pt_, r, d.robot.torso_center, d.robot.torso_size)  # noqa: E731
+    body = jax.vmap(torso)(pt, pick.body_r)
+    if d.arm_arm and arm_arm_last(ad.num_spheres) > ARM_ARM_FIRST:
+        aa = jax.vmap(sphere_sphere_clearance)(left, right, pick.psi)
     else:
-        aa = jnp.zeros(len(rows))
-    return jnp.where(fam <= 2, box_row, jnp.where(fam == 3, body, aa))
+        aa = jnp.zeros(len(pick.fam))
+    return jnp.where(pick.fam <= 2, box_row, jnp.where(pick.fam == 3, body, aa))
+
+
+def _subset_rows(S, body_p, d: BounceData, rows):
+    """The rows `rows` (R,) of `_bounce_fn`'s g from the spheres S (N, 2, n, 4) and body points body_p
+    (N, 2, 3, 3) at the samples: one clearance per row, its family, sample and pair decoded from its
+    index."""
+    pick = _row_pick(d, S.shape[0], rows)
+    return _row_values(_row_inputs(S, body_p, pick), pick, d)
 
 
 def _bounce_hessian(x, d: BounceData, lam, rows, sigma):
     """The Hessian (n, n) of σ f + Σ_r λ_r g_{rows_r} (`nlp.Group.subset_hessian`; lam, rows (R,)) by
-    arm: with G the arms' geometry (spheres, body points) at the samples and ℓ(G) = Σ_r λ_r g_{rows_r},
-    ∇²(ℓ∘G) = J_Gᵀ ∇²ℓ J_G + Σ (∂ℓ/∂G) ∇²G; each arm's G depends on its own variables (half of x),
-    so the second term is each arm's Hessian of ⟨∂ℓ/∂G, G⟩ along its own variables (forward over
-    reverse, the arm's J_G from the same pass; both arms in one vmapped pass), and the first couples
-    the arms through the arm–arm rows only. The same formulas as `_bounce_subset`'s (tested equal to
+    arm: with G the arms' geometry (spheres, body points) at the samples, U = P G each row's inputs
+    gathered from G (`_row_inputs`, linear) and ℓ(U) = Σ_r λ_r g_r(U_r),
+    ∇²(ℓ∘P∘G) = (P J_G)ᵀ ∇²ℓ (P J_G) + Σ (Pᵀ ∂ℓ/∂U) ∇²G. ∇²ℓ is block diagonal by row, so the first
+    term is pushed row by row along the gathered tangents P J_G (no scatter: XLA's CPU scatter of
+    the gather's transpose, vmapped along the n tangents, ran as a loop of 3R steps, 5 of Task 2's
+    P1b iteration's 6.5 ms); each arm's G depends on its own variables (half of x), so the second
+    term is each arm's Hessian of ⟨Pᵀ ∂ℓ/∂U, G⟩ along its own variables (forward over reverse, the
+    arm's J_G from the same pass; both arms in one vmapped pass), and the first couples the arms
+    through the arm–arm rows only. The same formulas as `_bounce_subset`'s (tested equal to
     jax.hessian through it)."""
     n = x.shape[0]
     h = n // 2
     H = sigma * jax.hessian(lambda z: _bounce_objective(z, d))(x)
     Z, sides = x.reshape(2, h), jnp.arange(2)
+    pick = _row_pick(d, d.taus.shape[0], rows)
 
-    def ell(G):  # G: both arms' (spheres (2, N, n, 4), body points (2, N, 3, 3))
+    def inputs(G):  # G: both arms' (spheres (2, N, n, 4), body points (2, N, 3, 3)) -> U
         S, bp = (jnp.swapaxes(a, 0, 1) for a in G)
-        return jnp.vdot(lam, _subset_rows(S, bp, d, rows))
+        return _row_inputs(S, bp, pick)
+
+    def ell(U):
+        return jnp.vdot(lam, _row_values(U, pick, d))
 
     G = jax.vmap(lambda z, side: _arm_sample_geometry(z, d, side))(Z, sides)
-    w = jax.grad(ell)(G)
+    U, to_rows = jax.vjp(inputs, G)
+    w = to_rows(jax.grad(ell)(U))[0]
 
     def geo_and_pull(z, w_side, side):  # (G, J_Gᵀ w) of an arm at z, w held: tangents (J_G, Σ w ∇²G)
         Gs, pull = jax.vjp(lambda v: _arm_sample_geometry(v, d, side), z)
@@ -586,11 +633,13 @@ def _bounce_hessian(x, d: BounceData, lam, rows, sigma):
 
     eye = jnp.eye(h, dtype=x.dtype)
     _, (dG, curv) = jax.vmap(lambda z, ws, s: pushed(lambda v: geo_and_pull(v, ws, s), (z,), (eye,)))(Z, w, sides)
-    # J_Gᵀ ∇²ℓ J_G: ∇ℓ pushed along J_G's n columns (arm k's tangents in its columns, 0 in the other's)
+    # (P J_G)ᵀ ∇²ℓ (P J_G): the rows' inputs' tangents along the n columns (arm k's in its columns,
+    # 0 in the other's), ∇ℓ pushed along them
     T = jax.tree_util.tree_map(lambda t: jnp.concatenate([jnp.stack([t[0], jnp.zeros_like(t[1])]),
                                                           jnp.stack([jnp.zeros_like(t[0]), t[1]])], axis=-1), dG)
-    _, HT = pushed(jax.grad(ell), (G,), (T,))
-    for t, ht in zip(jax.tree_util.tree_leaves(T), jax.tree_util.tree_leaves(HT)):
+    dU = pushed(inputs, (G,), (T,))[1]
+    _, HdU = pushed(jax.grad(ell), (U,), (dU,))
+    for t, ht in zip(jax.tree_util.tree_leaves(dU), jax.tree_util.tree_leaves(HdU)):
         H = H + jnp.tensordot(t, ht, axes=(tuple(range(t.ndim - 1)), tuple(range(ht.ndim - 1))))
     return H.at[:h, :h].add(curv[0]).at[h:, h:].add(curv[1])
 
