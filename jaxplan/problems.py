@@ -496,6 +496,11 @@ def _bounce_fn(x, d: BounceData):
     return f, (obs, tar, own, body, aa)
 
 
+def _arm_arm_spheres(d: BounceData) -> int:
+    """Spheres per arm in P#b's arm–arm rows (0 where they are off)."""
+    return arm_arm_last(d.arms.num_spheres) - ARM_ARM_FIRST if d.arm_arm else 0
+
+
 def _bounce_row_counts(d: BounceData, n_sel: int) -> tuple:
     """Rows per sample of each family of BOUNCE_FAMILIES (in `_bounce_fn`'s order; 0 where off), with
     n_sel spheres per arm in the arm–arm rows (0 where off)."""
@@ -536,7 +541,7 @@ def _row_pick(d: BounceData, N: int, rows) -> _RowPick:
     """The `_RowPick` of rows (R,) at N samples: each row's family, sample and pair decoded from its
     index."""
     ad, n = d.arms, d.arms.num_spheres
-    n_sel = arm_arm_last(n) - ARM_ARM_FIRST if d.arm_arm else 0
+    n_sel = _arm_arm_spheres(d)
     per = _bounce_row_counts(d, n_sel)
     K = ad.obstacle_index.shape[1]
     starts = onp.cumsum([0] + [N * c for c in per])
@@ -583,7 +588,7 @@ def _row_values(U, pick: _RowPick, d: BounceData):
     box_row = jnp.where(pick.keep, clear, EXEMPT_ROW)
     torso = lambda pt_, r: torso_clearance(pt_, r, d.robot.torso_center, d.robot.torso_size)  # noqa: E731
     body = jax.vmap(torso)(pt, pick.body_r)
-    if d.arm_arm and arm_arm_last(ad.num_spheres) > ARM_ARM_FIRST:
+    if _arm_arm_spheres(d):
         aa = jax.vmap(sphere_sphere_clearance)(left, right, pick.psi)
     else:
         aa = jnp.zeros(len(pick.fam))
@@ -604,8 +609,8 @@ def _bounce_hessian(x, d: BounceData, lam, rows, sigma):
     gathered from G (`_row_inputs`, linear) and ℓ(U) = Σ_r λ_r g_r(U_r),
     ∇²(ℓ∘P∘G) = (P J_G)ᵀ ∇²ℓ (P J_G) + Σ (Pᵀ ∂ℓ/∂U) ∇²G. ∇²ℓ is block diagonal by row, so the first
     term is pushed row by row along the gathered tangents P J_G (no scatter: XLA's CPU scatter of
-    the gather's transpose, vmapped along the n tangents, ran as a loop of 3R steps, 5 of Task 2's
-    P1b iteration's 6.5 ms); each arm's G depends on its own variables (half of x), so the second
+    the gather's transpose, vmapped along the n tangents, ran as loops of 3R and R steps; Task 2's
+    P1b iteration 6.82 → 6.29 ms without it); each arm's G depends on its own variables (half of x), so the second
     term is each arm's Hessian of ⟨Pᵀ ∂ℓ/∂U, G⟩ along its own variables (forward over reverse, the
     arm's J_G from the same pass; both arms in one vmapped pass), and the first couples the arms
     through the arm–arm rows only. The same formulas as `_bounce_subset`'s (tested equal to
